@@ -1,0 +1,118 @@
+"""Engine benchmarks, run by hand (`make bench` or `python benchmarks/engine.py`); not part of the tests.
+
+1. The shipped example: a cold run (empty cache) against a fully cached re-run, each as a separate
+   `dtpipe run` process, wall time from process start to exit (imports included).
+2. Engine overhead per stage on a 1M-point cloud: the cache write (persist) and the MCAP record of
+   each stage's output, as a fraction of the stage's own compute, from summary.json.
+
+Prints Markdown tables. Options: --repeat N (default 3, medians), --points N (default 1,000,000).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def dtpipe(*args: str, env: dict[str, str]) -> float:
+    t = time.perf_counter()
+    subprocess.run(
+        [sys.executable, "-m", "dtpipe", *args, "--quiet"], check=True, env=env, stdout=subprocess.DEVNULL
+    )
+    return time.perf_counter() - t
+
+
+def example(repeat: int) -> None:
+    cold, warm = [], []
+    for _ in range(repeat):
+        with tempfile.TemporaryDirectory() as tmp:
+            env = {**os.environ, "DTPIPE_CACHE": f"{tmp}/cache"}
+            cold.append(
+                dtpipe("run", str(REPO / "examples/workshop.yaml"), "--output", f"{tmp}/out", env=env)
+            )
+            for _ in range(3):
+                warm.append(
+                    dtpipe("run", str(REPO / "examples/workshop.yaml"), "--output", f"{tmp}/out", env=env)
+                )
+            summary = json.loads(Path(f"{tmp}/out/summary.json").read_text())
+            assert all(s["status"] == "cached" for s in summary["stages"]), "re-run was not fully cached"
+    c, w = statistics.median(cold), statistics.median(warm)
+    print("## Example: cold run vs fully cached re-run (wall seconds, `dtpipe run` process)\n")
+    print("| run | median s | all runs |")
+    print("|---|---:|---|")
+    print(f"| cold (empty cache) | {c:.2f} | {', '.join(f'{x:.2f}' for x in cold)} |")
+    print(f"| fully cached | {w:.2f} | {', '.join(f'{x:.2f}' for x in warm)} |")
+    print(f"\ncached / cold = {100 * w / c:.1f} %\n")
+
+
+def overhead(points: int, repeat: int) -> None:
+    import numpy as np
+
+    from dtpipe.io import RawScan, write_scan
+    from dtpipe.synth.scanner import TLS, scan
+    from dtpipe.synth.scene import make_workshop, stations_for
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        scene = make_workshop(3, n_objects=6, size=(14.0, 9.0))
+        poses = stations_for(scene, 2, 3)
+        # A resolution that gives about `points` points over the two stations.
+        res = 0.25 * np.sqrt(2 * 500_000 / points)
+        total = 0
+        for i, pose in enumerate(poses):
+            s = scan(scene, pose, tls=TLS(h_res_deg=res, v_res_deg=res), seed=i)
+            write_scan(
+                tmp / f"st{i}.pcd", RawScan(s.points, s.intensity, None, pose, f"st{i}", None), data="binary"
+            )
+            total += len(s.points)
+        (tmp / "p.yaml").write_text(
+            "name: overhead\ninputs: ['st*.pcd']\noutput: out\nstages:\n"
+            "  - type: ingest\n  - type: register\n  - type: denoise\n    radius: 0.05\n    min_neighbors: 4\n"
+            "  - type: downsample\n    ratio: 0.5\n  - type: mesh\n    depth: 9\n    normal_radius: 0.08\n"
+            "  - type: decimate\n    target_reduction: 0.9\n  - type: export\n    inputs: [decimate, denoise]\n"
+            "    formats: [glb]\n"
+        )
+        rows: dict[str, list[tuple[float, float, float, str]]] = {}
+        for r in range(repeat):
+            env = {**os.environ, "DTPIPE_CACHE": str(tmp / f"cache{r}")}
+            dtpipe("run", str(tmp / "p.yaml"), env=env)
+            summary = json.loads((tmp / "out" / "summary.json").read_text())
+            for s in summary["stages"]:
+                counts = ", ".join(f"{v:,} {k}" for k, v in s["counts"].items())
+                rows.setdefault(s["tag"], []).append(
+                    (s["seconds"], s["persist_seconds"], s["record_seconds"], counts)
+                )
+    print(f"## Engine overhead per stage on a {total:,}-point cloud (median of {repeat} cold runs)\n")
+    print("| stage | output | compute s | cache write s | record s | overhead / compute |")
+    print("|---|---|---:|---:|---:|---:|")
+    for tag, rs in rows.items():
+        comp, pers, rec = (statistics.median(x[i] for x in rs) for i in range(3))
+        print(
+            f"| {tag} | {rs[0][3]} | {comp:.3f} | {pers:.3f} | {rec:.3f} | {100 * (pers + rec) / comp:.1f} % |"
+        )
+    print()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--points", type=int, default=1_000_000)
+    ap.add_argument("--only", choices=["example", "overhead"])
+    a = ap.parse_args()
+    if a.only in (None, "example"):
+        example(a.repeat)
+    if a.only in (None, "overhead"):
+        overhead(a.points, a.repeat)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,151 @@
+"""What a person sees while dtpipe runs: one line per stage with a bar, warnings above, a table at the end.
+
+On a terminal this is a live rich display; in a log file (CI, cluster jobs) it is one plain line per
+finished stage. Only the CLI uses this module; the engine reports through `engine.Observer`.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, SpinnerColumn, TaskID, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from dtpipe.engine import Observer, Plan, StageResult, Step
+
+STATUS_STYLE = {"run": "green", "cached": "cyan", "failed": "bold red", "skipped": "dim"}
+
+
+def counts_text(counts: dict[str, int]) -> str:
+    keys = [k for k in ("items", "points", "triangles", "files") if k in counts]
+    return ", ".join(f"{counts[k]:,} {k}" for k in keys)
+
+
+class Display(Observer):
+    """Live progress for `dtpipe run`."""
+
+    def __init__(self, console: Console, *, quiet: bool = False) -> None:
+        self.console = console
+        self.quiet = quiet
+        self.live = console.is_terminal and not quiet
+        self.progress = Progress(
+            SpinnerColumn(finished_text=" "),
+            TextColumn("{task.fields[tag]:<14} [dim]{task.fields[type]:<11}[/]"),
+            BarColumn(bar_width=28),
+            TextColumn("{task.fields[state]}"),
+            TimeElapsedColumn(),
+            console=console,
+            transient=False,
+            disable=not self.live,
+        )
+        self.tasks: dict[str, TaskID] = {}
+
+    def __enter__(self) -> Display:
+        self.progress.__enter__()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.progress.__exit__(*exc)
+
+    def planned(self, plan: Plan) -> None:
+        for s in plan.steps:
+            state = "[dim]waiting[/]" if s.selected else "[dim]skipped[/]"
+            self.tasks[s.tag] = self.progress.add_task(
+                s.tag, total=1.0, start=False, tag=s.tag, type=s.node.stage.type, state=state
+            )
+
+    def started(self, step: Step) -> None:
+        tid = self.tasks[step.tag]
+        self.progress.start_task(tid)
+        self.progress.update(tid, state="loading" if step.reason is None else "[yellow]running[/]")
+
+    def progressed(self, step: Step, fraction: float, note: str) -> None:
+        self.progress.update(
+            self.tasks[step.tag], completed=fraction, state=f"[yellow]{note or 'running'}[/]"
+        )
+
+    def logged(self, step: Step | None, level: int, message: str) -> None:
+        if level >= logging.WARNING:
+            where = f"{step.tag}: " if step else ""
+            self.console.print(f"[yellow]warning[/] {where}{message}", highlight=False)
+
+    def finished(self, step: Step, result: StageResult) -> None:
+        tid = self.tasks[step.tag]
+        style = STATUS_STYLE.get(result.status, "")
+        text = f"[{style}]{result.status}[/]"
+        if result.status in ("run", "cached"):
+            text += f" [dim]{counts_text(result.counts)}[/]"
+        self.progress.update(tid, completed=1.0, state=text)
+        self.progress.stop_task(tid)
+        if not self.live and not self.quiet:
+            secs = f"{result.seconds:7.2f} s" if result.status == "run" else " " * 9
+            self.console.print(
+                f"  {result.tag:<14} {result.type:<11} {result.status:<7} {secs}  {counts_text(result.counts)}",
+                highlight=False,
+            )
+
+
+def summary_table(summary: dict[str, Any]) -> Table:
+    t = Table(
+        title=f"{summary['pipeline']} · run {summary['run_id']} · {summary['seconds']:.1f} s",
+        title_justify="left",
+    )
+    for col, just in (
+        ("stage", "left"),
+        ("type", "left"),
+        ("status", "left"),
+        ("seconds", "right"),
+        ("output", "left"),
+        ("key", "left"),
+    ):
+        t.add_column(col, justify=just)  # type: ignore[arg-type]
+    for s in summary["stages"]:
+        style = STATUS_STYLE.get(s["status"], "")
+        secs = f"{s['seconds']:.2f}" if s["status"] == "run" else ""
+        t.add_row(
+            s["tag"], s["type"], f"[{style}]{s['status']}[/]", secs, counts_text(s["counts"]), s["key"][:12]
+        )
+    return t
+
+
+def dry_run_table(plan: Plan) -> Table:
+    t = Table(title=f"{plan.pipeline.name}: dry run", title_justify="left", show_edge=False)
+    t.add_column("stage")
+    t.add_column("type", style="dim")
+    t.add_column("plan")
+    for s in plan.steps:
+        if not s.selected:
+            what = "[dim]skipped (after --until)[/]"
+        elif s.reason is None:
+            what = "[cyan]cached[/]"
+        else:
+            what = f"[yellow]will run because {s.reason}[/]"
+        t.add_row(s.tag, s.node.stage.type, what)
+    return t
+
+
+def stage_table(stage: Any, *, full: bool = False) -> Table:
+    """A stage's parameters as `dtpipe stages` shows them (the same facts as docs/pipeline-reference.md)."""
+    from dtpipe.reference import default_text
+
+    t = Table(
+        title=f"[bold]{stage.type}[/] v{stage.version}  [dim]{stage.signature()}[/]\n{stage.doc}",
+        title_justify="left",
+        caption=unwrap(stage.details) if full and stage.details else None,
+        caption_justify="left",
+        expand=True,
+    )
+    t.add_column("parameter", style="bold", no_wrap=True)
+    t.add_column("type", ratio=1)
+    t.add_column("default", no_wrap=True)
+    t.add_column("description", ratio=3)
+    for p in stage.parameters():
+        t.add_row(p.name, p.type + (f" ({p.bounds})" if p.bounds else ""), default_text(p.default), p.doc)
+    return t
+
+
+def unwrap(text: str) -> str:
+    """Join hard-wrapped lines into paragraphs (docstrings are wrapped for the source, not the screen)."""
+    return "\n\n".join(" ".join(par.split()) for par in text.split("\n\n"))

@@ -1,0 +1,640 @@
+"""The engine: for each stage, compute its key, reuse the cached entry or run the stage, persist, record.
+
+    pipeline (config.Pipeline) --plan()--> Plan: one Step per stage, each with its cache key and the
+    reason it will run (or None: cached) --execute()--> cache entries, OUTPUT/run.mcap, exported files,
+    OUTPUT/summary.json and OUTPUT/config.resolved.yaml
+
+The engine knows no stage by name; it only speaks the stage contract (dtpipe.stage) and artefact
+types (dtpipe.artifacts). It never prints: it reports to an `Observer`, which the CLI draws.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import os
+import time
+import uuid
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from dtpipe import __version__, progress
+from dtpipe.artifacts import Artifact, Collection, Files, ScanFile, ScanFiles, type_name, type_of
+from dtpipe.cache import Cache, Entry, canonical, make_key, write_atomic
+from dtpipe.config import Node, Pipeline
+from dtpipe.errors import ConfigError, DtpipeError, StageFailed
+
+log = logging.getLogger(__name__)
+
+SUMMARY = "summary.json"
+RESOLVED = "config.resolved.yaml"
+RECORD = "run.mcap"
+
+
+# --------------------------------------------------------------------------- plan
+
+
+@dataclass
+class Step:
+    """One stage of a planned run."""
+
+    node: Node
+    key: str
+    components: dict[str, Any]
+    entry: Entry | None  # the complete cache entry for `key`, if there is one
+    reason: str | None  # why it will run; None if it will be taken from the cache
+    selected: bool = True  # False: outside --until
+
+    @property
+    def tag(self) -> str:
+        return self.node.tag
+
+
+@dataclass
+class Plan:
+    pipeline: Pipeline
+    steps: list[Step]
+    scans: ScanFiles
+
+    def step(self, tag: str) -> Step:
+        return next(s for s in self.steps if s.tag == tag)
+
+    @property
+    def to_run(self) -> list[Step]:
+        return [s for s in self.steps if s.selected and s.reason is not None]
+
+
+def _changed(old: dict[str, Any] | None, new: dict[str, Any], entry_state: str) -> str:
+    """Why a stage whose key is not in the cache must run, compared with the last run's key."""
+    if old is None:
+        return "not in cache" if entry_state == "absent" else f"cache entry {entry_state}"
+    if old == new:
+        return "cache entry missing" if entry_state == "absent" else f"cache entry {entry_state}"
+    why = []
+    if old.get("version") != new["version"]:
+        why.append(f"stage version changed ({old.get('version')} -> {new['version']})")
+    op, np_ = old.get("params", {}), new["params"]
+    diff = [k for k in sorted(set(op) | set(np_)) if op.get(k, "<unset>") != np_.get(k, "<unset>")]
+    if len(diff) == 1:
+        k = diff[0]
+        why.append(f"param {k} changed ({_short(op.get(k))} -> {_short(np_.get(k))})")
+    elif diff:
+        why.append(f"params {', '.join(diff)} changed")
+    if old.get("files") != new.get("files") or old.get("units") != new.get("units"):
+        why.append("input changed" + _file_diff(old, new))
+    if old.get("assets") != new.get("assets"):
+        why.append("model weights changed")
+    if old.get("inputs") != new["inputs"]:
+        why.append("upstream changed")
+    if old.get("dtpipe") != new["dtpipe"] and not why:
+        why.append(f"dtpipe version changed ({old.get('dtpipe')} -> {new['dtpipe']})")
+    return ", ".join(why) or "key changed"
+
+
+def _short(v: Any) -> str:
+    s = json.dumps(v) if not isinstance(v, str) else v
+    return s if len(s) <= 40 else s[:37] + "..."
+
+
+def _file_diff(old: dict[str, Any], new: dict[str, Any]) -> str:
+    if old.get("units") != new.get("units"):
+        return f" (units {old.get('units')} -> {new.get('units')})"
+    o = dict(map(tuple, old.get("files") or []))
+    n = dict(map(tuple, new.get("files") or []))
+    parts = []
+    for label, names in (
+        ("added", [k for k in n if k not in o]),
+        ("removed", [k for k in o if k not in n]),
+        ("modified", [k for k in n if k in o and o[k] != n[k]]),
+    ):
+        if names:
+            parts.append(f"{label} {', '.join(names[:3])}{' ...' if len(names) > 3 else ''}")
+    return f" ({'; '.join(parts)})" if parts else ""
+
+
+def previous_summary(output: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads((output / SUMMARY).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def plan(
+    pipeline: Pipeline,
+    cache: Cache,
+    *,
+    force: Sequence[str] = (),
+    from_: str | None = None,
+    until: str | None = None,
+) -> Plan:
+    """Compute every stage's key and decide, per stage, 'cached' or why it must run."""
+    for flag, tags in (
+        ("--force", list(force)),
+        ("--from", [from_] if from_ else []),
+        ("--until", [until] if until else []),
+    ):
+        for t in tags:
+            if t not in pipeline.tags:
+                from dtpipe.config import did_you_mean
+
+                raise ConfigError(
+                    f"no stage tagged '{t}'{did_you_mean(t, pipeline.tags)} (tags: {', '.join(pipeline.tags)})",
+                    where=flag,
+                )
+    files = tuple(
+        ScanFile(n, p, cache.file_hash(p), p.stat().st_size)
+        for n, p in zip(pipeline.input_names, pipeline.inputs, strict=True)
+    )
+    scans = ScanFiles(files=files, units=pipeline.units)  # type: ignore[arg-type]
+    prev = previous_summary(pipeline.output)
+    prev_keys = {s["tag"]: s.get("key") for s in (prev or {}).get("stages", [])}
+    forced = set(force)
+    from_set = set(pipeline.downstream(from_)) if from_ else set()
+    selected = set(pipeline.upstream(until)) if until else set(pipeline.tags)
+    keys: dict[str, str] = {}
+    steps = []
+    for node in pipeline.nodes:
+        comp: dict[str, Any] = {
+            "cache_format": 1,
+            "stage": node.stage.type,
+            "version": node.stage.version,
+            "dtpipe": __version__,
+            "params": node.config.model_dump(mode="json"),
+            "inputs": [keys[t] for t in node.inputs],
+        }
+        if node.stage.is_source:
+            comp["files"] = [[f.name, f.sha256] for f in files]
+            comp["units"] = pipeline.units
+        if node.stage.assets is not None:
+            comp["assets"] = [
+                [Path(p).name, cache.file_hash(Path(p))] for p in node.stage.assets(node.config)
+            ]
+        key = make_key(comp)
+        keys[node.tag] = key
+        entry = cache.lookup(node.stage.type, key)
+        if node.tag in forced:
+            reason: str | None = "forced"
+        elif node.tag in from_set:
+            reason = f"forced (--from {from_})"
+        elif entry is not None:
+            reason = None
+        else:
+            old_key = prev_keys.get(node.tag)
+            old_entry = cache._dir(node.stage.type, old_key) if old_key else None
+            old = None
+            if old_entry is not None:
+                with contextlib.suppress(OSError, ValueError):
+                    old = json.loads((old_entry / "key.json").read_text())
+            here = cache._dir(node.stage.type, key)
+            state = (
+                "corrupt"
+                if (here / "status.invalid.json").exists()
+                else ("incomplete" if here.exists() else "absent")
+            )
+            reason = _changed(old, comp, state)
+        steps.append(Step(node, key, comp, entry, reason, node.tag in selected))
+    return Plan(pipeline, steps, scans)
+
+
+# --------------------------------------------------------------------------- observer
+
+
+class Observer:
+    """What the engine reports while it runs. The CLI draws these; tests may collect them."""
+
+    def planned(self, plan: Plan) -> None: ...
+    def started(self, step: Step) -> None: ...
+    def progressed(self, step: Step, fraction: float, note: str) -> None: ...
+    def logged(self, step: Step | None, level: int, message: str) -> None: ...
+    def finished(self, step: Step, result: StageResult) -> None: ...
+
+
+@dataclass
+class StageResult:
+    tag: str
+    type: str
+    status: str  # run | cached | failed | skipped
+    key: str
+    reason: str | None = None
+    seconds: float = 0.0  # the stage's own compute (run) or load (cached)
+    persist: float = 0.0  # writing the cache entry
+    record: float = 0.0  # recording to run.mcap and writing output files
+    counts: dict[str, int] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    def as_json(self) -> dict[str, Any]:
+        return {
+            "tag": self.tag,
+            "type": self.type,
+            "status": self.status,
+            "reason": self.reason,
+            "seconds": round(self.seconds, 4),
+            "persist_seconds": round(self.persist, 4),
+            "record_seconds": round(self.record, 4),
+            "key": self.key,
+            "counts": self.counts,
+            "warnings": self.warnings,
+        }
+
+
+class _Capture(logging.Handler):
+    """Collects what a stage logs at INFO and above while it runs."""
+
+    def __init__(self, sink: Callable[[logging.LogRecord], None]) -> None:
+        super().__init__(logging.INFO)
+        self.sink = sink
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.sink(record)
+
+
+@contextlib.contextmanager
+def _capturing(module: str, sink: Callable[[logging.LogRecord], None]) -> Iterator[None]:
+    handler = _Capture(sink)
+    loggers = {logging.getLogger("dtpipe.stages"), logging.getLogger(module)}
+    saved = [(lg, lg.level, lg.propagate) for lg in loggers]
+    for lg in loggers:
+        lg.addHandler(handler)
+        if lg.getEffectiveLevel() > logging.INFO:
+            lg.setLevel(logging.INFO)
+        lg.propagate = False
+    try:
+        yield
+    finally:
+        for lg, level, prop in saved:
+            lg.removeHandler(handler)
+            lg.setLevel(level)
+            lg.propagate = prop
+
+
+# --------------------------------------------------------------------------- execute
+
+
+@dataclass
+class RunResult:
+    summary: dict[str, Any]
+    output: Path
+    results: list[StageResult]
+
+    @property
+    def ran(self) -> list[str]:
+        return [r.tag for r in self.results if r.status == "run"]
+
+    @property
+    def cached(self) -> list[str]:
+        return [r.tag for r in self.results if r.status == "cached"]
+
+
+class _Run:
+    """State of one execution of a plan."""
+
+    def __init__(
+        self, plan: Plan, cache: Cache, observer: Observer, max_points: int | None, command: str
+    ) -> None:
+        self.plan, self.cache, self.obs, self.command = plan, cache, observer, command
+        self.max_points = max_points  # None: not recording
+        self.memory: dict[str, Artifact] = {}
+        self.payloads: dict[str, Any] = {}
+        self.results: dict[str, StageResult] = {}
+        self.outputs: dict[str, dict[str, Any]] = {}
+        self.previous = {
+            o["path"]: o for o in (previous_summary(plan.pipeline.output) or {}).get("outputs", [])
+        }
+        self.on_log: Callable[[str, int, str], None] = lambda tag, level, msg: None
+        consumers: dict[str, int] = {}
+        for s in plan.steps:
+            if s.selected:
+                for t in s.node.inputs:
+                    consumers[t] = consumers.get(t, 0) + 1
+        self.consumers = consumers
+
+    # -- artefacts
+
+    def artifact(self, step: Step) -> Artifact:
+        """The output of `step`: from memory, from its cache entry, or by running it."""
+        if step.tag in self.memory:
+            return self.memory[step.tag]
+        if step.entry is not None and step.reason is None:
+            try:
+                art = self.cache.load(step.entry)
+                self.memory[step.tag] = art
+                return art
+            except (OSError, ValueError, KeyError) as e:
+                step.reason, step.entry = f"cache entry unreadable ({type(e).__name__})", None
+        return self.compute(step)
+
+    def release(self, step: Step) -> None:
+        """Drop upstream outputs from memory once no later stage needs them."""
+        for t in step.node.inputs:
+            self.consumers[t] -= 1
+            if self.consumers[t] == 0:
+                self.memory.pop(t, None)
+        if self.consumers.get(step.tag, 0) == 0:
+            self.memory.pop(step.tag, None)
+
+    def payload(self, step: Step) -> Any:
+        """The encoded record of `step`'s output: made when it ran, else kept in its entry, else encoded now."""
+        from dtpipe.record import Payload, encode
+
+        if step.tag in self.payloads:
+            return self.payloads[step.tag]
+        if step.entry is not None:
+            raw = self.cache.extra(step.entry, "record")
+            with contextlib.suppress(ValueError, KeyError):
+                if raw is not None and (p := Payload.from_bytes(raw)).max_points == self.max_points:
+                    return p
+        return encode(self.artifact(step), self.max_points)  # type: ignore[arg-type]
+
+    # -- running a stage
+
+    def compute(self, step: Step) -> Artifact:
+        node = step.node
+        if node.stage.is_source:
+            inputs: tuple[Artifact | None, ...] = (self.plan.scans,)
+        else:
+            ups = [self.artifact(self.plan.step(t)) for t in node.inputs]
+            ups = [
+                Collection.of([a], type(a)) if link == "wrap" else a
+                for a, link in zip(ups, node.links, strict=True)
+            ]
+            inputs = tuple(ups) + (None,) * (len(node.stage.takes) - len(ups))
+        warnings: list[str] = []
+
+        def on_log(record: logging.LogRecord) -> None:
+            msg = record.getMessage()
+            if record.levelno >= logging.WARNING:
+                warnings.append(msg)
+            self.obs.logged(step, record.levelno, msg)
+            self.on_log(node.tag, record.levelno, msg)
+
+        self.obs.started(step)
+        with self.cache.lock(step.key):
+            # Another process may have finished this entry while we waited for the lock.
+            if step.reason is not None and not step.reason.startswith("forced"):
+                entry = self.cache.lookup(node.stage.type, step.key)
+                if entry is not None:
+                    with contextlib.suppress(OSError, ValueError, KeyError):
+                        art = self.cache.load(entry)
+                        step.entry, step.reason = entry, None
+                        self.memory[step.tag] = art
+                        return art
+            t0 = time.perf_counter()
+            try:
+                with (
+                    _capturing(node.stage.module, on_log),
+                    progress.reporting(lambda f, n: self.obs.progressed(step, f, n)),
+                ):
+                    art = self._call(node, inputs)
+            except Exception as e:
+                res = StageResult(
+                    node.tag,
+                    node.stage.type,
+                    "failed",
+                    step.key,
+                    step.reason,
+                    time.perf_counter() - t0,
+                    warnings=warnings,
+                )
+                self.results[node.tag] = res
+                self.obs.finished(step, res)
+                raise StageFailed(
+                    node.tag, node.stage.type, list(node.inputs), e, self.resume_hint(node.tag)
+                ) from e
+            seconds = time.perf_counter() - t0
+            t1 = time.perf_counter()
+            extras = {}
+            if self.max_points is not None:
+                from dtpipe.record import encode
+
+                self.payloads[step.tag] = encode(art, self.max_points)
+                extras["record"] = self.payloads[step.tag].to_bytes()
+            t2 = time.perf_counter()
+            info = {"seconds": seconds, "counts": art.counts(), "tag": node.tag}
+            if isinstance(art, Files):
+                info["outputs"] = {n: [len(d), hashlib.sha256(d).hexdigest()] for n, d in art.files.items()}
+            step.entry = self.cache.put(node.stage.type, step.key, art, step.components, info, extras)
+            persist = time.perf_counter() - t2
+        self.memory[step.tag] = art
+        self.results[node.tag] = StageResult(
+            node.tag,
+            node.stage.type,
+            "run",
+            step.key,
+            step.reason,
+            seconds,
+            persist=persist,
+            record=t2 - t1,
+            counts=art.counts(),
+            warnings=warnings,
+        )
+        return art
+
+    def _call(self, node: Node, inputs: tuple[Artifact | None, ...]) -> Artifact:
+        stage = node.stage
+        if not node.mapped:
+            out = stage.run(inputs, node.config)
+            _check_output(node, out, stage.gives)
+            return out
+        items = inputs[0]
+        assert isinstance(items, Collection)
+        outs = []
+        n = max(len(items), 1)
+        for i, item in enumerate(items):
+            with progress.scaled(i / n, 1 / n):
+                out = stage.run((item,), node.config)
+            _check_output(node, out, stage.gives)
+            if hasattr(out, "name") and out.name != item.name:  # type: ignore[attr-defined]
+                out = out.replace(name=item.name)  # type: ignore[attr-defined]
+            outs.append(out)
+            progress.report((i + 1) / n, f"{i + 1}/{n} {item.name}")  # type: ignore[attr-defined]
+        return Collection.of(outs, stage.gives)
+
+    def resume_hint(self, tag: str) -> str:
+        return f"Finished stages are cached; after fixing it, run `{self.command}` again to resume at '{tag}'"
+
+    # -- outputs
+
+    def write_files(self, step: Step) -> None:
+        """Put a Files output under OUTPUT, rewriting only files that are missing or changed there."""
+        if step.node.stage.gives is not Files:
+            return
+        art = self.memory.get(step.tag)
+        wanted = (
+            {n: [len(d), hashlib.sha256(d).hexdigest()] for n, d in art.files.items()}  # type: ignore[attr-defined]
+            if isinstance(art, Files)
+            else (step.entry.status.get("outputs") if step.entry else None)
+        )
+        if wanted is None:  # an entry from before files were listed in the marker
+            art = self.artifact(step)
+            wanted = {n: [len(d), hashlib.sha256(d).hexdigest()] for n, d in art.files.items()}  # type: ignore[attr-defined]
+        out = self.plan.pipeline.output
+        for name, (size, digest) in sorted(wanted.items()):
+            dest = out / name
+            old = self.previous.get(name)
+            st = dest.stat() if dest.exists() else None
+            fresh = (
+                old
+                and st
+                and old["sha256"] == digest
+                and old["size"] == st.st_size == size
+                and old["mtime_ns"] == st.st_mtime_ns
+            )
+            if not fresh:
+                data = self.artifact(step).files[name]  # type: ignore[attr-defined]
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                write_atomic(dest, data)
+                st = dest.stat()
+            self.outputs[name] = {
+                "path": name,
+                "stage": step.tag,
+                "size": st.st_size,
+                "sha256": digest,
+                "mtime_ns": st.st_mtime_ns,
+            }
+
+
+def _check_output(node: Node, out: Any, gives: Any) -> None:
+    found = type_name(type_of(out)) if isinstance(out, Artifact) else type(out).__name__
+    if found != type_name(gives):
+        raise TypeError(f"stage returned {found}, but declares GIVES = {type_name(gives)}")
+
+
+def config_hash(pipeline: Pipeline) -> str:
+    doc = pipeline.resolved()
+    doc.pop("output", None)
+    return hashlib.sha256(canonical(doc)).hexdigest()[:16]
+
+
+def execute(
+    plan: Plan,
+    cache: Cache,
+    *,
+    observer: Observer | None = None,
+    record: bool = True,
+    command: str | None = None,
+) -> RunResult:
+    """Run a plan: every selected stage is taken from the cache or run, then persisted and recorded.
+
+    A cached stage is neither loaded nor re-encoded unless a stage that runs needs its output: its
+    record comes from its entry. Raises StageFailed (after writing summary.json and closing run.mcap)
+    if a stage raises.
+    """
+    pipe = plan.pipeline
+    obs = observer or Observer()
+    out = pipe.output
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(
+            f"cannot create the output folder ({e.strerror}); pass --output DIR", file=str(out)
+        ) from None
+    cleanup_output(out)
+    run_id = uuid.uuid4().hex[:12]
+    command = command or f"dtpipe run {pipe.file}"
+    chash = config_hash(pipe)
+    started = time.time()
+    recorder = None
+    if record:
+        from dtpipe.record import Recorder
+
+        recorder = Recorder(out / RECORD, max_points=pipe.record.max_points)
+        recorder.start(run_id=run_id, pipeline=pipe, plan=plan, config_hash=chash)
+    run = _Run(plan, cache, obs, pipe.record.max_points if record else None, command)
+    if recorder is not None:
+        run.on_log = lambda tag, level, msg: recorder.log(level, msg, tag)
+    obs.planned(plan)
+    error: StageFailed | None = None
+    crash: str | None = None
+    try:
+        for step in plan.steps:
+            node = step.node
+            if not step.selected:
+                res = StageResult(node.tag, node.stage.type, "skipped", step.key, "after --until")
+                run.results[node.tag] = res
+                obs.finished(step, res)
+                continue
+            if step.reason is not None:
+                run.artifact(step)
+            elif step.tag not in run.results:  # from the cache; loaded only if a later stage needs it
+                obs.started(step)
+                cache.touch(step.entry)  # type: ignore[arg-type]
+                counts = (step.entry.status.get("counts") if step.entry else None) or run.artifact(
+                    step
+                ).counts()
+                run.results[step.tag] = StageResult(
+                    node.tag, node.stage.type, "cached", step.key, None, counts=counts
+                )
+            res = run.results[step.tag]
+            t1 = time.perf_counter()
+            if recorder is not None:
+                recorder.stage(node, run.payload(step), res)
+            run.write_files(step)
+            res.record += time.perf_counter() - t1
+            obs.finished(step, res)
+            run.release(step)
+    except StageFailed as e:
+        error = e
+        if recorder is not None:
+            recorder.log(logging.ERROR, str(e), e.tag)
+    except BaseException as e:  # an engine or record failure, or Ctrl-C: still leave a true summary
+        crash = f"{type(e).__name__}: {e}"
+        raise
+    finally:
+        results = [run.results[s.tag] for s in plan.steps if s.tag in run.results]
+        summary = {
+            "pipeline": pipe.name,
+            "file": str(pipe.file),
+            "run_id": run_id,
+            "dtpipe": __version__,
+            "status": "failed" if (error or crash) else "ok",
+            "error": str(error) if error else crash,
+            "started": started,
+            "seconds": round(time.time() - started, 3),
+            "cache": str(cache.root),
+            "config_hash": chash,
+            "inputs": [{"name": f.name, "sha256": f.sha256, "size": f.size} for f in plan.scans.files],
+            "stages": [r.as_json() for r in results],
+            "outputs": sorted(run.outputs.values(), key=lambda o: o["path"]),
+        }
+        if recorder is not None:
+            try:
+                recorder.finish(results, summary)
+                summary["outputs"].append({"path": RECORD, "stage": None})
+            except Exception:
+                recorder.abort()
+                if crash is None and error is None:
+                    raise
+        write_atomic(out / SUMMARY, json.dumps(summary, indent=1).encode())
+        header = f"# Resolved by dtpipe {__version__}, run {run_id}. Every default is filled in.\n"
+        write_atomic(out / RESOLVED, (header + yaml.safe_dump(pipe.resolved(), sort_keys=False)).encode())
+        cache.record_run(
+            run_id, pipe.name, [(s.node.stage.type, s.key) for s in plan.steps if s.tag in run.results]
+        )
+    if error is not None:
+        raise error
+    return RunResult(summary, out, results)
+
+
+def run(pipeline: Pipeline, cache: Cache | None = None, **kwargs: Any) -> RunResult:
+    """Plan and execute in one call (scripts and tests). kwargs: force, from_, until, observer, record, command."""
+    cache = cache or Cache(pipeline.cache)
+    plan_kw = {k: kwargs.pop(k) for k in ("force", "from_", "until") if k in kwargs}
+    return execute(plan(pipeline, cache, **plan_kw), cache, **kwargs)
+
+
+def cleanup_output(output: Path) -> None:
+    """Remove temporary files a killed run left in its output folder."""
+    if output.is_dir():
+        for f in output.glob(".*.tmp"):
+            with contextlib.suppress(OSError):
+                if time.time() - f.stat().st_mtime > 60:
+                    os.unlink(f)
+
+
+__all__ = ["Plan", "Step", "Observer", "StageResult", "RunResult", "plan", "execute", "run", "DtpipeError"]

@@ -1,0 +1,168 @@
+"""Scan-file readers and writers: PLY, PCD, XYZ/PTS/TXT/CSV, LAS/LAZ and E57.
+
+`read_scans(path)` and `write_scan(path, scan)` dispatch on the lower-case suffix through `SUFFIXES`,
+an explicit table of (module, reader, writer) names. The format modules are imported only when a
+file of their type is read or written, and they import laspy / pye57 / lzf inside the functions
+that need them, so `import dtpipe.io` costs numpy only.
+
+Every file that cannot be read raises `dtpipe.errors.BadInput` naming the file.
+"""
+
+from __future__ import annotations
+
+import importlib
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dtpipe.errors import BadInput
+
+__all__ = [
+    "SUFFIXES",
+    "RawScan",
+    "pose_from_quaternion",
+    "pose_or_none",
+    "quaternion_from_pose",
+    "read_scans",
+    "require",
+    "write_scan",
+]
+
+
+@dataclass(frozen=True, eq=False)
+class RawScan:
+    """One scan as stored in a file, before any cleaning. Coordinates in the file's units."""
+
+    points: np.ndarray  # (n, 3) float64, as in the file (NaN/Inf kept; organized clouds keep NaN pixels)
+    intensity: np.ndarray | None  # (n,) float32, as in the file (no rescaling)
+    colors: np.ndarray | None  # (n, 3) uint8
+    pose: np.ndarray | None  # (4, 4) float64 sensor -> file world frame; None if the file records none
+    name: str  # E57 scan name if set, else file stem (+ "_<i>" for several scans)
+    grid: tuple[int, int] | None  # (rows, cols) for organized clouds, row-major; else None
+
+    def __post_init__(self) -> None:
+        n = len(self.points)
+        if self.points.shape != (n, 3):
+            raise ValueError(f"RawScan.points must be (n, 3), got {self.points.shape}")
+        if self.intensity is not None and self.intensity.shape != (n,):
+            raise ValueError(f"RawScan.intensity must be ({n},), got {self.intensity.shape}")
+        if self.colors is not None and self.colors.shape != (n, 3):
+            raise ValueError(f"RawScan.colors must be ({n}, 3), got {self.colors.shape}")
+        if self.pose is not None and self.pose.shape != (4, 4):
+            raise ValueError(f"RawScan.pose must be (4, 4), got {self.pose.shape}")
+        if self.grid is not None and self.grid[0] * self.grid[1] != n:
+            raise ValueError(f"RawScan.grid {self.grid} does not hold {n} points")
+
+
+# suffix -> (module in dtpipe.io, reader, writer). Readers take a Path and return a RawScan or,
+# for E57, a list of them; writers take (path, scan, **options).
+SUFFIXES: dict[str, tuple[str, str, str]] = {
+    ".ply": ("ply", "read_ply", "write_ply"),
+    ".pcd": ("pcd", "read_pcd", "write_pcd"),
+    ".xyz": ("text", "read_text", "write_text"),
+    ".pts": ("text", "read_text", "write_text"),
+    ".txt": ("text", "read_text", "write_text"),
+    ".csv": ("text", "read_text", "write_text"),
+    ".las": ("las", "read_las", "write_las"),
+    ".laz": ("las", "read_las", "write_las"),
+    ".e57": ("e57", "read_e57", "write_e57"),
+}
+
+
+def _lookup(path: Path, which: int):
+    suffix = path.suffix.lower()
+    if suffix not in SUFFIXES:
+        raise BadInput(
+            str(path),
+            f"unsupported file type '{suffix or path.name}'",
+            expected="one of " + ", ".join(SUFFIXES),
+            fix="convert to PLY, PCD, LAS/LAZ, E57 or XYZ",
+        )
+    module = importlib.import_module(f"dtpipe.io.{SUFFIXES[suffix][0]}")
+    return getattr(module, SUFFIXES[suffix][which])
+
+
+def read_scans(path: str | Path) -> list[RawScan]:
+    """Read every scan in `path`. E57 files may hold several scans; other formats hold one.
+
+    Raises `BadInput` for a missing, empty, unsupported or malformed file.
+    """
+    path = Path(path)
+    reader = _lookup(path, 1)
+    if not path.is_file():
+        raise BadInput(str(path), "no such file", fix="check the path")
+    if path.stat().st_size == 0:
+        raise BadInput(str(path), "empty file (0 bytes)")
+    try:
+        with np.errstate(invalid="ignore", over="ignore"):  # NaN pixels, signalling NaNs in damaged data
+            out = reader(path)
+    except BadInput:
+        raise
+    except (ValueError, IndexError, KeyError, OverflowError, struct.error, UnicodeDecodeError) as err:
+        # Safety net: the readers check what they can, but a malformed file must never escape as a
+        # raw parser traceback.
+        raise BadInput(str(path), f"cannot parse file: {type(err).__name__}: {err}") from err
+    return out if isinstance(out, list) else [out]
+
+
+def write_scan(path: str | Path, scan: RawScan, **options) -> None:
+    """Write `scan` to `path` in the format its suffix names; `options` go to the format's writer.
+
+    e.g. ``write_scan("a.pcd", scan, data="binary_compressed")``.
+    """
+    path = Path(path)
+    _lookup(path, 2)(path, scan, **options)
+
+
+def require(module: str, package: str):
+    """Import an optional dependency, or fail saying how to install it."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as err:
+        raise ImportError(f"reading/writing this file type needs '{module}': pip install {package}") from err
+
+
+def pose_from_quaternion(q_wxyz, translation) -> np.ndarray:
+    """(4, 4) float64 rigid transform from a quaternion (w, x, y, z), normalised here, and (3,) t."""
+    w, x, y, z = np.asarray(q_wxyz, dtype=np.float64) / np.linalg.norm(q_wxyz)
+    pose = np.eye(4)
+    pose[:3, :3] = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    pose[:3, 3] = translation
+    return pose
+
+
+def quaternion_from_pose(pose: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Unit quaternion (4,) (w, x, y, z) with w >= 0 and translation (3,) of a (4, 4) pose.
+
+    None gives the identity. Uses Shepperd's method, stable for every rotation.
+    """
+    if pose is None:
+        return np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3)
+    r = np.asarray(pose, dtype=np.float64)[:3, :3]
+    trace = np.trace(r)
+    if trace > 0:
+        s = 2.0 * np.sqrt(1.0 + trace)
+        q = [s / 4, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
+    else:
+        i = int(np.argmax(np.diag(r)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + r[i, i] - r[j, j] - r[k, k])
+        q = np.empty(4)
+        q[0] = (r[k, j] - r[j, k]) / s
+        q[1 + i] = s / 4
+        q[1 + j] = (r[j, i] + r[i, j]) / s
+        q[1 + k] = (r[k, i] + r[i, k]) / s
+    q = np.asarray(q, dtype=np.float64)
+    q /= np.linalg.norm(q)
+    return (q if q[0] >= 0 else -q), np.array(pose, dtype=np.float64)[:3, 3].copy()
+
+
+def pose_or_none(pose: np.ndarray) -> np.ndarray | None:
+    """`pose`, or None when it is the identity (files write an identity pose to mean "none")."""
+    return None if np.allclose(pose, np.eye(4), rtol=0, atol=1e-12) else pose

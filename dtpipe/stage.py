@@ -1,0 +1,180 @@
+"""The stage contract.
+
+A stage is a module with:
+
+    VERSION = 1                        # bump when the output for the same inputs and config changes
+    TAKES = (In(PointCloud, "cloud"),) # input ports, matched in order with the stage's `inputs`
+    GIVES = PointCloud                 # output artefact type
+    class Config(StageConfig): ...     # frozen, typed; every field has a default, bounds and a description
+    def run(inputs, config): ...       # pure: artefacts in, artefact out, no file I/O
+    def assets(config): ...            # optional: files (model weights) whose content enters the cache key
+
+The module docstring's first line is the stage's one-line help. A stage logs warnings with
+`logging.getLogger("dtpipe.stages.<type>")` (built-ins use `__name__`) and may report progress with
+`dtpipe.progress.track`; the engine records both. Only a source stage (one taking `ScanFiles`) reads
+files, and only the scan files the engine has resolved and hashed.
+"""
+
+from __future__ import annotations
+
+import inspect
+import types
+import typing
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import annotated_types
+from pydantic import BaseModel, ConfigDict
+from pydantic.fields import FieldInfo
+from pydantic_core import PydanticUndefined
+
+from dtpipe.artifacts import Artifact, ArtifactType, ScanFiles, type_name
+from dtpipe.errors import StageContractError
+
+
+class StageConfig(BaseModel):
+    """Base of every stage's Config: frozen, unknown keys rejected, defaults validated too."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
+
+
+@dataclass(frozen=True)
+class In:
+    """One input port of a stage."""
+
+    type: ArtifactType
+    name: str
+    optional: bool = False
+    doc: str = ""
+
+
+@dataclass(frozen=True)
+class Param:
+    """One configuration field, as the CLI and the docs show it."""
+
+    name: str
+    type: str
+    default: Any
+    bounds: str
+    doc: str
+    required: bool
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A loaded stage: what the engine knows about a stage module."""
+
+    type: str
+    version: int
+    config: type[StageConfig]
+    takes: tuple[In, ...]
+    gives: ArtifactType
+    run: Callable[[tuple[Artifact | None, ...], Any], Artifact]
+    doc: str  # one line
+    details: str  # the rest of the docstring
+    module: str  # where it is defined (its logger name, for plugins outside dtpipe.stages)
+    assets: Callable[[Any], Sequence[Path]] | None = None
+
+    @property
+    def is_source(self) -> bool:
+        return len(self.takes) == 1 and self.takes[0].type is ScanFiles
+
+    @property
+    def seeded(self) -> bool:
+        return "seed" in self.config.model_fields
+
+    def parameters(self) -> list[Param]:
+        return [_param(name, f) for name, f in self.config.model_fields.items()]
+
+    def signature(self) -> str:
+        ins = ", ".join(f"{p.name}: {type_name(p.type)}{'?' if p.optional else ''}" for p in self.takes)
+        return f"({ins}) -> {type_name(self.gives)}"
+
+    @classmethod
+    def from_module(cls, type_: str, module: types.ModuleType) -> Stage:
+        """Check `module` against the contract above and describe it; StageContractError if it does not fit."""
+        where = f"stage '{type_}' ({module.__name__})"
+
+        def need(attr: str, ok: Callable[[Any], bool], what: str) -> Any:
+            if not hasattr(module, attr) or not ok(getattr(module, attr)):
+                raise StageContractError(f"{where}: expected module attribute {attr} = {what}")
+            return getattr(module, attr)
+
+        version = need(
+            "VERSION", lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1, "an int >= 1"
+        )
+        config = need(
+            "Config", lambda c: isinstance(c, type) and issubclass(c, StageConfig), "a StageConfig subclass"
+        )
+        takes = need(
+            "TAKES",
+            lambda t: isinstance(t, tuple) and all(isinstance(p, In) for p in t),
+            "a tuple of In(...)",
+        )
+        gives = need("GIVES", lambda g: g is not None, "an artefact type")
+        run = need("run", callable, "a function run(inputs, config)")
+        if len(inspect.signature(run).parameters) != 2:
+            raise StageContractError(
+                f"{where}: expected run(inputs, config), got run{inspect.signature(run)}"
+            )
+        if not config.model_config.get("frozen"):
+            raise StageContractError(f"{where}: Config must be frozen (inherit StageConfig's model_config)")
+        for name, f in config.model_fields.items():
+            if not f.description:
+                raise StageContractError(
+                    f"{where}: Config.{name} needs a one-line description (Field(description=...))"
+                )
+            if f.is_required():
+                raise StageContractError(f"{where}: Config.{name} needs a default")
+        doc = (module.__doc__ or "").strip()
+        if not doc:
+            raise StageContractError(
+                f"{where}: the module needs a docstring; its first line is the stage's help"
+            )
+        first, _, rest = doc.partition("\n")
+        assets = getattr(module, "assets", None)
+        if isinstance(module, types.ModuleType):
+            name = module.__name__
+        else:  # a plugin may point its entry point at a class or namespace that follows the contract
+            name = f"{module.__module__}.{getattr(module, '__qualname__', type_)}"
+        return cls(
+            type_, version, config, takes, gives, run, first.strip(), inspect.cleandoc(rest), name, assets
+        )
+
+
+def _type_str(annotation: Any) -> str:
+    origin = typing.get_origin(annotation)
+    if origin is typing.Literal:
+        return " | ".join(str(a) for a in typing.get_args(annotation))
+    if origin in (typing.Union, types.UnionType):
+        return " | ".join(_type_str(a) for a in typing.get_args(annotation))
+    if origin in (list, tuple, Sequence):
+        args = [a for a in typing.get_args(annotation) if a is not Ellipsis]
+        return f"list[{_type_str(args[0])}]" if args else "list"
+    if annotation is type(None):
+        return "null"
+    return getattr(annotation, "__name__", str(annotation))
+
+
+_BOUNDS = {"gt": ">", "ge": ">=", "lt": "<", "le": "<="}
+
+
+def _param(name: str, f: FieldInfo) -> Param:
+    bounds = []
+    for m in f.metadata:
+        for attr, sym in _BOUNDS.items():
+            if isinstance(m, annotated_types.BaseMetadata) and getattr(m, attr, None) is not None:
+                bounds.append(f"{sym} {getattr(m, attr)}")
+        if isinstance(m, annotated_types.MinLen):
+            bounds.append("non-empty" if m.min_length == 1 else f"at least {m.min_length} items")
+    if f.default_factory is not None:
+        default = f.default_factory()  # type: ignore[call-arg]
+        if isinstance(default, BaseModel):
+            default = default.model_dump()
+    else:
+        default = None if f.default is PydanticUndefined else f.default
+    return Param(
+        name, _type_str(f.annotation), default, ", ".join(bounds), f.description or "", f.is_required()
+    )

@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Set up .venv with dtpipe and everything its tests need, on Debian/Ubuntu with Python 3.11+.
+#
+#   TORCH_SPEC        torch requirement to install if the venv has none (default torch==2.13.0).
+#                     Already installed a CUDA build into the venv? It is kept as it is.
+#   TORCH_INDEX_URL   extra index for torch, e.g. https://download.pytorch.org/whl/cu126 or .../cpu
+#   PYTHON            interpreter for the venv (default: python3.11, else python3)
+#   VENV              venv folder (default: .venv)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+VENV=${VENV:-.venv}
+PYTHON=${PYTHON:-$(command -v python3.11 || command -v python3)}
+TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
+
+say() { printf '\033[1m[setup]\033[0m %s\n' "$*"; }
+
+# open3d links against libusb-1.0 at import time.
+if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+    say "installing the system library libusb-1.0-0 (needed by open3d)"
+    if [ "$(id -u)" = 0 ]; then SUDO=""; elif command -v sudo >/dev/null; then SUDO="sudo"; else
+        echo "libusb-1.0-0 is missing and there is no sudo: ask an admin to run 'apt-get install libusb-1.0-0'" >&2; exit 1
+    fi
+    export DEBIAN_FRONTEND=noninteractive
+    $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || { $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null; }
+fi
+
+"$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "dtpipe needs Python >= 3.11; set PYTHON=..." >&2; exit 1; }
+[ -x "$VENV/bin/python" ] || { say "creating $VENV with $("$PYTHON" --version)"; "$PYTHON" -m venv "$VENV"; }
+PIP=("$VENV/bin/python" -m pip --disable-pip-version-check)
+"${PIP[@]}" install -q --upgrade pip
+
+# torch first, so that installing dtpipe keeps the build chosen here (CPU or CUDA) instead of
+# resolving a new one. On the project's CI machines torch==2.13.0 is a CPU wheel on local disk.
+if "$VENV/bin/python" -c 'import torch' 2>/dev/null; then
+    say "keeping torch $("$VENV/bin/python" -c 'import torch; print(torch.__version__)')"
+else
+    say "installing $TORCH_SPEC"
+    "${PIP[@]}" install -q "$TORCH_SPEC" ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"}
+fi
+
+say "installing dtpipe (editable) with its test dependencies"
+"${PIP[@]}" install -q -e ".[dev,dask]"
+"$VENV/bin/dtpipe" --version
+touch "$VENV/.dtpipe-setup"

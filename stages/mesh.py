@@ -1,0 +1,126 @@
+"""Surface a cloud: normals, screened Poisson reconstruction, then trim what the data does not support.
+
+Normals are estimated from `normal_neighbors` neighbours within `normal_radius` and turned towards the
+scanner that saw each point when the cloud knows its scanners (one tenth of a second on a million
+points), otherwise made consistent over a `orient_neighbors`-nearest-neighbour graph (slow on big
+clouds). Poisson (Kazhdan and Hoppe 2013) at octree `depth` closes every surface, so two trims follow:
+vertices whose Poisson density is in the lowest `density_trim` quantile go (the "bubbles" spanning
+holes), then vertices farther than `max_distance` from every input point.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from pydantic import Field
+
+from dtpipe.artifacts import Mesh, PointCloud
+from dtpipe.errors import BadInput
+from dtpipe.stage import In, StageConfig
+from dtpipe.stages import _o3d
+
+VERSION = 1
+TAKES = (In(PointCloud, "cloud"),)
+GIVES = Mesh
+
+log = logging.getLogger(__name__)
+
+
+class Config(StageConfig):
+    depth: int = Field(
+        9, ge=4, le=13, description="Poisson octree depth; each step up is about 4x the triangles and time."
+    )
+    normal_radius: float = Field(0.1, gt=0, description="Neighbourhood radius for normal estimation, metres.")
+    normal_neighbors: int = Field(30, ge=3, description="At most this many neighbours for normal estimation.")
+    orient_neighbors: int = Field(
+        15, ge=3, description="Neighbours for consistent orientation when no scanner position is known."
+    )
+    density_trim: float = Field(
+        0.05, ge=0, lt=1, description="Drop vertices in this lowest quantile of Poisson density."
+    )
+    max_distance: float | None = Field(
+        None,
+        gt=0,
+        description="Drop vertices farther than this from the data, metres (default: 3x the median point spacing).",
+    )
+    min_points: int = Field(100, ge=4, description="Fail on clouds with fewer points than this.")
+
+
+def orient_to_sensors(
+    points: np.ndarray, normals: np.ndarray, sensors: np.ndarray, index: np.ndarray | None
+) -> np.ndarray:
+    """Flip normals to face the scanner that saw each point.
+
+    points, normals : (n, 3); sensors : (k, 4, 4) poses in the cloud's frame; index : (n,) sensor per point or None (k == 1)
+    """
+    origins = sensors[:, :3, 3]
+    to_sensor = (origins[index] if index is not None else origins[0]) - points
+    flip = np.einsum("ij,ij->i", normals, to_sensor) < 0
+    out = normals.copy()
+    out[flip] *= -1
+    return out
+
+
+def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
+    (cloud,) = inputs
+    o3d = _o3d.o3d()
+    if len(cloud) < config.min_points:
+        raise BadInput(
+            cloud.name,
+            f"{len(cloud)} points, too few to mesh",
+            expected=f">= {config.min_points}",
+            fix="check the upstream filters or lower min_points",
+        )
+    pts = cloud.points.astype(np.float64)
+    pc = _o3d.cloud(pts)
+    pc.estimate_normals(
+        o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius, max_nn=config.normal_neighbors)
+    )
+    normals = np.asarray(pc.normals)
+    if len(cloud.sensors) and (cloud.sensor_index is not None or len(cloud.sensors) == 1):
+        pc.normals = o3d.utility.Vector3dVector(
+            orient_to_sensors(pts, normals, cloud.sensors, cloud.sensor_index)
+        )
+        how = "towards the scanners"
+    else:
+        pc.orient_normals_consistent_tangent_plane(config.orient_neighbors)
+        how = "by tangent-plane consistency (no scanner positions known)"
+    mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=config.depth)
+    density = np.asarray(density)
+    n_raw = len(mesh.triangles)
+    drop = (
+        density < np.quantile(density, config.density_trim)
+        if config.density_trim > 0
+        else np.zeros(len(density), bool)
+    )
+    spacing = np.asarray(pc.compute_nearest_neighbor_distance())
+    limit = config.max_distance if config.max_distance is not None else 3.0 * float(np.median(spacing))
+    verts = o3d.geometry.PointCloud(mesh.vertices)
+    far = np.asarray(verts.compute_point_cloud_distance(pc)) > limit
+    mesh.remove_vertices_by_mask(drop | far)
+    mesh.remove_unreferenced_vertices()
+    mesh.remove_degenerate_triangles()
+    mesh.compute_vertex_normals()
+    if len(mesh.triangles) == 0:
+        raise BadInput(
+            cloud.name, "trimming removed the whole surface", fix="lower density_trim or raise max_distance"
+        )
+    log.info(
+        "%s: normals oriented %s; Poisson depth %d gave %d triangles, %d after trimming (density < q%.2f, distance > %.3f m)",
+        cloud.name,
+        how,
+        config.depth,
+        n_raw,
+        len(mesh.triangles),
+        config.density_trim,
+        limit,
+    )
+    return Mesh(
+        vertices=np.asarray(mesh.vertices),
+        faces=np.asarray(mesh.triangles),
+        vertex_normals=np.asarray(mesh.vertex_normals),
+        pose=cloud.pose,
+        origin=cloud.origin,
+        name=cloud.name,
+    )

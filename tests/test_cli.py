@@ -1,0 +1,89 @@
+"""The CLI surface: help, version, stages listing, the generated reference, cache commands."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from conftest import TOY_CHAIN
+
+from dtpipe import reference
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def dtpipe(*args: str, **kw) -> subprocess.CompletedProcess:
+    env = {**os.environ, "COLUMNS": "160", **kw.pop("env", {})}
+    return subprocess.run([sys.executable, "-m", "dtpipe", *args], capture_output=True, text=True, timeout=120, env=env, **kw)
+
+
+def test_pipeline_reference_is_generated_from_the_stage_configs_and_current():
+    text = (REPO / "docs" / "pipeline-reference.md").read_text()
+    assert text == reference.markdown(), "run `make docs` to regenerate docs/pipeline-reference.md"
+    assert "| `radius` | float | `0.05` | > 0 | radius: search radius in metres. |" in text
+
+
+def test_help_lists_the_commands():
+    r = dtpipe("--help")
+    assert r.returncode == 0
+    for cmd in ("run", "validate", "stages", "cache", "inspect"):
+        assert cmd in r.stdout
+
+
+def test_version_checks_the_native_parts():
+    r = dtpipe("--version")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.startswith("dtpipe ")
+    for lib in ("open3d", "torch", "usd-core (pxr)"):
+        assert f"{lib}" in r.stdout and "ok" in r.stdout
+
+
+def test_stages_lists_every_parameter_with_type_default_and_help():
+    r = dtpipe("stages")
+    assert r.returncode == 0
+    for name in ("ingest", "register", "downsample", "denoise", "mesh", "decimate", "export"):
+        assert name in r.stdout
+    one = dtpipe("stages", "denoise")
+    assert "min_neighbors" in one.stdout and "int (>= 1)" in one.stdout and "statistical" in one.stdout
+    bad = dtpipe("stages", "denoize")
+    assert bad.returncode == 2 and "did you mean 'denoise'?" in bad.stderr
+
+
+def test_run_dry_run_and_cache_commands(toy_pipeline, tmp_path):
+    p = toy_pipeline(TOY_CHAIN)
+    dry = dtpipe("run", str(p), "--dry-run")
+    assert dry.returncode == 0 and dry.stdout.count("will run because not in cache") == 5
+    assert not (p.parent / "out").exists()
+    ok = dtpipe("run", str(p))
+    assert ok.returncode == 0, ok.stderr
+    assert "Outputs in" in ok.stdout
+    dry = dtpipe("run", str(p), "--dry-run", "--set", "toy_shift.offset=4")
+    assert "will run because param offset changed (1.0 -> 4.0)" in dry.stdout
+    assert dry.stdout.count("cached") == 2 and dry.stdout.count("upstream changed") == 2
+    ls = dtpipe("cache", "ls")
+    assert ls.returncode == 0 and "5 entries" in ls.stdout and "toy_merge" in ls.stdout
+    ver = dtpipe("cache", "verify")
+    assert ver.returncode == 0 and "5 entries checked, 0 corrupt" in ver.stdout
+    gc = dtpipe("cache", "gc")
+    assert gc.returncode == 2 and "--keep-last" in gc.stderr
+    gc = dtpipe("cache", "gc", "--keep-last", "0")
+    assert gc.returncode == 0 and "removed 5 entries" in gc.stdout
+
+
+def test_a_failing_stage_exits_1_and_says_how_to_resume(toy_pipeline):
+    p = toy_pipeline(TOY_CHAIN)
+    r = dtpipe("run", str(p), "--set", "toy_shift.fail=true")
+    assert r.returncode == 1
+    assert "stage 'toy_shift' (toy_shift) failed on toy_merge" in r.stderr
+    assert f"run `dtpipe run {p} --set toy_shift.fail=true` again to resume at 'toy_shift'" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_input_flag_replaces_the_file_inputs(toy_pipeline):
+    p = toy_pipeline(TOY_CHAIN)
+    r = dtpipe("run", str(p), "--input", "scans/a.txt", "--until", "toy_source", cwd=p.parent)
+    assert r.returncode == 0, r.stderr
+    bad = dtpipe("run", str(p), "--input", "nothing/*.pcd", cwd=p.parent)
+    assert bad.returncode == 2 and "--input: inputs[0]: 'nothing/*.pcd' matches no file" in bad.stderr

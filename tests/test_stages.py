@@ -1,0 +1,187 @@
+"""Per-stage contract: smoke, bad input, output shapes and counts, and a known answer."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from dtpipe import registry
+from dtpipe.artifacts import Collection, Files, Mesh, PointCloud
+from dtpipe.config import validated
+from dtpipe.errors import BadInput, ConfigError
+
+
+def stage(name):
+    return registry.get(name)
+
+
+def call(stage_type, /, *inputs, **params):
+    st = stage(stage_type)
+    return st.run(tuple(inputs), validated(st.config, params))
+
+
+def sphere_cloud(n=20000, r=1.0, seed=0, noise=0.0) -> PointCloud:
+    rng = np.random.default_rng(seed)
+    v = rng.standard_normal((n, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    pts = v * (r + noise * rng.standard_normal((n, 1)))
+    return PointCloud(
+        points=pts, intensity=rng.random(n), sensors=np.eye(4)[None], sensor_names=("s",), name="ball"
+    )
+
+
+@pytest.mark.parametrize("name", registry.BUILTIN)
+def test_every_builtin_follows_the_contract(name):
+    st = stage(name)
+    assert st.version >= 1 and st.doc and st.takes
+    for p in st.parameters():
+        assert p.doc, f"{name}.{p.name} has no description"
+    st.config()  # every default validates
+
+
+def test_downsample_random_ratio_target_and_seed():
+    c = sphere_cloud()
+    half = call("downsample", c, ratio=0.5, seed=3)
+    assert len(half) == 10000 and half.intensity is not None and len(half.intensity) == 10000
+    again = call("downsample", c, ratio=0.5, seed=3)
+    np.testing.assert_array_equal(half.points, again.points)
+    assert not np.array_equal(half.points, call("downsample", c, ratio=0.5, seed=4).points)
+    assert len(call("downsample", c, target=1234)) == 1234
+    assert len(call("downsample", c, target=10**7)) == len(c)
+    # every kept point is an input point
+    assert set(map(tuple, half.points[:50])) <= set(map(tuple, c.points))
+
+
+def test_downsample_voxel_keeps_one_real_point_per_voxel():
+    grid = (
+        np.stack(np.meshgrid(np.arange(10), np.arange(10), np.arange(10), indexing="ij"), -1).reshape(-1, 3)
+        * 0.1
+    )
+    pts = np.concatenate([grid + 0.03, grid + 0.06])  # two points in each 0.1 m voxel
+    out = call("downsample", PointCloud(points=pts), method="voxel", voxel_size=0.1)
+    assert len(out) == 1000
+    np.testing.assert_allclose(np.sort(out.points, axis=0), np.sort((grid + 0.03).astype(np.float32), axis=0))
+
+
+def test_downsample_rejects_bad_params():
+    with pytest.raises(ConfigError, match="'ratio' must be <= 1"):
+        validated(stage("downsample").config, {"ratio": 1.5})
+
+
+def test_denoise_radius_removes_isolated_points_and_keeps_the_surface():
+    c = sphere_cloud(noise=0.002)
+    rng = np.random.default_rng(1)
+    outliers = rng.uniform(-3, 3, (200, 3))
+    outliers = outliers[np.linalg.norm(outliers, axis=1) > 1.5]
+    noisy = PointCloud(points=np.concatenate([c.points, outliers]))
+    out = call("denoise", noisy, radius=0.05, min_neighbors=3)
+    r = np.linalg.norm(out.points, axis=1)
+    assert (r > 1.2).sum() <= 2
+    assert len(out) > 0.99 * len(c)
+
+
+def test_denoise_statistical_removes_far_points():
+    c = sphere_cloud(noise=0.002)
+    noisy = PointCloud(points=np.concatenate([c.points, [[5.0, 5.0, 5.0], [-4.0, 2.0, 0.0]]]))
+    out = call("denoise", noisy, method="statistical", neighbors=20, std_ratio=2.0)
+    assert np.linalg.norm(out.points, axis=1).max() < 1.1
+
+
+def test_denoise_warns_when_removing_most_and_fails_when_removing_all(caplog):
+    c = sphere_cloud(n=2000)
+    with caplog.at_level(logging.WARNING, logger="dtpipe.stages.denoise"):
+        call("denoise", c, radius=0.05, min_neighbors=6)
+    assert any("removed" in r.getMessage() and "too strict" in r.getMessage() for r in caplog.records)
+    with pytest.raises(BadInput, match="would remove all 2,000 points"):
+        call("denoise", c, radius=0.001, min_neighbors=50)
+    with pytest.raises(BadInput, match="no points"):
+        call("denoise", PointCloud(points=np.zeros((0, 3))))
+
+
+def test_register_none_merges_scans_into_the_world_frame():
+    a = PointCloud(
+        points=[[1, 0, 0], [0, 1, 0]],
+        intensity=[0.1, 0.2],
+        sensors=np.eye(4)[None],
+        sensor_names=("a",),
+        name="a",
+    )
+    T = np.eye(4)
+    T[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    T[:3, 3] = [10, 0, 0]
+    b = PointCloud(
+        points=[[1, 0, 0]], intensity=[0.3], sensors=np.eye(4)[None], sensor_names=("b",), pose=T, name="b"
+    )
+    out = call("register", Collection.of([a, b], PointCloud))
+    np.testing.assert_allclose(out.points, [[1, 0, 0], [0, 1, 0], [10, 1, 0]], atol=1e-6)
+    np.testing.assert_array_equal(out.sensor_index, [0, 0, 1])
+    np.testing.assert_allclose(out.sensors[1][:3, 3], [10, 0, 0])
+    assert out.sensor_names == ("a", "b") and out.intensity is not None
+
+
+def test_mesh_of_a_sphere_is_close_to_the_sphere():
+    c = sphere_cloud(n=30000, noise=0.001)
+    m = call("mesh", c, depth=7, normal_radius=0.1)
+    assert isinstance(m, Mesh) and len(m.faces) > 2000
+    r = np.linalg.norm(m.vertices, axis=1)
+    assert abs(np.median(r) - 1.0) < 0.01 and np.percentile(np.abs(r - 1), 95) < 0.03
+    # normals face the scanner at the centre: inwards
+    assert np.mean(np.einsum("ij,ij->i", m.vertex_normals, -m.vertices)) > 0.9
+
+
+def test_mesh_trims_surface_far_from_the_data():
+    c = sphere_cloud(n=30000)
+    half = c.select(c.points[:, 2] > 0)  # an open hemisphere: Poisson would close it
+    m = call("mesh", half, depth=7, normal_radius=0.1)
+    assert m.vertices[:, 2].min() > -0.15
+
+
+def test_mesh_rejects_tiny_clouds():
+    with pytest.raises(BadInput, match="too few to mesh"):
+        call("mesh", sphere_cloud(n=50))
+
+
+def test_decimate_reaches_the_target_and_stays_on_the_surface():
+    m = call("mesh", sphere_cloud(n=30000), depth=7)
+    d = call("decimate", m, target_reduction=0.9)
+    assert abs(len(d.faces) - 0.1 * len(m.faces)) < 0.02 * len(m.faces)
+    assert np.percentile(np.abs(np.linalg.norm(d.vertices, axis=1) - 1), 95) < 0.03
+    t = call("decimate", m, target_triangles=500, preserve_border=False)
+    assert 450 <= len(t.faces) <= 550 and t.vertex_normals.shape == t.vertices.shape
+
+
+def test_decimate_preserve_border_keeps_an_open_outline():
+    x, y = np.meshgrid(np.linspace(0, 1, 41), np.linspace(0, 1, 41))
+    v = np.stack([x.ravel(), y.ravel(), 0.05 * np.sin(6 * x.ravel())], 1)
+    i = np.arange(41 * 41).reshape(41, 41)
+    f = np.concatenate(
+        [
+            np.stack([i[:-1, :-1], i[1:, :-1], i[:-1, 1:]], -1).reshape(-1, 3),
+            np.stack([i[1:, :-1], i[1:, 1:], i[:-1, 1:]], -1).reshape(-1, 3),
+        ]
+    )
+    sheet = Mesh(vertices=v, faces=f)
+    kept = call("decimate", sheet, target_reduction=0.8, preserve_border=True)
+    loose = call("decimate", sheet, target_reduction=0.8, preserve_border=False)
+    on_border = lambda m: int(((m.vertices[:, 0] < 1e-6) | (m.vertices[:, 0] > 1 - 1e-6)).sum())  # noqa: E731
+    assert on_border(kept) >= on_border(loose) and on_border(kept) >= 80
+
+
+def test_export_writes_glb_obj_ply_with_the_origin_restored():
+    import trimesh
+
+    m = call("mesh", sphere_cloud(n=20000), depth=6)
+    m = m.replace(origin=np.array([500000.0, 5700000.0, 100.0]), name="ball")
+    cloud = sphere_cloud(n=100).replace(origin=m.origin)
+    files = call("export", Collection.of([m], Mesh), cloud, formats=["glb", "obj", "ply"], name="site")
+    assert isinstance(files, Files)
+    assert sorted(files.files) == ["site.glb", "site.obj", "site.ply", "site_cloud.ply"]
+    import io
+
+    scene = trimesh.load(io.BytesIO(files.files["site.glb"]), file_type="glb")
+    assert list(scene.geometry) == ["ball"] and len(scene.geometry["ball"].faces) == len(m.faces)
+    obj = files.files["site.obj"].decode().splitlines()
+    first_v = next(line for line in obj if line.startswith("v "))
+    assert float(first_v.split()[1]) > 499990

@@ -1,0 +1,117 @@
+"""Tiny stages for the engine's tests, installed as a `dtpipe.stages` entry-point plugin by conftest.
+
+They follow the stage contract like any plugin would. `slow` can pause mid-stage (to be killed):
+when $DTPIPE_TEST_SIGNAL names a file, it creates that file and then waits for $DTPIPE_TEST_PAUSE s.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+
+import numpy as np
+from pydantic import Field
+
+from dtpipe.artifacts import Collection, PointCloud, ScanFiles
+from dtpipe.stage import In, StageConfig
+
+log = logging.getLogger("dtpipe.stages.toy")
+
+
+class source:
+    """Read text files of 'x y z' rows, one cloud per file."""
+
+    VERSION = 1
+    TAKES = (In(ScanFiles, "files"),)
+    GIVES = Collection[PointCloud]
+
+    class Config(StageConfig):
+        scale: float = Field(1.0, gt=0, description="Multiply coordinates by this.")
+
+    @staticmethod
+    def run(inputs, config):
+        (files,) = inputs
+        clouds = [
+            PointCloud(points=np.loadtxt(f.path, ndmin=2) * config.scale, name=f.name) for f in files.files
+        ]
+        return Collection.of(clouds, PointCloud)
+
+
+class merge:
+    """Concatenate a collection of clouds."""
+
+    VERSION = 1
+    TAKES = (In(Collection[PointCloud], "clouds"),)
+    GIVES = PointCloud
+
+    class Config(StageConfig):
+        pass
+
+    @staticmethod
+    def run(inputs, config):
+        (clouds,) = inputs
+        return PointCloud(points=np.concatenate([c.points for c in clouds]), name="merged")
+
+
+class shift:
+    """Add an offset to every coordinate."""
+
+    VERSION = 1
+    TAKES = (In(PointCloud, "cloud"),)
+    GIVES = PointCloud
+
+    class Config(StageConfig):
+        offset: float = Field(1.0, description="Added to x, y and z.")
+        fail: bool = Field(False, description="Raise instead (to test failures).")
+
+    @staticmethod
+    def run(inputs, config):
+        (cloud,) = inputs
+        if config.fail:
+            raise RuntimeError("shift was asked to fail")
+        return cloud.replace(points=cloud.points + config.offset)
+
+
+class sample:
+    """Seeded random subset."""
+
+    VERSION = 1
+    TAKES = (In(PointCloud, "cloud"),)
+    GIVES = PointCloud
+
+    class Config(StageConfig):
+        ratio: float = Field(0.5, gt=0, le=1, description="Fraction kept.")
+        seed: int = Field(0, ge=0, description="Seed.")
+        warn: bool = Field(False, description="Log a warning.")
+
+    @staticmethod
+    def run(inputs, config):
+        (cloud,) = inputs
+        if config.warn:
+            log.warning("sample was asked to warn")
+        rng = np.random.default_rng(config.seed)
+        return cloud.select(np.sort(rng.choice(len(cloud), int(len(cloud) * config.ratio), replace=False)))
+
+
+class slow:
+    """Pass a cloud through after a pause (killed mid-stage by the tests)."""
+
+    VERSION = 1
+    TAKES = (In(PointCloud, "cloud"),)
+    GIVES = PointCloud
+
+    class Config(StageConfig):
+        label: str = Field("a", description="Changes the key.")
+
+    @staticmethod
+    def run(inputs, config):
+        (cloud,) = inputs
+        signal = os.environ.get("DTPIPE_TEST_SIGNAL")
+        if signal:
+            open(signal, "w").close()
+            time.sleep(float(os.environ.get("DTPIPE_TEST_PAUSE", "30")))
+        return cloud.replace(points=cloud.points * 1.0)
+
+
+STAGES = ("source", "merge", "shift", "sample", "slow")
