@@ -1,5 +1,6 @@
 """Engine benchmarks, run by hand (`make bench` or `python benchmarks/engine.py`); not part of the tests.
 
+0. `dtpipe --help` wall time (the CLI imports heavy libraries only inside commands).
 1. The shipped example: a cold run (empty cache) against a fully cached re-run, each as a separate
    `dtpipe run` process, wall time from process start to exit (imports included).
 2. Engine overhead per stage on a 1M-point cloud: the cache write (persist) and the MCAP record of
@@ -81,33 +82,56 @@ def overhead(points: int, repeat: int) -> None:
             "  - type: decimate\n    target_reduction: 0.9\n  - type: export\n    inputs: [decimate, denoise]\n"
             "    formats: [glb]\n"
         )
-        rows: dict[str, list[tuple[float, float, float, str]]] = {}
+        rows: dict[str, list[tuple[float, float, float, float, str]]] = {}
+        totals = []
         for r in range(repeat):
             env = {**os.environ, "DTPIPE_CACHE": str(tmp / f"cache{r}")}
             dtpipe("run", str(tmp / "p.yaml"), env=env)
             summary = json.loads((tmp / "out" / "summary.json").read_text())
+            compute = sum(s["seconds"] for s in summary["stages"])
+            totals.append((summary["seconds"], compute, summary["drain_seconds"]))
             for s in summary["stages"]:
                 counts = ", ".join(f"{v:,} {k}" for k, v in s["counts"].items())
                 rows.setdefault(s["tag"], []).append(
-                    (s["seconds"], s["persist_seconds"], s["record_seconds"], counts)
+                    (s["seconds"], s["persist_seconds"], s["record_seconds"], s["engine_seconds"], counts)
                 )
     print(f"## Engine overhead per stage on a {total:,}-point cloud (median of {repeat} cold runs)\n")
-    print("| stage | output | compute s | cache write s | record s | overhead / compute |")
-    print("|---|---|---:|---:|---:|---:|")
+    print("Cache write and record run on a writer thread while the next stage computes; the last two")
+    print("columns are what the engine adds to the run's critical path.\n")
+    print(
+        "| stage | output | compute s | cache write s | record s | (write+record) / compute | critical path s | critical / compute |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
     for tag, rs in rows.items():
-        comp, pers, rec = (statistics.median(x[i] for x in rs) for i in range(3))
+        comp, pers, rec, eng = (statistics.median(x[i] for x in rs) for i in range(4))
         print(
-            f"| {tag} | {rs[0][3]} | {comp:.3f} | {pers:.3f} | {rec:.3f} | {100 * (pers + rec) / comp:.1f} % |"
+            f"| {tag} | {rs[0][4]} | {comp:.3f} | {pers:.3f} | {rec:.3f} | {100 * (pers + rec) / comp:.1f} % "
+            f"| {eng:.4f} | {100 * eng / comp:.2f} % |"
         )
-    print()
+    wall, comp, drain = (statistics.median(t[i] for t in totals) for i in range(3))
+    print(
+        f"\nWhole run: {wall:.2f} s wall for {comp:.2f} s of stage compute ({100 * (wall - comp) / comp:.1f} % more),"
+    )
+    print(f"of which {drain:.3f} s waiting for the writer after the last stage.\n")
+
+
+def help_time(repeat: int) -> None:
+    times = []
+    for _ in range(max(repeat, 5)):
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "dtpipe", "--help"], check=True, stdout=subprocess.DEVNULL)
+        times.append(time.perf_counter() - t)
+    print(f"## `dtpipe --help`: median {statistics.median(times):.2f} s over {len(times)} runs\n")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--points", type=int, default=1_000_000)
-    ap.add_argument("--only", choices=["example", "overhead"])
+    ap.add_argument("--only", choices=["help", "example", "overhead"])
     a = ap.parse_args()
+    if a.only in (None, "help"):
+        help_time(a.repeat)
     if a.only in (None, "example"):
         example(a.repeat)
     if a.only in (None, "overhead"):

@@ -158,12 +158,6 @@ class Entry:
         except FileNotFoundError:
             return self.created
 
-    def components(self) -> dict[str, Any] | None:
-        try:
-            return json.loads((self.path / "key.json").read_text())
-        except (OSError, ValueError):
-            return None
-
 
 class Cache:
     """A cache folder. Safe to share between processes: entries are immutable once marked, and
@@ -208,6 +202,22 @@ class Cache:
             except OSError:
                 return None
         return Entry(stage, key, path, status)
+
+    def state(self, stage: str, key: str) -> str:
+        """'complete', 'corrupt' (invalidated by verify), 'incomplete' (no marker) or 'absent'."""
+        if self.lookup(stage, key) is not None:
+            return "complete"
+        path = self._dir(stage, key)
+        if (path / "status.invalid.json").exists():
+            return "corrupt"
+        return "incomplete" if path.exists() else "absent"
+
+    def components(self, stage: str, key: str) -> dict[str, Any] | None:
+        """What `key` was computed from, if its entry (complete or not) kept it."""
+        try:
+            return json.loads((self._dir(stage, key) / "key.json").read_text())
+        except (OSError, ValueError):
+            return None
 
     def load(self, entry: Entry) -> Artifact:
         """Read an entry's artefact back (arrays memory-mapped, read-only)."""

@@ -273,8 +273,11 @@ def _message(err: Mapping[str, Any], valid_keys: Sequence[str]) -> str:
 class _Source:
     """Where a piece of configuration came from: the file (with lines) or a --set override."""
 
-    def __init__(self, file: str, lines: _Lines | None, overrides: dict[tuple, str]) -> None:
+    def __init__(
+        self, file: str, lines: _Lines | None, overrides: dict[tuple, str], base: Path | None = None
+    ) -> None:
         self.file, self.lines, self.overrides = file, lines, overrides
+        self.base = base or Path.cwd()
 
     def error(self, message: str, path: tuple, where: str | None, *, key: bool = False) -> ConfigError:
         for p, text in self.overrides.items():
@@ -355,7 +358,7 @@ def load(
         raise ConfigError("expected a mapping with keys name, inputs, stages, ...", file=file, line=1)
     if inputs is not None:
         data["inputs"] = [str(p) for p in inputs]
-    src = _Source(file, lines, _apply_overrides(data, overrides))
+    src = _Source(file, lines, _apply_overrides(data, overrides), path.resolve().parent)
 
     try:
         top = PipelineFile.model_validate(data)
@@ -471,6 +474,15 @@ def _wire(entries: list[Any], src: _Source) -> tuple[Node, ...]:
             loc = path + tuple(err["loc"])
             raise src.error(_message(err, valid), loc, where, key=err["type"] == "extra_forbidden") from None
 
+        for name in stage.asset_fields:  # files named in stage parameters: relative to the pipeline file
+            value = getattr(config, name)
+            if value is not None:
+                resolved = (src.base / Path(value).expanduser()).resolve()
+                if not resolved.is_file():
+                    raise src.error(
+                        f"'{name}': no such file '{value}' (looked in {src.base})", path + (name,), where
+                    )
+                config = config.model_copy(update={name: resolved})
         ups = _inputs_of(entry, i, nodes, stage, src, where)
         links = []
         for j, up in enumerate(ups):

@@ -12,6 +12,7 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, Progress, SpinnerColumn, TaskID, TextColumn, TimeElapsedColumn
 from rich.table import Table
+from rich.text import Text
 
 from dtpipe.engine import Observer, Plan, StageResult, Step
 
@@ -23,6 +24,18 @@ def counts_text(counts: dict[str, int]) -> str:
     return ", ".join(f"{counts[k]:,} {k}" for k in keys)
 
 
+class _Bar(BarColumn):
+    """A bar only for stages that have started; waiting and skipped stages show none."""
+
+    def render(self, task):  # type: ignore[no-untyped-def]
+        return super().render(task) if task.started else Text(" " * (self.bar_width or 0))
+
+
+class _Spinner(SpinnerColumn):
+    def render(self, task):  # type: ignore[no-untyped-def]
+        return super().render(task) if task.started else Text(" ")
+
+
 class Display(Observer):
     """Live progress for `dtpipe run`."""
 
@@ -31,9 +44,9 @@ class Display(Observer):
         self.quiet = quiet
         self.live = console.is_terminal and not quiet
         self.progress = Progress(
-            SpinnerColumn(finished_text=" "),
+            _Spinner(finished_text=" "),
             TextColumn("{task.fields[tag]:<14} [dim]{task.fields[type]:<11}[/]"),
-            BarColumn(bar_width=28),
+            _Bar(bar_width=28),
             TextColumn("{task.fields[state]}"),
             TimeElapsedColumn(),
             console=console,
@@ -60,11 +73,14 @@ class Display(Observer):
         tid = self.tasks[step.tag]
         self.progress.start_task(tid)
         self.progress.update(tid, state="loading" if step.reason is None else "[yellow]running[/]")
+        self.progress.refresh()
 
     def progressed(self, step: Step, fraction: float, note: str) -> None:
         self.progress.update(
             self.tasks[step.tag], completed=fraction, state=f"[yellow]{note or 'running'}[/]"
         )
+        # Native code (open3d) can hold the GIL for seconds and starve rich's refresh thread: draw now.
+        self.progress.refresh()
 
     def logged(self, step: Step | None, level: int, message: str) -> None:
         if level >= logging.WARNING:

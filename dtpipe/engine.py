@@ -15,9 +15,11 @@ import hashlib
 import json
 import logging
 import os
+import struct
 import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -70,7 +72,9 @@ class Plan:
         return [s for s in self.steps if s.selected and s.reason is not None]
 
 
-def _changed(old: dict[str, Any] | None, new: dict[str, Any], entry_state: str) -> str:
+def _changed(
+    old: dict[str, Any] | None, new: dict[str, Any], entry_state: str, assets: Sequence[str] = ()
+) -> str:
     """Why a stage whose key is not in the cache must run, compared with the last run's key."""
     if old is None:
         return "not in cache" if entry_state == "absent" else f"cache entry {entry_state}"
@@ -81,6 +85,10 @@ def _changed(old: dict[str, Any] | None, new: dict[str, Any], entry_state: str) 
         why.append(f"stage version changed ({old.get('version')} -> {new['version']})")
     op, np_ = old.get("params", {}), new["params"]
     diff = [k for k in sorted(set(op) | set(np_)) if op.get(k, "<unset>") != np_.get(k, "<unset>")]
+    for k in [k for k in diff if k in assets]:
+        diff.remove(k)
+        same_name = isinstance(op.get(k), list) and isinstance(np_.get(k), list) and op[k][0] == np_[k][0]
+        why.append(f"{k} file changed ({np_[k][0]})" if same_name else f"param {k} changed")
     if len(diff) == 1:
         k = diff[0]
         why.append(f"param {k} changed ({_short(op.get(k))} -> {_short(np_.get(k))})")
@@ -88,8 +96,6 @@ def _changed(old: dict[str, Any] | None, new: dict[str, Any], entry_state: str) 
         why.append(f"params {', '.join(diff)} changed")
     if old.get("files") != new.get("files") or old.get("units") != new.get("units"):
         why.append("input changed" + _file_diff(old, new))
-    if old.get("assets") != new.get("assets"):
-        why.append("model weights changed")
     if old.get("inputs") != new["inputs"]:
         why.append("upstream changed")
     if old.get("dtpipe") != new["dtpipe"] and not why:
@@ -171,10 +177,10 @@ def plan(
         if node.stage.is_source:
             comp["files"] = [[f.name, f.sha256] for f in files]
             comp["units"] = pipeline.units
-        if node.stage.assets is not None:
-            comp["assets"] = [
-                [Path(p).name, cache.file_hash(Path(p))] for p in node.stage.assets(node.config)
-            ]
+        for name in node.stage.asset_fields:  # a file parameter counts by its content, not its path
+            path = getattr(node.config, name)
+            if path is not None:
+                comp["params"][name] = [Path(path).name, cache.file_hash(Path(path))]
         key = make_key(comp)
         keys[node.tag] = key
         entry = cache.lookup(node.stage.type, key)
@@ -186,18 +192,8 @@ def plan(
             reason = None
         else:
             old_key = prev_keys.get(node.tag)
-            old_entry = cache._dir(node.stage.type, old_key) if old_key else None
-            old = None
-            if old_entry is not None:
-                with contextlib.suppress(OSError, ValueError):
-                    old = json.loads((old_entry / "key.json").read_text())
-            here = cache._dir(node.stage.type, key)
-            state = (
-                "corrupt"
-                if (here / "status.invalid.json").exists()
-                else ("incomplete" if here.exists() else "absent")
-            )
-            reason = _changed(old, comp, state)
+            old = cache.components(node.stage.type, old_key) if old_key else None
+            reason = _changed(old, comp, cache.state(node.stage.type, key), node.stage.asset_fields)
         steps.append(Step(node, key, comp, entry, reason, node.tag in selected))
     return Plan(pipeline, steps, scans)
 
@@ -223,8 +219,9 @@ class StageResult:
     key: str
     reason: str | None = None
     seconds: float = 0.0  # the stage's own compute (run) or load (cached)
-    persist: float = 0.0  # writing the cache entry
-    record: float = 0.0  # recording to run.mcap and writing output files
+    persist: float = 0.0  # writing the cache entry (writer thread)
+    record: float = 0.0  # encoding and writing its record, writing output files (writer thread)
+    engine: float = 0.0  # what the engine itself added on the main thread, outside the stage
     counts: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
 
@@ -237,6 +234,7 @@ class StageResult:
             "seconds": round(self.seconds, 4),
             "persist_seconds": round(self.persist, 4),
             "record_seconds": round(self.record, 4),
+            "engine_seconds": round(self.engine, 4),
             "key": self.key,
             "counts": self.counts,
             "warnings": self.warnings,
@@ -291,28 +289,63 @@ class RunResult:
         return [r.tag for r in self.results if r.status == "cached"]
 
 
+# A stage that computed for less than this (seconds) has its cache entry written behind the next
+# stage; a slower one is written before the next stage starts, so a crash loses at most this much work.
+WRITE_BEHIND_BELOW = 1.0
+
+
 class _Run:
-    """State of one execution of a plan."""
+    """State of one execution of a plan.
+
+    Stages run on the calling thread. What a finished stage leaves behind (its cache entry, its
+    record messages, its output files) is written by one writer thread, in order, while the next
+    stage computes, except that the entry of a stage slower than WRITE_BEHIND_BELOW is written at
+    once: a crash then loses at most that much work, and the write is small beside the compute. The
+    key's lock is held until its entry is written, so another process never computes it twice.
+    """
 
     def __init__(
-        self, plan: Plan, cache: Cache, observer: Observer, max_points: int | None, command: str
+        self, plan: Plan, cache: Cache, observer: Observer, recorder: Any, max_points: int, command: str
     ) -> None:
-        self.plan, self.cache, self.obs, self.command = plan, cache, observer, command
-        self.max_points = max_points  # None: not recording
+        self.plan, self.cache, self.obs, self.rec, self.command = plan, cache, observer, recorder, command
+        self.max_points = max_points
         self.memory: dict[str, Artifact] = {}
-        self.payloads: dict[str, Any] = {}
+        self.payloads: dict[str, Any] = {}  # touched by the writer thread only
         self.results: dict[str, StageResult] = {}
         self.outputs: dict[str, dict[str, Any]] = {}
         self.previous = {
             o["path"]: o for o in (previous_summary(plan.pipeline.output) or {}).get("outputs", [])
         }
-        self.on_log: Callable[[str, int, str], None] = lambda tag, level, msg: None
+        self.writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dtpipe-writer")
+        self.pending: list[Future] = []
         consumers: dict[str, int] = {}
         for s in plan.steps:
             if s.selected:
                 for t in s.node.inputs:
                     consumers[t] = consumers.get(t, 0) + 1
         self.consumers = consumers
+
+    # -- the writer thread
+
+    def later(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Queue `fn(*args)` on the writer thread; re-raise any earlier failure of it here."""
+        for f in [f for f in self.pending if f.done()]:
+            self.pending.remove(f)
+            f.result()
+        self.pending.append(self.writer.submit(fn, *args))
+
+    def drain(self) -> None:
+        """Wait for every queued write; raise the first failure."""
+        try:
+            for f in self.pending:
+                f.result()
+        finally:
+            self.pending.clear()
+            self.writer.shutdown(wait=True)
+
+    def log(self, tag: str, level: int, message: str) -> None:
+        if self.rec is not None:
+            self.later(self.rec.log, level, message, tag)
 
     # -- artefacts
 
@@ -330,26 +363,13 @@ class _Run:
         return self.compute(step)
 
     def release(self, step: Step) -> None:
-        """Drop upstream outputs from memory once no later stage needs them."""
+        """Drop outputs from memory once no later stage needs them (queued writes keep their own)."""
         for t in step.node.inputs:
             self.consumers[t] -= 1
             if self.consumers[t] == 0:
                 self.memory.pop(t, None)
         if self.consumers.get(step.tag, 0) == 0:
             self.memory.pop(step.tag, None)
-
-    def payload(self, step: Step) -> Any:
-        """The encoded record of `step`'s output: made when it ran, else kept in its entry, else encoded now."""
-        from dtpipe.record import Payload, encode
-
-        if step.tag in self.payloads:
-            return self.payloads[step.tag]
-        if step.entry is not None:
-            raw = self.cache.extra(step.entry, "record")
-            with contextlib.suppress(ValueError, KeyError):
-                if raw is not None and (p := Payload.from_bytes(raw)).max_points == self.max_points:
-                    return p
-        return encode(self.artifact(step), self.max_points)  # type: ignore[arg-type]
 
     # -- running a stage
 
@@ -371,10 +391,12 @@ class _Run:
             if record.levelno >= logging.WARNING:
                 warnings.append(msg)
             self.obs.logged(step, record.levelno, msg)
-            self.on_log(node.tag, record.levelno, msg)
+            self.log(node.tag, record.levelno, msg)
 
         self.obs.started(step)
-        with self.cache.lock(step.key):
+        lock = contextlib.ExitStack()  # released by the writer once the entry is on disk
+        lock.enter_context(self.cache.lock(step.key))
+        try:
             # Another process may have finished this entry while we waited for the lock.
             if step.reason is not None and not step.reason.startswith("forced"):
                 entry = self.cache.lookup(node.stage.type, step.key)
@@ -383,6 +405,7 @@ class _Run:
                         art = self.cache.load(entry)
                         step.entry, step.reason = entry, None
                         self.memory[step.tag] = art
+                        lock.close()
                         return art
             t0 = time.perf_counter()
             try:
@@ -406,34 +429,44 @@ class _Run:
                 raise StageFailed(
                     node.tag, node.stage.type, list(node.inputs), e, self.resume_hint(node.tag)
                 ) from e
-            seconds = time.perf_counter() - t0
+            res = StageResult(
+                node.tag,
+                node.stage.type,
+                "run",
+                step.key,
+                step.reason,
+                time.perf_counter() - t0,
+                counts=art.counts(),
+                warnings=warnings,
+            )
+        except BaseException:
+            lock.close()
+            raise
+        self.memory[step.tag] = art
+        self.results[node.tag] = res
+        if res.seconds >= WRITE_BEHIND_BELOW:
+            self._persist(step, art, res, lock)  # costly to lose: on disk before the next stage starts
+        else:
+            self.later(self._persist, step, art, res, lock)  # cheap to redo: written behind the next stage
+        return art
+
+    def _persist(self, step: Step, art: Artifact, res: StageResult, lock: contextlib.ExitStack) -> None:
+        """(writer thread) Encode the record of `art` and write its cache entry, then release the key."""
+        from dtpipe.record import encode
+
+        with lock:
             t1 = time.perf_counter()
             extras = {}
-            if self.max_points is not None:
-                from dtpipe.record import encode
-
+            if self.rec is not None:
                 self.payloads[step.tag] = encode(art, self.max_points)
                 extras["record"] = self.payloads[step.tag].to_bytes()
             t2 = time.perf_counter()
-            info = {"seconds": seconds, "counts": art.counts(), "tag": node.tag}
+            info: dict[str, Any] = {"seconds": res.seconds, "counts": res.counts, "tag": step.tag}
             if isinstance(art, Files):
-                info["outputs"] = {n: [len(d), hashlib.sha256(d).hexdigest()] for n, d in art.files.items()}
-            step.entry = self.cache.put(node.stage.type, step.key, art, step.components, info, extras)
-            persist = time.perf_counter() - t2
-        self.memory[step.tag] = art
-        self.results[node.tag] = StageResult(
-            node.tag,
-            node.stage.type,
-            "run",
-            step.key,
-            step.reason,
-            seconds,
-            persist=persist,
-            record=t2 - t1,
-            counts=art.counts(),
-            warnings=warnings,
-        )
-        return art
+                info["outputs"] = _manifest(art)
+            step.entry = self.cache.put(step.node.stage.type, step.key, art, step.components, info, extras)
+            res.record += t2 - t1
+            res.persist += time.perf_counter() - t2
 
     def _call(self, node: Node, inputs: tuple[Artifact | None, ...]) -> Artifact:
         stage = node.stage
@@ -458,38 +491,66 @@ class _Run:
     def resume_hint(self, tag: str) -> str:
         return f"Finished stages are cached; after fixing it, run `{self.command}` again to resume at '{tag}'"
 
-    # -- outputs
+    # -- recording and output files
 
-    def write_files(self, step: Step) -> None:
-        """Put a Files output under OUTPUT, rewriting only files that are missing or changed there."""
-        if step.node.stage.gives is not Files:
-            return
-        art = self.memory.get(step.tag)
-        wanted = (
-            {n: [len(d), hashlib.sha256(d).hexdigest()] for n, d in art.files.items()}  # type: ignore[attr-defined]
-            if isinstance(art, Files)
-            else (step.entry.status.get("outputs") if step.entry else None)
-        )
-        if wanted is None:  # an entry from before files were listed in the marker
-            art = self.artifact(step)
-            wanted = {n: [len(d), hashlib.sha256(d).hexdigest()] for n, d in art.files.items()}  # type: ignore[attr-defined]
+    def finish_step(self, step: Step, res: StageResult) -> None:
+        """Queue the record of `step` and the output files it owes; load its output only if needed."""
+        files: Files | None = None
+        if step.node.stage.gives is Files:
+            fresh = self.memory.get(step.tag)
+            if isinstance(fresh, Files):  # just computed: the writer compares it with OUTPUT
+                files = fresh
+            elif self.stale_outputs(step):  # from the cache: load it only if OUTPUT lacks its files
+                files = self.artifact(step)  # type: ignore[assignment]
+        self.later(self._record_step, step, res, files)
+
+    def stale_outputs(self, step: Step) -> bool:
+        """True if some file of a Files step is missing or changed in OUTPUT."""
+        wanted = self._wanted(step)
+        if wanted is None:
+            return True
         out = self.plan.pipeline.output
-        for name, (size, digest) in sorted(wanted.items()):
-            dest = out / name
-            old = self.previous.get(name)
+        for name, (size, digest) in wanted.items():
+            old, dest = self.previous.get(name), out / name
             st = dest.stat() if dest.exists() else None
-            fresh = (
+            if not (
                 old
                 and st
                 and old["sha256"] == digest
                 and old["size"] == st.st_size == size
                 and old["mtime_ns"] == st.st_mtime_ns
-            )
-            if not fresh:
-                data = self.artifact(step).files[name]  # type: ignore[attr-defined]
-                dest.parent.mkdir(parents=True, exist_ok=True)
-                write_atomic(dest, data)
-                st = dest.stat()
+            ):
+                return True
+        return False
+
+    def _wanted(self, step: Step) -> dict[str, list] | None:
+        art = self.memory.get(step.tag)
+        if isinstance(art, Files):
+            return _manifest(art)
+        return step.entry.status.get("outputs") if step.entry else None
+
+    def _record_step(self, step: Step, res: StageResult, files: Files | None) -> None:
+        """(writer thread) Record a stage's output and write its files under OUTPUT."""
+        from dtpipe.record import Payload, encode
+
+        t0 = time.perf_counter()
+        if self.rec is not None:
+            payload = self.payloads.get(step.tag)
+            if payload is None and step.entry is not None:
+                raw = self.cache.extra(step.entry, "record")
+                with contextlib.suppress(ValueError, KeyError, struct.error):
+                    if raw is not None and (p := Payload.from_bytes(raw)).max_points == self.max_points:
+                        payload = p
+            if payload is None:  # an entry recorded with another max_points: encode from the output
+                payload = encode(self.cache.load(step.entry), self.max_points)  # type: ignore[arg-type]
+            self.rec.stage(step.node, payload, res)
+        out = self.plan.pipeline.output
+        if files is not None and self.stale_outputs(step):
+            for name, data in sorted(files.files.items()):
+                (out / name).parent.mkdir(parents=True, exist_ok=True)
+                write_atomic(out / name, data)
+        for name, (_, digest) in sorted((self._wanted(step) or {}).items()):
+            st = (out / name).stat()
             self.outputs[name] = {
                 "path": name,
                 "stage": step.tag,
@@ -497,6 +558,11 @@ class _Run:
                 "sha256": digest,
                 "mtime_ns": st.st_mtime_ns,
             }
+        res.record += time.perf_counter() - t0
+
+
+def _manifest(files: Files) -> dict[str, list]:
+    return {n: [len(d), hashlib.sha256(d).hexdigest()] for n, d in files.files.items()}
 
 
 def _check_output(node: Node, out: Any, gives: Any) -> None:
@@ -545,9 +611,7 @@ def execute(
 
         recorder = Recorder(out / RECORD, max_points=pipe.record.max_points)
         recorder.start(run_id=run_id, pipeline=pipe, plan=plan, config_hash=chash)
-    run = _Run(plan, cache, obs, pipe.record.max_points if record else None, command)
-    if recorder is not None:
-        run.on_log = lambda tag, level, msg: recorder.log(level, msg, tag)
+    run = _Run(plan, cache, obs, recorder, pipe.record.max_points, command)
     obs.planned(plan)
     error: StageFailed | None = None
     crash: str | None = None
@@ -559,6 +623,7 @@ def execute(
                 run.results[node.tag] = res
                 obs.finished(step, res)
                 continue
+            t0 = time.perf_counter()
             if step.reason is not None:
                 run.artifact(step)
             elif step.tag not in run.results:  # from the cache; loaded only if a later stage needs it
@@ -571,21 +636,28 @@ def execute(
                     node.tag, node.stage.type, "cached", step.key, None, counts=counts
                 )
             res = run.results[step.tag]
-            t1 = time.perf_counter()
-            if recorder is not None:
-                recorder.stage(node, run.payload(step), res)
-            run.write_files(step)
-            res.record += time.perf_counter() - t1
+            run.finish_step(step, res)
             obs.finished(step, res)
             run.release(step)
+            res.engine = time.perf_counter() - t0 - (res.seconds if res.status == "run" else 0.0)
     except StageFailed as e:
         error = e
-        if recorder is not None:
-            recorder.log(logging.ERROR, str(e), e.tag)
+        run.log(e.tag, logging.ERROR, str(e))
     except BaseException as e:  # an engine or record failure, or Ctrl-C: still leave a true summary
         crash = f"{type(e).__name__}: {e}"
         raise
     finally:
+        t_drain = time.perf_counter()
+        try:
+            run.drain()
+        except Exception as e:  # a write failed (disk full, ...): the run failed, say why
+            crash = crash or f"{type(e).__name__}: {e}"
+            if error is None:
+                error_to_raise: BaseException | None = e
+            else:
+                error_to_raise = None
+        else:
+            error_to_raise = None
         results = [run.results[s.tag] for s in plan.steps if s.tag in run.results]
         summary = {
             "pipeline": pipe.name,
@@ -596,6 +668,7 @@ def execute(
             "error": str(error) if error else crash,
             "started": started,
             "seconds": round(time.time() - started, 3),
+            "drain_seconds": round(time.perf_counter() - t_drain, 4),  # waiting for the writer at the end
             "cache": str(cache.root),
             "config_hash": chash,
             "inputs": [{"name": f.name, "sha256": f.sha256, "size": f.size} for f in plan.scans.files],
@@ -616,6 +689,8 @@ def execute(
         cache.record_run(
             run_id, pipe.name, [(s.node.stage.type, s.key) for s in plan.steps if s.tag in run.results]
         )
+        if error_to_raise is not None:
+            raise error_to_raise
     if error is not None:
         raise error
     return RunResult(summary, out, results)

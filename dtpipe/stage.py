@@ -7,8 +7,9 @@ A stage is a module with:
     GIVES = PointCloud                 # output artefact type
     class Config(StageConfig): ...     # frozen, typed; every field has a default, bounds and a description
     def run(inputs, config): ...       # pure: artefacts in, artefact out, no file I/O
-    def assets(config): ...            # optional: files (model weights) whose content enters the cache key
 
+A parameter typed `AssetPath` (model weights, a lookup table) names a file: relative paths are taken
+from the pipeline file's folder, and the cache key holds the file's name and SHA-256, not its path.
 The module docstring's first line is the stage's one-line help. A stage logs warnings with
 `logging.getLogger("dtpipe.stages.<type>")` (built-ins use `__name__`) and may report progress with
 `dtpipe.progress.track`; the engine records both. Only a source stage (one taking `ScanFiles`) reads
@@ -23,7 +24,7 @@ import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import annotated_types
 from pydantic import BaseModel, ConfigDict
@@ -32,6 +33,16 @@ from pydantic_core import PydanticUndefined
 
 from dtpipe.artifacts import Artifact, ArtifactType, ScanFiles, type_name
 from dtpipe.errors import StageContractError
+
+
+class _Asset:
+    """Marks a config field as a file whose content, not path, enters the cache key."""
+
+    def __repr__(self) -> str:
+        return "AssetPath"
+
+
+AssetPath = Annotated[Path, _Asset()]
 
 
 class StageConfig(BaseModel):
@@ -75,7 +86,6 @@ class Stage:
     doc: str  # one line
     details: str  # the rest of the docstring
     module: str  # where it is defined (its logger name, for plugins outside dtpipe.stages)
-    assets: Callable[[Any], Sequence[Path]] | None = None
 
     @property
     def is_source(self) -> bool:
@@ -84,6 +94,15 @@ class Stage:
     @property
     def seeded(self) -> bool:
         return "seed" in self.config.model_fields
+
+    @property
+    def asset_fields(self) -> list[str]:
+        """Names of the config fields typed AssetPath."""
+        return [
+            n
+            for n, f in self.config.model_fields.items()
+            if any(isinstance(m, _Asset) for m in f.metadata) or _marks_asset(f.annotation)
+        ]
 
     def parameters(self) -> list[Param]:
         return [_param(name, f) for name, f in self.config.model_fields.items()]
@@ -134,17 +153,23 @@ class Stage:
                 f"{where}: the module needs a docstring; its first line is the stage's help"
             )
         first, _, rest = doc.partition("\n")
-        assets = getattr(module, "assets", None)
         if isinstance(module, types.ModuleType):
             name = module.__name__
         else:  # a plugin may point its entry point at a class or namespace that follows the contract
             name = f"{module.__module__}.{getattr(module, '__qualname__', type_)}"
-        return cls(
-            type_, version, config, takes, gives, run, first.strip(), inspect.cleandoc(rest), name, assets
-        )
+        return cls(type_, version, config, takes, gives, run, first.strip(), inspect.cleandoc(rest), name)
+
+
+def _marks_asset(annotation: Any) -> bool:
+    """True if `annotation` is AssetPath, possibly inside a union such as `AssetPath | None`."""
+    if typing.get_origin(annotation) is Annotated:
+        return any(isinstance(m, _Asset) for m in annotation.__metadata__)
+    return any(_marks_asset(a) for a in typing.get_args(annotation))
 
 
 def _type_str(annotation: Any) -> str:
+    if typing.get_origin(annotation) is Annotated:
+        return "path" if _marks_asset(annotation) else _type_str(typing.get_args(annotation)[0])
     origin = typing.get_origin(annotation)
     if origin is typing.Literal:
         return " | ".join(str(a) for a in typing.get_args(annotation))

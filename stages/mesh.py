@@ -15,6 +15,7 @@ import logging
 import numpy as np
 from pydantic import Field
 
+from dtpipe import progress
 from dtpipe.artifacts import Mesh, PointCloud
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig
@@ -45,6 +46,11 @@ class Config(StageConfig):
         description="Drop vertices farther than this from the data, metres (default: 3x the median point spacing).",
     )
     min_points: int = Field(100, ge=4, description="Fail on clouds with fewer points than this.")
+    threads: int = Field(
+        1,
+        ge=-1,
+        description="Poisson threads (-1: all cores); above 1 is faster but not bit-for-bit repeatable.",
+    )
 
 
 def orient_to_sensors(
@@ -77,6 +83,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
     pc.estimate_normals(
         o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius, max_nn=config.normal_neighbors)
     )
+    progress.report(0.1, "normals")
     normals = np.asarray(pc.normals)
     if len(cloud.sensors) and (cloud.sensor_index is not None or len(cloud.sensors) == 1):
         pc.normals = o3d.utility.Vector3dVector(
@@ -86,7 +93,11 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
     else:
         pc.orient_normals_consistent_tangent_plane(config.orient_neighbors)
         how = "by tangent-plane consistency (no scanner positions known)"
-    mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=config.depth)
+    progress.report(0.2, f"Poisson depth {config.depth}")
+    mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+        pc, depth=config.depth, n_threads=config.threads
+    )
+    progress.report(0.85, "trimming")
     density = np.asarray(density)
     n_raw = len(mesh.triangles)
     drop = (

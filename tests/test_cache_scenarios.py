@@ -277,9 +277,12 @@ def test_killed_run_leaves_no_entry_that_a_later_run_reads_and_keeps_finished_on
         assert proc.poll() is None, proc.communicate()
         assert time.time() < deadline, "the run never reached the slow stage"
         time.sleep(0.05)
+    store = Cache()
+    # Entries are written behind the running stage; the ones finished by now must survive the kill.
+    while len(store.entries()) < 4 and time.time() < deadline:
+        time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    store = Cache()
     assert sorted(e.stage for e in store.entries()) == ["toy_merge", "toy_sample", "toy_shift", "toy_source"]
     assert not (p.parent / "out" / "run.mcap").exists()
     # As if the kill had come while the entry was being written: a folder without its marker.
@@ -291,3 +294,31 @@ def test_killed_run_leaves_no_entry_that_a_later_run_reads_and_keeps_finished_on
     assert r.ran == ["toy_slow"]
     assert r.cached == ["toy_source", "toy_merge", "toy_shift", "toy_sample"]
     assert store.verify(store.lookup("toy_slow", slow_key)) is None
+
+
+def test_a_weights_file_counts_by_content_not_path(toy_pipeline, tmp_path):
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "w.txt").write_text("2.0")
+    p = toy_pipeline(TOY_CHAIN + "- type: toy_weigh\n  weights: models/w.txt\n")
+    first = run(p)
+    assert config.load(p).node("toy_weigh").config.weights == tmp_path / "models" / "w.txt"
+    (tmp_path / "models" / "w.txt").write_text("3.0")
+    assert reasons(p)["toy_weigh"] == "weights file changed (w.txt)"
+    assert run(p).ran == ["toy_weigh"]
+    # the same content under another folder is the same key
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "w.txt").write_text("2.0")
+    p.write_text(p.read_text().replace("models/w.txt", "other/w.txt"))
+    again = run(p)
+    assert again.ran == [] and again.summary["stages"][-1]["key"] == first.summary["stages"][-1]["key"]
+
+
+def test_a_missing_weights_file_is_a_config_error(toy_pipeline):
+    from dtpipe.errors import ConfigError
+
+    p = toy_pipeline(TOY_CHAIN + "- type: toy_weigh\n  weights: models/none.txt\n")
+    with pytest.raises(
+        ConfigError,
+        match=r"toy.yaml:13: stages\[5\] \(toy_weigh\): 'weights': no such file 'models/none.txt'",
+    ):
+        config.load(p)

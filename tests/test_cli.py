@@ -16,7 +16,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 def dtpipe(*args: str, **kw) -> subprocess.CompletedProcess:
     env = {**os.environ, "COLUMNS": "160", **kw.pop("env", {})}
-    return subprocess.run([sys.executable, "-m", "dtpipe", *args], capture_output=True, text=True, timeout=120, env=env, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "dtpipe", *args], capture_output=True, text=True, timeout=120, env=env, **kw
+    )
 
 
 def test_pipeline_reference_is_generated_from_the_stage_configs_and_current():

@@ -14,7 +14,7 @@ import numpy as np
 from pydantic import Field
 
 from dtpipe.artifacts import Collection, PointCloud, ScanFiles
-from dtpipe.stage import In, StageConfig
+from dtpipe.stage import AssetPath, In, StageConfig
 
 log = logging.getLogger("dtpipe.stages.toy")
 
@@ -114,4 +114,21 @@ class slow:
         return cloud.replace(points=cloud.points * 1.0)
 
 
-STAGES = ("source", "merge", "shift", "sample", "slow")
+class weigh:
+    """Scale a cloud by the number in a 'weights' file (stands in for model weights)."""
+
+    VERSION = 1
+    TAKES = (In(PointCloud, "cloud"),)
+    GIVES = PointCloud
+
+    class Config(StageConfig):
+        weights: AssetPath | None = Field(None, description="A text file holding one number.")
+
+    @staticmethod
+    def run(inputs, config):
+        (cloud,) = inputs
+        factor = float(open(config.weights).read()) if config.weights else 1.0
+        return cloud.replace(points=cloud.points * factor)
+
+
+STAGES = ("source", "merge", "shift", "sample", "slow", "weigh")
