@@ -308,7 +308,7 @@ class Files(Artifact):
 @dataclass(frozen=True)
 class ScanFile:
     """One input scan file. `name` is its path relative to the pipeline file (what users see);
-    `path` is where to read it; only `sha256` (and `name`'s file name) enter cache keys."""
+    `path` is where to read it; only its file name and `sha256` enter cache keys."""
 
     name: str
     path: Path

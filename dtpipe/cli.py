@@ -362,7 +362,8 @@ def cache_verify(cache: CacheOpt = None) -> None:
 def inspect(
     record: Annotated[Path, typer.Argument(help="An MCAP record, e.g. out/run.mcap.", show_default=False)],
 ) -> None:
-    """Topics, message counts, schemas and stage timings of a run record."""
+    """Topics, message counts, schemas and stage timings of a run record (a cached stage shows the
+    time it took when it ran)."""
     import json
 
     from rich.table import Table
@@ -384,17 +385,16 @@ def inspect(
         t.add_row(tp.topic, tp.schema, str(tp.messages))
     con.print(t)
     s = Table(title="stages", title_justify="left")
-    for col in ("stage", "type", "status", "seconds", "recorded points", "key"):
-        s.add_column(col, justify="right" if col in ("seconds", "recorded points") else "left")
+    for col in ("stage", "type", "status", "compute s", "recorded points", "key"):
+        s.add_column(col, justify="right" if col in ("compute s", "recorded points") else "left")
     for tag, m in info.stages:
         pts = ""
         if int(m.get("total_points", 0)):
             pts = f"{int(m['recorded_points']):,}" + (
                 f" of {int(m['total_points']):,}" if m.get("downsampled") == "true" else ""
             )
-        s.add_row(
-            tag, m.get("type", ""), m.get("status", ""), m.get("seconds", ""), pts, m.get("key", "")[:12]
-        )
+        secs = f"{float(m.get('compute_seconds', m.get('seconds', 0))):.2f}"
+        s.add_row(tag, m.get("type", ""), m.get("status", ""), secs, pts, m.get("key", "")[:12])
     con.print(s)
     summ = info.metadata.get("summary")
     if summ:

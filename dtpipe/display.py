@@ -107,6 +107,10 @@ def summary_table(summary: dict[str, Any]) -> Table:
     t = Table(
         title=f"{summary['pipeline']} · run {summary['run_id']} · {summary['seconds']:.1f} s",
         title_justify="left",
+        caption="(seconds): what a cached stage took when it ran"
+        if any(s["status"] == "cached" for s in summary["stages"])
+        else None,
+        caption_justify="left",
     )
     for col, just in (
         ("stage", "left"),
@@ -120,6 +124,8 @@ def summary_table(summary: dict[str, Any]) -> Table:
     for s in summary["stages"]:
         style = STATUS_STYLE.get(s["status"], "")
         secs = f"{s['seconds']:.2f}" if s["status"] == "run" else ""
+        if s["status"] == "cached" and s.get("compute_seconds"):
+            secs = f"[dim]({s['compute_seconds']:.2f})[/]"
         t.add_row(
             s["tag"], s["type"], f"[{style}]{s['status']}[/]", secs, counts_text(s["counts"]), s["key"][:12]
         )

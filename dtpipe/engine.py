@@ -175,7 +175,8 @@ def plan(
             "inputs": [keys[t] for t in node.inputs],
         }
         if node.stage.is_source:
-            comp["files"] = [[f.name, f.sha256] for f in files]
+            # By file name and content: the same scans keep their key wherever they are read from.
+            comp["files"] = [[Path(f.name).name, f.sha256] for f in files]
             comp["units"] = pipeline.units
         for name in node.stage.asset_fields:  # a file parameter counts by its content, not its path
             path = getattr(node.config, name)
@@ -222,6 +223,7 @@ class StageResult:
     persist: float = 0.0  # writing the cache entry (writer thread)
     record: float = 0.0  # encoding and writing its record, writing output files (writer thread)
     engine: float = 0.0  # what the engine itself added on the main thread, outside the stage
+    computed: float = 0.0  # for a cached stage: how long it took when it ran
     counts: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
 
@@ -235,6 +237,7 @@ class StageResult:
             "persist_seconds": round(self.persist, 4),
             "record_seconds": round(self.record, 4),
             "engine_seconds": round(self.engine, 4),
+            "compute_seconds": round(self.computed if self.status == "cached" else self.seconds, 4),
             "key": self.key,
             "counts": self.counts,
             "warnings": self.warnings,
@@ -629,11 +632,16 @@ def execute(
             elif step.tag not in run.results:  # from the cache; loaded only if a later stage needs it
                 obs.started(step)
                 cache.touch(step.entry)  # type: ignore[arg-type]
-                counts = (step.entry.status.get("counts") if step.entry else None) or run.artifact(
-                    step
-                ).counts()
+                status = step.entry.status if step.entry else {}
+                counts = status.get("counts") or run.artifact(step).counts()
                 run.results[step.tag] = StageResult(
-                    node.tag, node.stage.type, "cached", step.key, None, counts=counts
+                    node.tag,
+                    node.stage.type,
+                    "cached",
+                    step.key,
+                    None,
+                    counts=counts,
+                    computed=float(status.get("seconds", 0.0)),
                 )
             res = run.results[step.tag]
             run.finish_step(step, res)

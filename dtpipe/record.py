@@ -334,6 +334,7 @@ class Recorder:
             "reason": result.reason or "",
             "key": result.key,
             "seconds": f"{result.seconds:.4f}",
+            "compute_seconds": f"{result.computed if status == 'cached' else result.seconds:.4f}",
             "counts": json.dumps(result.counts),
             "recorded_points": str(payload.recorded_points),
             "total_points": str(payload.total_points),

@@ -96,7 +96,7 @@ def test_input_file_changed_reruns_everything_from_the_source(toy_pipeline):
     scan = p.parent / "scans" / "a.txt"
     scan.write_text(scan.read_text() + "\n7 7 7")
     why = reasons(p)
-    assert why["toy_source"] == "input changed (modified scans/a.txt)"
+    assert why["toy_source"] == "input changed (modified a.txt)"
     assert run(p).ran == ALL
 
 
@@ -112,7 +112,7 @@ def test_added_input_file_is_named(toy_pipeline):
     p = toy_pipeline(TOY_CHAIN)
     run(p)
     (p.parent / "scans" / "c.txt").write_text("1 2 3\n4 5 6\n")
-    assert reasons(p)["toy_source"] == "input changed (added scans/c.txt)"
+    assert reasons(p)["toy_source"] == "input changed (added c.txt)"
 
 
 def test_dry_run_reasons(toy_pipeline):
