@@ -105,7 +105,10 @@ def _main(
         ),
     ] = False,
     debug: Annotated[
-        bool, typer.Option("--debug", help="Show full tracebacks instead of one-line errors.")
+        bool,
+        typer.Option(
+            "--debug", help="Show full tracebacks instead of one-line errors (also after the command)."
+        ),
     ] = False,
 ) -> None:
     if debug:
@@ -404,6 +407,10 @@ def inspect(
 
 
 def main() -> None:
+    # --debug may come anywhere on the line (dtpipe run x.yaml --debug), not only before the command.
+    if "--debug" in sys.argv[1:]:
+        _state["debug"] = True
+        sys.argv = [a for a in sys.argv if a != "--debug"]
     app()
 
 

@@ -30,9 +30,7 @@ from dtpipe import __version__, progress
 from dtpipe.artifacts import Artifact, Collection, Files, ScanFile, ScanFiles, type_name, type_of
 from dtpipe.cache import Cache, Entry, canonical, make_key, write_atomic
 from dtpipe.config import Node, Pipeline
-from dtpipe.errors import ConfigError, DtpipeError, StageFailed
-
-log = logging.getLogger(__name__)
+from dtpipe.errors import ConfigError, StageFailed
 
 SUMMARY = "summary.json"
 RESOLVED = "config.resolved.yaml"
@@ -219,7 +217,7 @@ class StageResult:
     status: str  # run | cached | failed | skipped
     key: str
     reason: str | None = None
-    seconds: float = 0.0  # the stage's own compute (run) or load (cached)
+    seconds: float = 0.0  # the stage's own compute in this run (0 when cached)
     persist: float = 0.0  # writing the cache entry (writer thread)
     record: float = 0.0  # encoding and writing its record, writing output files (writer thread)
     engine: float = 0.0  # what the engine itself added on the main thread, outside the stage
@@ -720,4 +718,4 @@ def cleanup_output(output: Path) -> None:
                     os.unlink(f)
 
 
-__all__ = ["Plan", "Step", "Observer", "StageResult", "RunResult", "plan", "execute", "run", "DtpipeError"]
+__all__ = ["Plan", "Step", "Observer", "StageResult", "RunResult", "plan", "execute", "run"]

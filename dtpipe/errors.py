@@ -65,6 +65,12 @@ class BadInput(DtpipeError):
         super().__init__(msg)
 
 
+class MissingDependency(DtpipeError):
+    """An optional package a feature needs is not installed; the message says what to install."""
+
+    exit_code = 2
+
+
 class StageContractError(DtpipeError):
     """A stage module (built-in or plugin) does not follow the stage contract."""
 

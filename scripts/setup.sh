@@ -15,18 +15,27 @@ TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
 
 say() { printf '\033[1m[setup]\033[0m %s\n' "$*"; }
 
+if [ "$(id -u)" = 0 ]; then SUDO=""; elif command -v sudo >/dev/null; then SUDO="sudo"; else SUDO="false"; fi
+export DEBIAN_FRONTEND=noninteractive
+
 # open3d links against libusb-1.0 at import time.
 if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
     say "installing the system library libusb-1.0-0 (needed by open3d)"
-    if [ "$(id -u)" = 0 ]; then SUDO=""; elif command -v sudo >/dev/null; then SUDO="sudo"; else
-        echo "libusb-1.0-0 is missing and there is no sudo: ask an admin to run 'apt-get install libusb-1.0-0'" >&2; exit 1
-    fi
-    export DEBIAN_FRONTEND=noninteractive
+    [ "$SUDO" = false ] && { echo "libusb-1.0-0 is missing and there is no sudo: ask an admin to run 'apt-get install libusb-1.0-0'" >&2; exit 1; }
     $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || { $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null; }
 fi
 
 "$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "dtpipe needs Python >= 3.11; set PYTHON=..." >&2; exit 1; }
-[ -x "$VENV/bin/python" ] || { say "creating $VENV with $("$PYTHON" --version)"; "$PYTHON" -m venv "$VENV"; }
+if [ ! -x "$VENV/bin/python" ]; then
+    say "creating $VENV with $("$PYTHON" --version)"
+    if ! "$PYTHON" -m venv "$VENV" 2>/dev/null; then  # Debian/Ubuntu ship venv separately
+        rm -rf "$VENV"
+        v=$("$PYTHON" -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]}")')
+        say "installing python$v-venv"
+        $SUDO apt-get install -y -q "python$v-venv" >/dev/null || { $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q "python$v-venv" >/dev/null; }
+        "$PYTHON" -m venv "$VENV"
+    fi
+fi
 PIP=("$VENV/bin/python" -m pip --disable-pip-version-check)
 "${PIP[@]}" install -q --upgrade pip
 
@@ -40,6 +49,9 @@ else
 fi
 
 say "installing dtpipe (editable) with its test dependencies"
-"${PIP[@]}" install -q -e ".[dev,dask]"
+if ! "${PIP[@]}" install -q -e ".[dev,dask,lzf]"; then
+    say "python-lzf did not build (no C compiler?): PCD binary_compressed will use dtpipe's Python LZF"
+    "${PIP[@]}" install -q -e ".[dev,dask]"
+fi
 "$VENV/bin/dtpipe" --version
 touch "$VENV/.dtpipe-setup"

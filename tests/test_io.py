@@ -514,3 +514,46 @@ def test_real_e57_pump():
     assert scan.intensity is not None and scan.colors is not None and scan.name == "pumpA"
     valid = np.isfinite(scan.points).all(axis=1)
     assert scan.intensity[valid].min() > 0 and scan.colors[valid].max() == 255
+
+
+def test_python_lzf_matches_the_c_module(shared_data):
+    """The fallback used where python-lzf cannot be built decodes what PCL wrote, byte for byte."""
+    import struct
+
+    from dtpipe.io import lzf
+
+    if lzf._c is None:
+        pytest.skip("python-lzf is not installed: nothing to compare with")
+    raw = (shared_data / "scans" / "pcl_kinect_office" / "office1.pcd").read_bytes()
+    body = raw[raw.index(b"DATA binary_compressed\n") + len(b"DATA binary_compressed\n") :]
+    csize, usize = struct.unpack_from("<II", body)
+    comp = body[8 : 8 + csize]
+    assert lzf._decompress(comp, usize) == lzf._c.decompress(comp, usize)
+
+
+def test_python_lzf_round_trip_and_corrupt_streams():
+    from dtpipe.io import lzf
+
+    rng = np.random.default_rng(0)
+    data = rng.random(5000).astype(np.float32).tobytes() + b"\x00" * 3000 + b"abc" * 500
+    assert lzf._decompress(lzf._literals(data), len(data)) == data
+    assert lzf.decompress(lzf.compress(data), len(data)) == data
+    with pytest.raises(ValueError, match="expands to"):
+        lzf._decompress(lzf._literals(data), len(data) + 1)
+    with pytest.raises(ValueError, match="before the start"):
+        lzf._decompress(bytes([0b00100000, 5]), 10)
+
+
+def test_pcd_binary_compressed_without_the_c_module(tmp_path, monkeypatch):
+    from dtpipe.io import lzf
+
+    rng = np.random.default_rng(3)
+    scan = RawScan(rng.normal(size=(2000, 3)), rng.random(2000).astype(np.float32), None, None, "s", None)
+    with_c = tmp_path / "c.pcd"
+    write_scan(with_c, scan, data="binary_compressed")
+    monkeypatch.setattr(lzf, "_c", None)
+    without = tmp_path / "py.pcd"
+    write_scan(without, scan, data="binary_compressed")
+    for path in (with_c, without):
+        (back,) = read_scans(path)
+        np.testing.assert_array_equal(back.points, scan.points.astype(np.float32))

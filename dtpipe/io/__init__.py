@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dtpipe.errors import BadInput
+from dtpipe.errors import BadInput, MissingDependency
 
 __all__ = [
     "SUFFIXES",
@@ -121,7 +121,9 @@ def require(module: str, package: str):
     try:
         return importlib.import_module(module)
     except ImportError as err:
-        raise ImportError(f"reading/writing this file type needs '{module}': pip install {package}") from err
+        raise MissingDependency(
+            f"reading/writing this file type needs '{module}': pip install {package}"
+        ) from err
 
 
 def pose_from_quaternion(q_wxyz, translation) -> np.ndarray:

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from dtpipe.errors import BadInput
-from dtpipe.io import RawScan, pose_from_quaternion, pose_or_none, quaternion_from_pose, require
+from dtpipe.io import RawScan, lzf, pose_from_quaternion, pose_or_none, quaternion_from_pose
 
 _DATA_MODES = ("ascii", "binary", "binary_compressed")
 # (TYPE, SIZE) -> numpy dtype; PCD data is little-endian.
@@ -98,9 +98,8 @@ def write_pcd(path: Path, scan: RawScan, data: str = "binary") -> None:
     if data == "binary":
         payload = rec.tobytes()
     elif data == "binary_compressed":
-        lzf = require("lzf", "python-lzf")
         raw = b"".join(rec[name].tobytes() for name, _ in fields)  # column-major
-        comp = lzf.compress(raw, len(raw) + len(raw) // 16 + 64) if raw else b""
+        comp = lzf.compress(raw) if raw else b""
         payload = struct.pack("<II", len(comp), len(raw)) + comp
     else:
         table = np.column_stack([rec[name].astype(np.float64) for name, _ in fields])
@@ -213,13 +212,10 @@ def _read_body(mode: str, body: bytes, fields: list, n: int, src: str) -> dict[s
             )
         raw = b""
         if usize:
-            lzf = require("lzf", "python-lzf")
             try:
                 raw = lzf.decompress(body[8 : 8 + csize], usize)
-            except ValueError:
-                raw = None
-            if raw is None or len(raw) != usize:
-                raise BadInput(src, "corrupt LZF data in binary_compressed PCD")
+            except ValueError as e:
+                raise BadInput(src, f"corrupt LZF data in binary_compressed PCD ({e})") from None
         out, offset = {}, 0
         for name, dt, count in fields:  # column-major: all of field 0, then all of field 1, ...
             out[name] = np.frombuffer(raw, dtype=dt, count=n * count, offset=offset).reshape(n, count)
