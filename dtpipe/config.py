@@ -22,7 +22,7 @@ import glob
 import os
 import re
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -104,7 +104,6 @@ class Pipeline:
     record: RecordOptions
     nodes: tuple[Node, ...]
     description: str = ""
-    overrides: tuple[str, ...] = field(default=())
 
     @property
     def tags(self) -> list[str]:
@@ -332,7 +331,6 @@ def load(
     overrides: Sequence[str] = (),
     output: str | Path | None = None,
     inputs: Sequence[str | Path] | None = None,
-    check_files: bool = True,
 ) -> Pipeline:
     """Read, validate and wire the pipeline file at `path`.
 
@@ -340,7 +338,6 @@ def load(
     output : replaces the file's `output` (relative to the current directory, as on the command line).
     inputs : replaces the file's `inputs`: paths or globs relative to the current directory (`--input`,
         and batch runs, which give each folder's scans this way).
-    check_files : resolve `inputs` against the disk (False only for listing or docs).
     """
     path = Path(path)
     file = str(path)
@@ -373,10 +370,8 @@ def load(
     base = path.resolve().parent
     if inputs is not None:
         files, names = _resolve_inputs([str(p) for p in inputs], Path.cwd(), _Source("--input", None, {}))
-    elif check_files:
-        files, names = _resolve_inputs(top.inputs, base, src)
     else:
-        files, names = (), tuple(top.inputs)
+        files, names = _resolve_inputs(top.inputs, base, src)
     out = Path(output).resolve() if output is not None else (base / top.output).resolve()
     cache = (base / top.cache).resolve() if top.cache else None
     nodes = _wire(top.stages, src)
@@ -391,7 +386,6 @@ def load(
         record=top.record,
         nodes=nodes,
         description=top.description,
-        overrides=tuple(overrides),
     )
 
 

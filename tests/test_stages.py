@@ -18,8 +18,10 @@ def stage(name):
 
 
 def call(stage_type, /, *inputs, **params):
+    """Run a stage as the engine does: optional inputs left out are None."""
     st = stage(stage_type)
-    return st.run(tuple(inputs), validated(st.config, params))
+    padded = tuple(inputs) + (None,) * (len(st.takes) - len(inputs))
+    return st.run(padded, validated(st.config, params))
 
 
 def sphere_cloud(n=20000, r=1.0, seed=0, noise=0.0) -> PointCloud:
@@ -185,3 +187,66 @@ def test_export_writes_glb_obj_ply_with_the_origin_restored():
     obj = files.files["site.obj"].decode().splitlines()
     first_v = next(line for line in obj if line.startswith("v "))
     assert float(first_v.split()[1]) > 499990
+
+
+def scan_files(tmp_path, scans, units="m", suffix=".ply"):
+    from dtpipe.artifacts import ScanFile, ScanFiles
+    from dtpipe.io import write_scan
+
+    files = []
+    for i, s in enumerate(scans):
+        path = tmp_path / f"{s.name}{suffix}"
+        write_scan(path, s)
+        files.append(ScanFile(path.name, path, f"{i}", path.stat().st_size))
+    return ScanFiles(files=tuple(files), units=units)
+
+
+def raw(points, name="s", pose=None, intensity=None):
+    from dtpipe.io import RawScan
+
+    pts = np.asarray(points, np.float64)
+    return RawScan(pts, intensity, None, pose, name, None)
+
+
+def test_ingest_converts_units_and_drops_nonfinite_points(tmp_path, caplog):
+    pts = np.array([[1000.0, 0, 0], [np.nan, 1, 1], [0, 2000, 0], [np.inf, 0, 0]])
+    with caplog.at_level(logging.INFO, logger="dtpipe.stages.ingest"):
+        out = call("ingest", scan_files(tmp_path, [raw(pts)], units="mm", suffix=".xyz"))
+    (cloud,) = out
+    np.testing.assert_allclose(cloud.points, [[1, 0, 0], [0, 2, 0]])
+    assert any("2 NaN/Inf dropped" in r.getMessage() for r in caplog.records)
+    assert cloud.sensors.shape == (1, 4, 4) and cloud.sensor_names == ("s",)
+
+
+def test_ingest_recentres_georeferenced_scans_on_one_origin_and_export_restores_it(tmp_path):
+    rng = np.random.default_rng(0)
+    base = np.array([500123.25, 5700456.5, 210.0])
+    a = raw(base + rng.uniform(0, 5, (500, 3)), "a")
+    b = raw(base + rng.uniform(0, 5, (500, 3)), "b")
+    scans = call("ingest", scan_files(tmp_path, [a, b]))
+    assert all(np.array_equal(c.origin, scans.items[0].origin) for c in scans)
+    assert np.abs(scans.items[0].points).max() < 100  # local, float32-safe
+    merged = call("register", scans)
+    np.testing.assert_allclose(merged.world_points()[:500] + merged.origin, a.points, atol=1e-3)
+    mesh = Mesh(vertices=merged.points[:3], faces=[[0, 1, 2]], origin=merged.origin, name="tri")
+    obj = call("export", Collection.of([mesh], Mesh), formats=["obj"]).files["twin.obj"].decode()
+    first = [float(x) for x in obj.splitlines()[2].split()[1:]]
+    np.testing.assert_allclose(first, a.points[0], atol=1e-3)
+
+
+def test_ingest_uses_the_pose_the_file_records(tmp_path):
+    pose = np.eye(4)
+    pose[:3, 3] = [2.0, 0, 0]
+    scans = call("ingest", scan_files(tmp_path, [raw([[1.0, 0, 0]], pose=pose)], suffix=".pcd"))
+    (c,) = scans
+    np.testing.assert_allclose(c.world_points(), [[3.0, 0, 0]])
+    np.testing.assert_allclose((c.pose @ c.sensors[0])[:3, 3], [2, 0, 0])
+
+
+def test_ingest_rejects_an_unreadable_file(tmp_path):
+    from dtpipe.artifacts import ScanFile, ScanFiles
+
+    bad = tmp_path / "broken.pcd"
+    bad.write_bytes(b"VERSION .7\nFIELDS x y z\nDATA foo\n")
+    with pytest.raises(BadInput, match="broken.pcd"):
+        call("ingest", ScanFiles(files=(ScanFile("broken.pcd", bad, "0", 10),)))
