@@ -12,6 +12,7 @@ pipeline's world frame, and `origin` is the world frame's offset in the source c
 from __future__ import annotations
 
 import dataclasses
+import json
 import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -19,6 +20,10 @@ from pathlib import Path, PurePosixPath
 from typing import Any, ClassVar, Generic, Literal, TypeVar
 
 import numpy as np
+
+# How artefacts are laid out in the cache. It is part of every cache key: bump it whenever `dump`
+# or `load` of any artefact changes, so entries written the old way are never read the new way.
+FORMAT = 2
 
 Blob = np.ndarray | bytes
 T = TypeVar("T", bound="Artifact")
@@ -29,7 +34,8 @@ _ZERO3 = np.zeros(3)
 
 def _array(name: str, value: Any, dtype: type, shape: tuple[int | None, ...], owner: str) -> np.ndarray:
     """Coerce `value` to `dtype` and check its shape; None in `shape` matches any length."""
-    arr = np.asarray(value, dtype=dtype)
+    arr = np.asarray(value, dtype=dtype).view()
+    arr.flags.writeable = False  # artefacts are immutable: a stage builds new arrays, fresh or cached alike
     if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape, strict=True)):
         want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"{owner}.{name}: expected shape {want}, got {arr.shape}")
@@ -43,6 +49,15 @@ def _optional(name: str, value: Any, dtype: type, shape: tuple, owner: str, n: i
     if arr.shape[0] != n:
         raise ValueError(f"{owner}.{name}: expected {n} rows (one per point), got {arr.shape[0]}")
     return arr
+
+
+def _json_meta(meta: Mapping[str, Any], owner: str) -> dict[str, Any]:
+    try:
+        return json.loads(json.dumps(dict(meta), allow_nan=False))  # a private, plain copy
+    except (TypeError, ValueError) as e:
+        raise ValueError(
+            f"{owner}.meta: expected JSON-able values (str, numbers, lists, dicts): {e}"
+        ) from None
 
 
 class Artifact:
@@ -76,9 +91,13 @@ class PointCloud(Artifact):
     sensor_names : k names, one per sensor
     pose : (4, 4) float64, this cloud's frame -> world
     origin : (3,) float64, world -> source coordinate system offset
+    pose_source : where `pose` comes from: "unknown" (identity, nothing known), "file" (recorded by
+        the scanner), "pipeline" (given in the pipeline file) or "registration" (estimated)
+    meta : JSON-able facts about this cloud (a segmented object's class, bounding box, ...)
     """
 
     kind: ClassVar[str] = "PointCloud"
+    POSE_SOURCES: ClassVar[tuple[str, ...]] = ("unknown", "file", "pipeline", "registration")
     _PER_POINT: ClassVar[tuple[str, ...]] = ("points", "colors", "intensity", "normals", "sensor_index")
 
     points: np.ndarray
@@ -91,9 +110,16 @@ class PointCloud(Artifact):
     pose: np.ndarray = field(default_factory=lambda: _EYE4.copy())
     origin: np.ndarray = field(default_factory=lambda: _ZERO3.copy())
     name: str = "cloud"
+    pose_source: str = "unknown"
+    meta: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         own = f"PointCloud({self.name!r})"
+        if self.pose_source not in self.POSE_SOURCES:
+            raise ValueError(
+                f"{own}.pose_source: expected one of {self.POSE_SOURCES}, got {self.pose_source!r}"
+            )
+        object.__setattr__(self, "meta", _json_meta(self.meta, own))
         pts = _array("points", self.points, np.float32, (None, 3), own)
         n = len(pts)
         set_ = object.__setattr__
@@ -131,11 +157,22 @@ class PointCloud(Artifact):
             k: getattr(self, k) for k in self._PER_POINT if getattr(self, k) is not None
         }
         blobs.update(sensors=self.sensors, pose=self.pose, origin=self.origin)
-        return blobs, {"name": self.name, "sensor_names": list(self.sensor_names)}
+        return blobs, {
+            "name": self.name,
+            "sensor_names": list(self.sensor_names),
+            "pose_source": self.pose_source,
+            "meta": dict(self.meta),
+        }
 
     @classmethod
     def load(cls, blobs: Mapping[str, Blob], meta: Mapping[str, Any]) -> PointCloud:
-        return cls(**blobs, name=meta["name"], sensor_names=tuple(meta["sensor_names"]))  # type: ignore[arg-type]
+        return cls(
+            **blobs,  # type: ignore[arg-type]
+            name=meta["name"],
+            sensor_names=tuple(meta["sensor_names"]),
+            pose_source=meta["pose_source"],
+            meta=meta["meta"],
+        )
 
     def counts(self) -> dict[str, int]:
         return {"points": len(self)}
@@ -151,6 +188,7 @@ class Mesh(Artifact):
     vertex_colors : (n, 3) uint8 or None
     pose : (4, 4) float64, this mesh's frame -> world
     origin : (3,) float64, world -> source coordinate system offset
+    meta : JSON-able facts about this mesh (carried over from the cloud it was made from)
     """
 
     kind: ClassVar[str] = "Mesh"
@@ -162,9 +200,11 @@ class Mesh(Artifact):
     pose: np.ndarray = field(default_factory=lambda: _EYE4.copy())
     origin: np.ndarray = field(default_factory=lambda: _ZERO3.copy())
     name: str = "mesh"
+    meta: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         own = f"Mesh({self.name!r})"
+        object.__setattr__(self, "meta", _json_meta(self.meta, own))
         v = _array("vertices", self.vertices, np.float32, (None, 3), own)
         f = _array("faces", self.faces, np.int32, (None, 3), own)
         if f.size and (f.min() < 0 or f.max() >= len(v)):
@@ -198,11 +238,11 @@ class Mesh(Artifact):
         for k in ("vertex_normals", "vertex_colors"):
             if getattr(self, k) is not None:
                 blobs[k] = getattr(self, k)
-        return blobs, {"name": self.name}
+        return blobs, {"name": self.name, "meta": dict(self.meta)}
 
     @classmethod
     def load(cls, blobs: Mapping[str, Blob], meta: Mapping[str, Any]) -> Mesh:
-        return cls(**blobs, name=meta["name"])  # type: ignore[arg-type]
+        return cls(**blobs, name=meta["name"], meta=meta["meta"])  # type: ignore[arg-type]
 
     def counts(self) -> dict[str, int]:
         return {"vertices": len(self.vertices), "triangles": len(self.faces)}

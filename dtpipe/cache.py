@@ -12,8 +12,9 @@
     <root>/locks/<key>.lock            held while an entry is computed and written
 
 A key is the SHA-256 of canonical JSON holding the stage type, stage version, dtpipe version, the
-stage's full config, the upstream keys and the content hashes of input files and model weights. No
-absolute path enters a key, so a cache folder can move between machines.
+artefact format, the stage's full config, the upstream keys and the content hashes of input files
+and model weights (engine.plan builds it). No absolute path enters a key, so a cache folder can move
+between machines.
 
 An entry is written under a temporary name, every file fsynced, renamed into place, and only then
 given its status marker. An entry without a marker is never read; `verify` re-hashes entries and

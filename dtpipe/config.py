@@ -76,8 +76,9 @@ class Node:
     tag: str
     stage: Stage
     config: StageConfig
-    inputs: tuple[str, ...]  # upstream tags, in port order; empty for a source stage
+    inputs: tuple[str, ...]  # upstream tags, as written; empty for a source stage
     links: tuple[str, ...]  # per input: "direct", "map" (run once per item) or "wrap"
+    ports: tuple[int, ...]  # per input: the index of the port (in stage.takes) it feeds
     gives: ArtifactType  # what this node outputs (a Collection when mapped)
     line: int
 
@@ -478,8 +479,8 @@ def _wire(entries: list[Any], src: _Source) -> tuple[Node, ...]:
                     )
                 config = config.model_copy(update={name: resolved})
         ups = _inputs_of(entry, i, nodes, stage, src, where)
-        links = []
-        for j, up in enumerate(ups):
+        links, ports = [], []
+        for up in ups:
             if up not in by_tag:
                 later = [e.get("tag", e.get("type")) for e in entries[i:] if isinstance(e, dict)]
                 earlier = f"; earlier tags: {', '.join(by_tag) or 'none'}"
@@ -488,21 +489,35 @@ def _wire(entries: list[Any], src: _Source) -> tuple[Node, ...]:
                 else:
                     why, hint = "is not a tag of an earlier stage", did_you_mean(up, by_tag) or earlier
                 raise src.error(f"input '{up}' {why}{hint}", path + ("inputs",), where)
-            port = stage.takes[j]
             given = by_tag[up].gives
-            link = connection(port.type, given)
-            if link is None or (link == "map" and len(ups) > 1):
-                extra = (
-                    " (a stage runs once per item only when it has a single input)" if link == "map" else ""
+            # Each input feeds the first free port that takes its type (so `inputs: [decimate, denoise]`
+            # and `inputs: [denoise, decimate]` wire the same way).
+            free = [j for j in range(len(stage.takes)) if j not in ports]
+            fits = [(j, connection(stage.takes[j].type, given)) for j in free]
+            j, link = next(
+                ((j, lk) for j, lk in fits if lk is not None and not (lk == "map" and len(ups) > 1)),
+                (None, None),
+            )
+            if j is None:
+                mapped = any(lk == "map" for _, lk in fits)
+                extra = " (a stage runs once per item only when it has a single input)" if mapped else ""
+                takes = " or ".join(
+                    f"port '{stage.takes[k].name}' takes {type_name(stage.takes[k].type)}" for k in free
                 )
                 raise src.error(
-                    f"input '{up}' gives {type_name(given)}, but port '{port.name}' takes {type_name(port.type)}{extra}",
+                    f"input '{up}' gives {type_name(given)}, but {takes}{extra}", path + ("inputs",), where
+                )
+            links.append(link)
+            ports.append(j)
+        for j, port in enumerate(stage.takes):
+            if not stage.is_source and not port.optional and j not in ports:
+                raise src.error(
+                    f"port '{port.name}' ({type_name(port.type)}) gets no input; name a stage that gives one in 'inputs'",
                     path + ("inputs",),
                     where,
                 )
-            links.append(link)
         gives = Collection[stage.gives] if "map" in links else stage.gives  # type: ignore[valid-type]
-        node = Node(i, tag, stage, config, tuple(ups), tuple(links), gives, src.lines.of(path))
+        node = Node(i, tag, stage, config, tuple(ups), tuple(links), tuple(ports), gives, src.lines.of(path))
         nodes.append(node)
         by_tag[tag] = node
     return tuple(nodes)
@@ -532,7 +547,7 @@ def _inputs_of(entry: dict, i: int, nodes: list[Node], stage: Stage, src: _Sourc
         ups = list(raw)
     else:
         raise src.error(f"'inputs' must be a tag or a list of tags, got {_fmt(raw)}", path, where)
-    required = sum(1 for p in stage.takes if not p.optional)
+    required = max(1, sum(1 for p in stage.takes if not p.optional))
     if not required <= len(ups) <= len(stage.takes):
         ports = ", ".join(f"{p.name}{'?' if p.optional else ''}" for p in stage.takes)
         n = str(required) if required == len(stage.takes) else f"{required} to {len(stage.takes)}"

@@ -14,6 +14,7 @@ from rich.progress import BarColumn, Progress, SpinnerColumn, TaskID, TextColumn
 from rich.table import Table
 from rich.text import Text
 
+from dtpipe.cache import human_size
 from dtpipe.engine import Observer, Plan, StageResult, Step
 
 STATUS_STYLE = {"run": "green", "cached": "cyan", "failed": "bold red", "skipped": "dim"}
@@ -107,16 +108,16 @@ def summary_table(summary: dict[str, Any]) -> Table:
     t = Table(
         title=f"{summary['pipeline']} · run {summary['run_id']} · {summary['seconds']:.1f} s",
         title_justify="left",
-        caption="(seconds): what a cached stage took when it ran"
+        caption="(seconds): what a cached stage took when it ran; memory: the process's peak while it ran"
         if any(s["status"] == "cached" for s in summary["stages"])
         else None,
         caption_justify="left",
     )
     for col, just in (
         ("stage", "left"),
-        ("type", "left"),
         ("status", "left"),
         ("seconds", "right"),
+        ("memory", "right"),
         ("output", "left"),
         ("key", "left"),
     ):
@@ -126,9 +127,9 @@ def summary_table(summary: dict[str, Any]) -> Table:
         secs = f"{s['seconds']:.2f}" if s["status"] == "run" else ""
         if s["status"] == "cached" and s.get("compute_seconds"):
             secs = f"[dim]({s['compute_seconds']:.2f})[/]"
-        t.add_row(
-            s["tag"], s["type"], f"[{style}]{s['status']}[/]", secs, counts_text(s["counts"]), s["key"][:12]
-        )
+        mem = human_size(s["peak_rss_bytes"]) if s.get("peak_rss_bytes") else ""
+        name = s["tag"] if s["tag"] == s["type"] else f"{s['tag']} [dim]{s['type']}[/]"
+        t.add_row(name, f"[{style}]{s['status']}[/]", secs, mem, counts_text(s["counts"]), s["key"][:8])
     return t
 
 

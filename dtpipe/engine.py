@@ -27,10 +27,12 @@ from typing import Any
 import yaml
 
 from dtpipe import __version__, progress
+from dtpipe.artifacts import FORMAT as ARTIFACT_FORMAT
 from dtpipe.artifacts import Artifact, Collection, Files, ScanFile, ScanFiles, type_name, type_of
 from dtpipe.cache import Cache, Entry, canonical, make_key, write_atomic
 from dtpipe.config import Node, Pipeline
 from dtpipe.errors import ConfigError, StageFailed
+from dtpipe.stage import providing
 
 SUMMARY = "summary.json"
 RESOLVED = "config.resolved.yaml"
@@ -165,7 +167,7 @@ def plan(
     steps = []
     for node in pipeline.nodes:
         comp: dict[str, Any] = {
-            "cache_format": 1,
+            "format": ARTIFACT_FORMAT,
             "stage": node.stage.type,
             "version": node.stage.version,
             "dtpipe": __version__,
@@ -222,6 +224,7 @@ class StageResult:
     record: float = 0.0  # encoding and writing its record, writing output files (writer thread)
     engine: float = 0.0  # what the engine itself added on the main thread, outside the stage
     computed: float = 0.0  # for a cached stage: how long it took when it ran
+    peak_rss: int | None = None  # peak resident memory of the process while the stage ran, bytes
     counts: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
 
@@ -236,10 +239,30 @@ class StageResult:
             "record_seconds": round(self.record, 4),
             "engine_seconds": round(self.engine, 4),
             "compute_seconds": round(self.computed if self.status == "cached" else self.seconds, 4),
+            "peak_rss_bytes": self.peak_rss,
             "key": self.key,
             "counts": self.counts,
             "warnings": self.warnings,
         }
+
+
+def _reset_peak_rss() -> None:
+    """Start a new peak-memory window (Linux: VmHWM restarts from the current RSS)."""
+    with contextlib.suppress(OSError):
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+
+
+def _peak_rss() -> int | None:
+    """Peak resident memory (bytes) since the last reset, or None where /proc does not tell."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
 
 
 class _Capture(logging.Handler):
@@ -306,7 +329,14 @@ class _Run:
     """
 
     def __init__(
-        self, plan: Plan, cache: Cache, observer: Observer, recorder: Any, max_points: int, command: str
+        self,
+        plan: Plan,
+        cache: Cache,
+        observer: Observer,
+        recorder: Any,
+        max_points: int,
+        command: str,
+        run_id: str,
     ) -> None:
         self.plan, self.cache, self.obs, self.rec, self.command = plan, cache, observer, recorder, command
         self.max_points = max_points
@@ -318,6 +348,12 @@ class _Run:
             o["path"]: o for o in (previous_summary(plan.pipeline.output) or {}).get("outputs", [])
         }
         self.writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dtpipe-writer")
+        self.provenance: dict[str, Any] = {
+            "run_id": run_id,
+            "pipeline": plan.pipeline.name,
+            "dtpipe": __version__,
+            "sources": [[f.name, f.sha256] for f in plan.scans.files],
+        }
         self.pending: list[Future] = []
         consumers: dict[str, int] = {}
         for s in plan.steps:
@@ -379,12 +415,11 @@ class _Run:
         if node.stage.is_source:
             inputs: tuple[Artifact | None, ...] = (self.plan.scans,)
         else:
-            ups = [self.artifact(self.plan.step(t)) for t in node.inputs]
-            ups = [
-                Collection.of([a], type(a)) if link == "wrap" else a
-                for a, link in zip(ups, node.links, strict=True)
-            ]
-            inputs = tuple(ups) + (None,) * (len(node.stage.takes) - len(ups))
+            args: list[Artifact | None] = [None] * len(node.stage.takes)  # optional ports left out: None
+            for tag, link, port in zip(node.inputs, node.links, node.ports, strict=True):
+                a = self.artifact(self.plan.step(tag))
+                args[port] = Collection.of([a], type(a)) if link == "wrap" else a
+            inputs = tuple(args)
         warnings: list[str] = []
 
         def on_log(record: logging.LogRecord) -> None:
@@ -408,11 +443,13 @@ class _Run:
                         self.memory[step.tag] = art
                         lock.close()
                         return art
+            _reset_peak_rss()
             t0 = time.perf_counter()
             try:
                 with (
                     _capturing(node.stage.module, on_log),
                     progress.reporting(lambda f, n: self.obs.progressed(step, f, n)),
+                    providing({**self.provenance, "key": step.key}),
                 ):
                     art = self._call(node, inputs)
             except Exception as e:
@@ -439,6 +476,7 @@ class _Run:
                 time.perf_counter() - t0,
                 counts=art.counts(),
                 warnings=warnings,
+                peak_rss=_peak_rss(),
             )
         except BaseException:
             lock.close()
@@ -612,7 +650,7 @@ def execute(
 
         recorder = Recorder(out / RECORD, max_points=pipe.record.max_points)
         recorder.start(run_id=run_id, pipeline=pipe, plan=plan, config_hash=chash)
-    run = _Run(plan, cache, obs, recorder, pipe.record.max_points, command)
+    run = _Run(plan, cache, obs, recorder, pipe.record.max_points, command, run_id)
     obs.planned(plan)
     error: StageFailed | None = None
     crash: str | None = None

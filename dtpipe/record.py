@@ -5,6 +5,7 @@ This is the one module that knows topics:
     /dtpipe/<tag>/cloud          foxglove.PointCloud      a stage's cloud, in the world frame
     /dtpipe/<tag>/<item>/cloud   foxglove.PointCloud      one per item of a Collection of clouds
     /dtpipe/<tag>/mesh           foxglove.SceneUpdate     one entity (an embedded GLB) per mesh
+    /dtpipe/<tag>/boxes          foxglove.SceneUpdate     a labelled box per segmented object
     /dtpipe/<tag>/tf             foxglove.FrameTransform  world -> each scanner that made a cloud
     /dtpipe/log                  foxglove.Log             run events, stage warnings, errors
 
@@ -42,6 +43,9 @@ from dtpipe.errors import RecordError
 from dtpipe.io import quaternion_from_pose
 
 LOG_TOPIC = "/dtpipe/log"
+# Version of what `encode` makes. A payload kept in a cache entry with another version is not
+# replayed: the stage's output is encoded again (so a change here never needs a cache wipe).
+PAYLOAD_FORMAT = 2
 WORLD = "world"
 _LIBS = ("numpy", "open3d", "torch", "usd-core", "kiss-icp", "trimesh", "fast-simplification", "mcap")
 
@@ -136,6 +140,36 @@ def scene_message(meshes: Iterable[Mesh]):
     return SceneUpdate(entities=entities)
 
 
+def boxes_message(clouds: Iterable[PointCloud]):
+    """foxglove.SceneUpdate with a labelled box per cloud whose meta has an upright `bbox` (segment's objects)."""
+    from foxglove_schemas_protobuf.Color_pb2 import Color
+    from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
+    from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
+    from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+
+    entities = []
+    for c in clouds:
+        box = c.meta.get("bbox")
+        if not box:
+            continue
+        yaw = np.radians(box["yaw_deg"])
+        T = np.eye(4)
+        T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        T[:3, 3] = box["center"]
+        top = T.copy()
+        top[2, 3] += box["size"][2] / 2 + 0.15
+        entities.append(SceneEntity(
+            frame_id=WORLD, id=c.name,
+            cubes=[CubePrimitive(pose=_pose_msg(T), size=Vector3(x=box["size"][0], y=box["size"][1], z=box["size"][2]),
+                                 color=Color(r=1.0, g=0.6, b=0.1, a=0.25))],
+            texts=[TextPrimitive(pose=_pose_msg(top), billboard=True, font_size=14, scale_invariant=True,
+                                 color=Color(r=1, g=1, b=1, a=1), text=c.name)],
+        ))  # fmt: skip
+    return SceneUpdate(entities=entities) if entities else None
+
+
 def frame_messages(cloud: PointCloud) -> list:
     """foxglove.FrameTransform world -> each scanner of `cloud` (child frame: the sensor's name)."""
     from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
@@ -181,7 +215,7 @@ class Payload:
     def to_bytes(self) -> bytes:
         head = json.dumps(
             {
-                "format": 1,
+                "format": PAYLOAD_FORMAT,
                 "max_points": self.max_points,
                 "recorded_points": self.recorded_points,
                 "total_points": self.total_points,
@@ -199,7 +233,7 @@ class Payload:
         for topic, schema, size in head["messages"]:
             msgs.append(Message(topic, schema, raw[pos : pos + size]))
             pos += size
-        if pos != len(raw) or head.get("format") != 1:
+        if pos != len(raw) or head.get("format") != PAYLOAD_FORMAT:
             raise ValueError("record payload is truncated or of another format")
         return cls(
             tuple(msgs),
@@ -226,14 +260,21 @@ def encode(art: Artifact, max_points: int) -> Payload:
         meshes = list(art)
     total = sum(len(c) for _, c in clouds)
     recorded = 0
+    frames: set[str] = set()  # the items of a collection share their scanners: one transform each
     for topic, c in clouds:
         budget = None if total <= max_points else max(1, int(max_points * len(c) / total))
         msg, n = cloud_message(c, budget)
         msgs.append(Message(topic, "foxglove.PointCloud", msg.SerializeToString()))
         recorded += n
-        msgs += [Message("tf", "foxglove.FrameTransform", f.SerializeToString()) for f in frame_messages(c)]
+        for f in frame_messages(c):
+            if f.child_frame_id not in frames:
+                frames.add(f.child_frame_id)
+                msgs.append(Message("tf", "foxglove.FrameTransform", f.SerializeToString()))
     if meshes:
         msgs.append(Message("mesh", "foxglove.SceneUpdate", scene_message(meshes).SerializeToString()))
+    boxes = boxes_message(c for _, c in clouds)
+    if boxes is not None:
+        msgs.append(Message("boxes", "foxglove.SceneUpdate", boxes.SerializeToString()))
     notes: list[str] = []
     if total > recorded:
         notes.append(f"cloud recorded downsampled, {recorded:,} of {total:,} points")

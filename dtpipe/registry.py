@@ -26,6 +26,7 @@ BUILTIN: dict[str, str] = {
     "register": "dtpipe.stages.register",
     "downsample": "dtpipe.stages.downsample",
     "denoise": "dtpipe.stages.denoise",
+    "segment": "dtpipe.stages.segment",
     "mesh": "dtpipe.stages.mesh",
     "decimate": "dtpipe.stages.decimate",
     "export": "dtpipe.stages.export",

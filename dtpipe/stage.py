@@ -21,7 +21,9 @@ from __future__ import annotations
 import inspect
 import types
 import typing
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -43,6 +45,27 @@ class _Asset:
 
 
 AssetPath = Annotated[Path, _Asset()]
+
+
+_provenance: ContextVar[dict[str, Any] | None] = ContextVar("dtpipe_provenance", default=None)
+
+
+def provenance() -> dict[str, Any]:
+    """Where the running stage's output comes from, for stages that write it into files (export):
+    run_id (the run that computes it), pipeline, key (its cache key: the hash of every config and
+    input upstream), dtpipe version and sources ([file name, sha256] of the scans). Empty outside a run.
+    """
+    return dict(_provenance.get() or {})
+
+
+@contextmanager
+def providing(info: dict[str, Any]) -> Iterator[None]:
+    """(engine) Make `info` what `provenance()` returns inside the block."""
+    token = _provenance.set(info)
+    try:
+        yield
+    finally:
+        _provenance.reset(token)
 
 
 class StageConfig(BaseModel):

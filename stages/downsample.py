@@ -16,6 +16,7 @@ from pydantic import Field
 
 from dtpipe.artifacts import PointCloud
 from dtpipe.stage import In, StageConfig
+from dtpipe.stages._grid import voxel_index
 
 VERSION = 1
 TAKES = (In(PointCloud, "cloud"),)
@@ -40,29 +41,13 @@ class Config(StageConfig):
     )
 
 
-def voxel_representatives(points: np.ndarray, size: float) -> np.ndarray:
-    """Indices (m,) int64, sorted, of the first point in each occupied voxel of edge `size`.
-
-    points : (n, 3)
-    """
-    cell = np.floor(points / size).astype(np.int64)  # a grid anchored at the origin, not at the data
-    cell -= cell.min(axis=0)
-    dims = cell.max(axis=0) + 1
-    if np.prod(dims.astype(np.float64)) < 2**62:
-        flat = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-        _, first = np.unique(flat, return_index=True)
-    else:  # a grid too fine for one int64 per cell
-        _, first = np.unique(cell, axis=0, return_index=True)
-    return np.sort(first)
-
-
 def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     (cloud,) = inputs
     n = len(cloud)
     if config.method == "voxel":
         if n == 0:
             return cloud
-        keep = voxel_representatives(cloud.points, config.voxel_size)
+        keep, _ = voxel_index(cloud.points, config.voxel_size)
     else:
         k = min(config.target, n) if config.target is not None else int(round(n * config.ratio))
         keep = np.sort(np.random.default_rng(config.seed).choice(n, size=k, replace=False))

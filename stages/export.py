@@ -1,8 +1,16 @@
-"""Write the twin's files: GLB (one node per object, via trimesh), OBJ and PLY, plus the cleaned cloud.
+"""Write the twin's files: USD (usda/usdc/usdz), GLB (one node per object, via trimesh), OBJ and PLY.
 
-GLB follows glTF (Y-up; each object a node) and keeps local coordinates (float32 in any viewer),
-with the site's georeferenced origin in the scene's `extras.dtpipe.origin`; PLY and OBJ get the origin added back in float64 when
-`restore_origin` is on. A cloud given as the second input is written as `<name>_cloud.ply`.
+USD (`dtpipe.io.usd`) is Z-up, 1 m per unit, `defaultPrim = /World`: each object an Xform of kind
+component under /World/Workshop (floors and walls, meta kind "structure", under /World/Structure),
+holding a Mesh with normals and extent; the cleaned cloud, when given and `usd_points` is on, as
+Points under /World/Scan; provenance (run id, config hash, source scans) in the root layer's
+customLayerData. With `restore_origin` the georeferenced origin is a double-precision translate on
+/World. GLB follows glTF (Y-up; each mesh a node) and keeps local coordinates (float32 in any viewer),
+with the origin in the scene's `extras.dtpipe.origin`; PLY and OBJ get the origin added back in
+float64 when `restore_origin` is on. A cloud input is also written as `<name>_cloud.ply`, and the
+scanner poses it carries (and registration's report) as `<name>_poses.json`; a cloud alone, without
+meshes, exports just those (a registration-only pipeline). Inputs wire by type, in any order. FBX is not offered: ASCII FBX via assimp could be added; binary FBX from Debian's
+assimp 5.2.5 does not read back.
 """
 
 from __future__ import annotations
@@ -15,11 +23,11 @@ from pydantic import Field
 
 from dtpipe.artifacts import Collection, Files, Mesh, PointCloud
 from dtpipe.errors import BadInput
-from dtpipe.stage import In, StageConfig
+from dtpipe.stage import In, StageConfig, provenance
 
-VERSION = 1
+VERSION = 3
 TAKES = (
-    In(Collection[Mesh], "meshes", doc="the models, one per object"),
+    In(Collection[Mesh], "meshes", optional=True, doc="the models, one per object"),
     In(PointCloud, "cloud", optional=True, doc="the cleaned scan, written beside the models"),
 )
 GIVES = Files
@@ -28,14 +36,18 @@ log = logging.getLogger(__name__)
 
 
 class Config(StageConfig):
-    formats: list[Literal["glb", "obj", "ply"]] = Field(
-        ["glb"], min_length=1, description="Model formats to write."
+    formats: list[Literal["glb", "obj", "ply", "usda", "usdc", "usdz"]] = Field(
+        ["glb", "usdc"], min_length=1, description="Model formats to write."
     )
     name: str = Field(
         "twin", pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", description="Base name of the written files."
     )
     restore_origin: bool = Field(
-        True, description="Add the georeferenced origin back to PLY and OBJ coordinates (float64)."
+        True,
+        description="Put the georeferenced origin back (float64): in PLY/OBJ coordinates, on USD /World.",
+    )
+    usd_points: bool = Field(
+        True, description="Write the cloud input into the USD files as Points under /World/Scan."
     )
 
 
@@ -55,22 +67,56 @@ def obj(meshes: list[Mesh], restore: bool) -> bytes:
     return ("\n".join(lines) + "\n").encode()
 
 
-def run(inputs: tuple[Collection[Mesh], PointCloud | None], config: Config) -> Files:
+def poses_json(cloud: PointCloud, restore: bool) -> bytes:
+    """Each scanner's pose (4 x 4, world frame; the georeferenced origin added when `restore`)."""
+    import json
+
+    offset = cloud.origin if restore else np.zeros(3)
+    scans = {}
+    for name, S in zip(cloud.sensor_names, cloud.sensors, strict=True):
+        T = cloud.pose @ S
+        T[:3, 3] += offset
+        scans[name] = {"pose": T.tolist(), "position": T[:3, 3].tolist()}
+    doc = {
+        "units": "m",
+        "up": "Z",
+        "origin": cloud.origin.tolist(),
+        "origin_added": bool(restore),
+        "scans": scans,
+    }
+    if "registration" in cloud.meta:
+        doc["registration"] = cloud.meta["registration"]
+    return (json.dumps(doc, indent=1) + "\n").encode()
+
+
+def run(inputs: tuple[Collection[Mesh] | None, PointCloud | None], config: Config) -> Files:
     from dtpipe.io.gltf import glb_bytes
     from dtpipe.io.ply import cloud_ply_bytes, mesh_ply_bytes
+    from dtpipe.io.usd import FORMATS, usd_bytes
 
     meshes, cloud = inputs
-    items = list(meshes)
-    if not items:
+    items = list(meshes) if meshes is not None else []
+    if meshes is not None and not items:
         raise BadInput("meshes", "nothing to export", fix="check the mesh stage's output")
     out: dict[str, bytes] = {}
-    if "glb" in config.formats:
+    if items and "glb" in config.formats:
         out[f"{config.name}.glb"] = glb_bytes(
             items, {"dtpipe": {"origin": items[0].origin.tolist(), "units": "m"}}
         )
-    if "obj" in config.formats:
+    usd = [f for f in config.formats if f in FORMATS]
+    if items and usd:
+        written = usd_bytes(
+            items,
+            cloud if config.usd_points else None,
+            usd,
+            name=config.name,
+            restore_origin=config.restore_origin,
+            provenance=provenance(),
+        )
+        out.update({f"{config.name}.{fmt}": data for fmt, data in written.items()})
+    if items and "obj" in config.formats:
         out[f"{config.name}.obj"] = obj(items, config.restore_origin)
-    if "ply" in config.formats:
+    if items and "ply" in config.formats:
         for m in items:
             fname = f"{config.name}.ply" if len(items) == 1 else f"{config.name}_{m.name}.ply"
             out[fname] = mesh_ply_bytes(
@@ -79,5 +125,7 @@ def run(inputs: tuple[Collection[Mesh], PointCloud | None], config: Config) -> F
     if cloud is not None:
         pts = _world(cloud.points, cloud.pose, cloud.origin if config.restore_origin else None)
         out[f"{config.name}_cloud.ply"] = cloud_ply_bytes(pts, cloud.intensity, cloud.colors)
+        if len(cloud.sensors):
+            out[f"{config.name}_poses.json"] = poses_json(cloud, config.restore_origin)
     log.info("exported %d mesh(es) as %s", len(items), ", ".join(sorted(out)))
     return Files(files=out)

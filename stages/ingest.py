@@ -111,6 +111,7 @@ def run(inputs: tuple[ScanFiles], config: Config) -> Collection[PointCloud]:
                 pose=pose,
                 origin=origin,
                 name=name,
+                pose_source="file" if s.pose is not None else "unknown",
             )
         )
         log.info(

@@ -134,4 +134,5 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
         pose=cloud.pose,
         origin=cloud.origin,
         name=cloud.name,
+        meta=cloud.meta,
     )

@@ -225,3 +225,23 @@ def test_cli_validate_ok(project):
         and "ok" in r.stdout
         and "toy_source -> toy_merge -> toy_shift -> toy_sample" in r.stdout
     )
+
+
+def test_inputs_wire_to_ports_by_type_in_any_order(tmp_path):
+    (tmp_path / "scans").mkdir()
+    (tmp_path / "scans" / "a.xyz").write_text("0 0 0\n1 1 1\n")
+    head = "name: t\ninputs: [scans/a.xyz]\nstages:\n  - type: ingest\n  - type: register\n  - type: mesh\n  - type: decimate\n"
+    for order in ("[decimate, register]", "[register, decimate]"):
+        p = tmp_path / "t.yaml"
+        p.write_text(head + f"  - type: export\n    inputs: {order}\n")
+        export = config.load(p).node("export")
+        assert dict(zip(export.inputs, export.ports, strict=True)) == {"decimate": 0, "register": 1}
+        assert dict(zip(export.inputs, export.links, strict=True))["decimate"] == "wrap"
+    p.write_text(head + "  - type: export\n    inputs: [register]\n")  # a cloud alone: poses and cloud
+    assert config.load(p).node("export").ports == (1,)
+    p.write_text(head + "  - type: export\n    inputs: [register, ingest]\n")
+    with pytest.raises(
+        ConfigError,
+        match="input 'ingest' gives Collection\\[PointCloud\\], but port 'meshes' takes Collection\\[Mesh\\]",
+    ):
+        config.load(p)

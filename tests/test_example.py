@@ -40,8 +40,10 @@ def test_example_runs_end_to_end_and_writes_the_twin(runs):
 
     first, _, out = runs
     assert first["status"] == "ok"
-    assert [s["status"] for s in first["stages"]] == ["run"] * 7
-    assert {o["path"] for o in first["outputs"]} == {"twin.glb", "twin.obj", "twin_cloud.ply", "run.mcap"}
+    assert [s["status"] for s in first["stages"]] == ["run"] * 8
+    assert {o["path"] for o in first["outputs"]} == {
+        "twin.usdc", "twin.glb", "twin.obj", "twin_cloud.ply", "twin_poses.json", "run.mcap"
+    }  # fmt: skip
     scene = trimesh.load(io.BytesIO((out / "twin.glb").read_bytes()), file_type="glb")
     decimated = next(s for s in first["stages"] if s["tag"] == "decimate")["counts"]["triangles"]
     assert sum(len(g.faces) for g in scene.geometry.values()) == decimated > 10_000
@@ -53,7 +55,7 @@ def test_example_runs_end_to_end_and_writes_the_twin(runs):
 
 def test_example_rerun_runs_nothing_and_keeps_the_outputs(runs):
     first, second, out = runs
-    assert [s["status"] for s in second["stages"]] == ["cached"] * 7
+    assert [s["status"] for s in second["stages"]] == ["cached"] * 8
     assert [s["key"] for s in second["stages"]] == [s["key"] for s in first["stages"]]
     assert {o["path"]: o["sha256"] for o in second["outputs"] if "sha256" in o} == {
         o["path"]: o["sha256"] for o in first["outputs"] if "sha256" in o
@@ -71,15 +73,9 @@ def test_example_record_has_every_stage_on_foxglove_topics(runs):
     assert schemas["/dtpipe/register/tf"] == "foxglove.FrameTransform"
     assert schemas["/dtpipe/log"] == "foxglove.Log"
     assert all(s.startswith("foxglove.") for s in schemas.values())
-    assert {tag for tag, _ in info.stages} == {
-        "ingest",
-        "register",
-        "downsample",
-        "denoise",
-        "mesh",
-        "decimate",
-        "export",
-    }
+    tags = ["ingest", "register", "downsample", "denoise", "segment", "mesh", "decimate", "export"]
+    assert sorted(tag for tag, _ in info.stages) == sorted(tags)
+    assert schemas["/dtpipe/segment/boxes"] == "foxglove.SceneUpdate"
     assert all(m["status"] == "cached" for _, m in info.stages)
 
 

@@ -116,7 +116,7 @@ def test_register_none_merges_scans_into_the_world_frame():
     b = PointCloud(
         points=[[1, 0, 0]], intensity=[0.3], sensors=np.eye(4)[None], sensor_names=("b",), pose=T, name="b"
     )
-    out = call("register", Collection.of([a, b], PointCloud))
+    out = call("register", Collection.of([a, b], PointCloud), method="none")
     np.testing.assert_allclose(out.points, [[1, 0, 0], [0, 1, 0], [10, 1, 0]], atol=1e-6)
     np.testing.assert_array_equal(out.sensor_index, [0, 0, 1])
     np.testing.assert_allclose(out.sensors[1][:3, 3], [10, 0, 0])
@@ -179,7 +179,7 @@ def test_export_writes_glb_obj_ply_with_the_origin_restored():
     cloud = sphere_cloud(n=100).replace(origin=m.origin)
     files = call("export", Collection.of([m], Mesh), cloud, formats=["glb", "obj", "ply"], name="site")
     assert isinstance(files, Files)
-    assert sorted(files.files) == ["site.glb", "site.obj", "site.ply", "site_cloud.ply"]
+    assert sorted(files.files) == ["site.glb", "site.obj", "site.ply", "site_cloud.ply", "site_poses.json"]
     import io
 
     scene = trimesh.load(io.BytesIO(files.files["site.glb"]), file_type="glb")
@@ -226,7 +226,7 @@ def test_ingest_recentres_georeferenced_scans_on_one_origin_and_export_restores_
     scans = call("ingest", scan_files(tmp_path, [a, b]))
     assert all(np.array_equal(c.origin, scans.items[0].origin) for c in scans)
     assert np.abs(scans.items[0].points).max() < 100  # local, float32-safe
-    merged = call("register", scans)
+    merged = call("register", scans, method="none")
     np.testing.assert_allclose(merged.world_points()[:500] + merged.origin, a.points, atol=1e-3)
     mesh = Mesh(vertices=merged.points[:3], faces=[[0, 1, 2]], origin=merged.origin, name="tri")
     obj = call("export", Collection.of([mesh], Mesh), formats=["obj"]).files["twin.obj"].decode()

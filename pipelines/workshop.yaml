@@ -1,0 +1,25 @@
+# The scan-to-twin framework of the FMPNet paper (Figure 1), without the learned completion yet:
+# register the stations, thin and clean the cloud, split it into equipment and structure, mesh each
+# piece, simplify, and export a USD stage (Omniverse, Unreal) and a GLB (Unity, web).
+#   dtpipe run pipelines/workshop.yaml --input 'site/*.e57' --output site/twin
+name: workshop
+description: Registered, cleaned, segmented and meshed workshop, one USD component per machine.
+inputs: [scans/*]            # replace with your scans, or pass --input
+units: m
+output: out
+stages:
+  - type: ingest
+  - type: register           # file poses when every scan has one, else FPFH + RANSAC + ICP + pose graph
+  - type: downsample         # random sampling, as in the paper
+    ratio: 0.5
+  - type: denoise            # radius outlier removal, as in the paper
+    radius: 0.05
+    min_neighbors: 6
+  - type: segment            # floor and walls by RANSAC, machines by DBSCAN
+  - type: mesh               # runs once per machine and per structure plane
+    depth: 8
+  - type: decimate
+    target_reduction: 0.8
+  - type: export
+    inputs: [decimate, denoise]
+    formats: [usdc, glb]

@@ -1,0 +1,261 @@
+"""Split a scene into structure (floor, walls, ceiling: RANSAC planes) and equipment objects (DBSCAN).
+
+Planes are found one at a time with RANSAC (`plane_distance`) and kept as structure only when they
+bound the room: a floor or ceiling is near-horizontal with at least `bound_fraction` of the other
+points above (below) it; a wall is near-vertical, spans at least `min_wall_span` metres and has that
+fraction of the other points on one side. The fraction counts the whole scene, floor and walls found
+before included, so a big flat machine side fails it and stays with the equipment. What is left is clustered with DBSCAN (`cluster_eps`,
+`cluster_min_points`), and clusters that come within `merge_gap` of each other in plan view are
+joined (a machine's head above its body, the arcs of a tank seen from different stations, split
+where grazing angles gave no returns); clusters smaller than `min_object_points` (dust, mixed pixels, stray returns) are
+dropped. Planes are searched and clusters built on a `voxel` grid, so both stay fast on millions of
+points. The output is one cloud per object, largest first (`object_01`, ...), each with its upright
+bounding box in `meta`, then one cloud per structure plane (`floor`, `wall_1`, ...) with its plane
+equation; later stages run once per item.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+
+import numpy as np
+from pydantic import Field
+
+from dtpipe import progress
+from dtpipe.artifacts import Collection, PointCloud
+from dtpipe.errors import BadInput
+from dtpipe.stage import In, StageConfig
+from dtpipe.stages import _o3d
+from dtpipe.stages._grid import voxel_index
+
+VERSION = 1
+TAKES = (In(PointCloud, "cloud"),)
+GIVES = Collection[PointCloud]
+
+log = logging.getLogger(__name__)
+
+
+class Config(StageConfig):
+    plane_distance: float = Field(
+        0.03, gt=0, description="RANSAC inlier distance to a structure plane, metres."
+    )
+    plane_iterations: int = Field(1000, ge=10, description="RANSAC iterations per plane.")
+    max_planes: int = Field(8, ge=0, description="Look for at most this many structure planes.")
+    min_plane_points: int = Field(
+        2000, ge=3, description="A structure plane needs at least this many points."
+    )
+    plane_angle: float = Field(
+        10.0, gt=0, lt=45, description="Degrees a floor may tilt from level, or a wall from plumb."
+    )
+    min_wall_span: float = Field(
+        2.5, gt=0, description="A wall spans at least this far horizontally, metres."
+    )
+    bound_fraction: float = Field(
+        0.97,
+        gt=0.5,
+        le=1,
+        description="Fraction of the other points that must lie on one side of a structure plane.",
+    )
+    voxel: float = Field(0.05, gt=0, description="Working grid for plane search and clustering, metres.")
+    cluster_eps: float = Field(0.2, gt=0, description="DBSCAN neighbourhood radius, metres.")
+    cluster_min_points: int = Field(
+        4, ge=1, description="DBSCAN: occupied voxels within cluster_eps that make a core voxel."
+    )
+    merge_gap: float | None = Field(
+        0.4, ge=0, description="Join clusters that come closer than this in plan view, metres (null: never)."
+    )
+    min_object_points: int = Field(200, ge=1, description="Drop clusters with fewer points than this.")
+    box_trim: float = Field(
+        0.01,
+        ge=0,
+        lt=0.5,
+        description="Fraction of an object's points left outside its box on each side (edge returns).",
+    )
+    keep_structure: bool = Field(
+        True, description="Also output the structure planes (to mesh floor and walls)."
+    )
+    seed: int = Field(0, ge=0, description="Seed of the RANSAC plane search.")
+
+
+def upright_box(points: np.ndarray, trim: float = 0.0) -> dict:
+    """Smallest box with vertical sides around `points` (n, 3): centre, size (length >= width, height), yaw.
+
+    The footprint is the minimum-area rectangle of the xy convex hull (rotating calipers). With `trim`
+    > 0, its sides move in to the `trim` and 1 - `trim` quantiles of the points, so a few stray edge
+    returns (mixed pixels trailing behind a silhouette) do not stretch it; top and bottom stay exact.
+    """
+    xy = points[:, :2].astype(np.float64)
+    if len(xy) > 64:  # only points on the 3D hull can be on the footprint's hull: let qhull thin them
+        with contextlib.suppress(RuntimeError):
+            hull3 = _o3d.cloud(points).compute_convex_hull()[0]
+            xy = np.asarray(hull3.vertices)[:, :2]
+    hull = _convex_hull(xy)
+    best = None
+    edges = np.roll(hull, -1, axis=0) - hull
+    for angle in (
+        np.unique(np.mod(np.arctan2(edges[:, 1], edges[:, 0]), np.pi / 2)) if len(hull) > 2 else [0.0]
+    ):
+        c, s = np.cos(angle), np.sin(angle)
+        r = hull @ np.array([[c, -s], [s, c]])  # hull in the frame rotated by `angle`
+        lo, hi = r.min(0), r.max(0)
+        area = float(np.prod(hi - lo))
+        if best is None or area < best[0] - 1e-12:
+            best = (area, angle, lo, hi)
+    _, angle, lo, hi = best  # type: ignore[misc]
+    c, s = np.cos(angle), np.sin(angle)
+    z0, z1 = float(points[:, 2].min()), float(points[:, 2].max())
+    if trim > 0:
+        r = points[:, :2].astype(np.float64) @ np.array([[c, -s], [s, c]])
+        lo, hi = np.quantile(r, trim, axis=0), np.quantile(r, 1 - trim, axis=0)
+    centre_xy = np.array([[c, -s], [s, c]]) @ ((lo + hi) / 2)  # back from the rotated frame
+    size = hi - lo
+    yaw = np.degrees(angle)
+    if size[1] > size[0]:
+        size, yaw = size[::-1], yaw + 90.0
+    return {
+        "center": [float(centre_xy[0]), float(centre_xy[1]), (z0 + z1) / 2],
+        "size": [float(size[0]), float(size[1]), z1 - z0],
+        "yaw_deg": float((yaw + 90.0) % 180.0 - 90.0),
+    }
+
+
+def _convex_hull(p: np.ndarray) -> np.ndarray:
+    """Convex hull vertices (h, 2), counter-clockwise, of points (n, 2) (Andrew's monotone chain)."""
+    p = np.unique(p, axis=0)
+    if len(p) < 3:
+        return p
+
+    def half(points: list) -> list:
+        out: list = []
+        for x, y in points:
+            while len(out) >= 2:
+                (ax, ay), (bx, by) = out[-2], out[-1]
+                if (bx - ax) * (y - ay) - (by - ay) * (x - ax) > 0:
+                    break
+                out.pop()
+            out.append((x, y))
+        return out[:-1]
+
+    pts = p.tolist()
+    return np.array(half(pts) + half(pts[::-1]))
+
+
+def _structure_role(cloud: np.ndarray, inlier: np.ndarray, plane: np.ndarray, config: Config) -> str | None:
+    """'floor', 'ceiling', 'wall' if the plane bounds the room, else None (equipment)."""
+    n, d = plane[:3] / np.linalg.norm(plane[:3]), plane[3] / np.linalg.norm(plane[:3])
+    tilt = np.degrees(np.arccos(min(1.0, abs(n[2]))))
+    rest = cloud[~inlier]
+    if len(rest) == 0:
+        return None
+    side = rest @ n + d
+    above = float(np.mean(side > 0))
+    one_side = max(above, 1 - above)
+    if one_side < config.bound_fraction:
+        return None
+    if tilt <= config.plane_angle:
+        up = (above if n[2] > 0 else 1 - above) >= config.bound_fraction
+        return "floor" if up else "ceiling"
+    if tilt >= 90 - config.plane_angle:
+        pts = cloud[inlier][:, :2]
+        horiz = np.array([-n[1], n[0]]) / max(np.hypot(n[0], n[1]), 1e-12)
+        span = np.ptp(pts @ horiz)
+        return "wall" if span >= config.min_wall_span else None
+    return None
+
+
+def _join_near(clusters: list[np.ndarray], pts: np.ndarray, gap: float) -> list[np.ndarray]:
+    """Union clusters (index arrays into `pts`) that come within `gap` of each other in plan view
+    (x, y; single linkage), so parts stacked above one another always join."""
+    members = np.concatenate(clusters)
+    of = np.concatenate([np.full(len(c), k) for k, c in enumerate(clusters)])
+    plan = np.c_[pts[members, :2], np.zeros(len(members))]
+    linked = np.asarray(_o3d.cloud(plan).cluster_dbscan(gap, 1))  # min_points 1: pure connectivity
+    groups: dict[int, list[int]] = {}
+    for k in range(len(clusters)):
+        groups.setdefault(int(linked[of == k][0]), []).append(k)
+    return [np.sort(np.concatenate([clusters[k] for k in ks])) for ks in groups.values()]
+
+
+def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
+    (cloud,) = inputs
+    o3d = _o3d.o3d()
+    if len(cloud) < config.cluster_min_points:
+        raise BadInput(
+            cloud.name, f"{len(cloud)} points, too few to segment", fix="check the upstream filters"
+        )
+    o3d.utility.random.seed(config.seed)
+    pts = cloud.world_points()
+    first, inverse = voxel_index(pts, config.voxel)
+    grid = pts[first]  # one real point per voxel: the working cloud
+    weight = np.bincount(inverse, minlength=len(first))  # points per voxel
+    remaining = np.ones(len(first), bool)
+    structure: list[tuple[str, np.ndarray, np.ndarray]] = []
+    counts = {"floor": 0, "ceiling": 0, "wall": 0}
+    for _ in range(config.max_planes):
+        idx = np.flatnonzero(remaining)
+        if weight[idx].sum() < config.min_plane_points or len(idx) < 3:
+            break
+        plane, _ = _o3d.cloud(grid[idx]).segment_plane(config.plane_distance, 3, config.plane_iterations)
+        plane = np.asarray(plane) / np.linalg.norm(np.asarray(plane)[:3])
+        near = remaining & (np.abs(grid @ plane[:3] + plane[3]) <= config.plane_distance)
+        if weight[near].sum() < config.min_plane_points:
+            break
+        role = _structure_role(grid, near, plane, config)  # judged against the whole scene
+        if role is None:  # the biggest plane left is part of the equipment: stop looking
+            break
+        counts[role] += 1
+        name = (
+            f"wall_{counts['wall']}"
+            if role == "wall"
+            else (role if counts[role] == 1 else f"{role}_{counts[role]}")
+        )
+        structure.append((name, near, plane))
+        remaining &= ~near
+        progress.report(0.5 * len(structure) / max(config.max_planes, 1), f"plane {name}")
+    progress.report(0.5, "clustering")
+    idx = np.flatnonzero(remaining)
+    labels = (
+        np.asarray(_o3d.cloud(grid[idx]).cluster_dbscan(config.cluster_eps, config.cluster_min_points))
+        if len(idx)
+        else np.zeros(0, int)
+    )
+    voxel_clusters = [idx[labels == k] for k in range(labels.max() + 1)] if len(labels) else []
+    # Clusters too small to be an object even joined with others take no part in joining.
+    big = [c for c in voxel_clusters if weight[c].sum() >= config.min_object_points / 4]
+    if config.merge_gap is not None and len(big) > 1:
+        big = _join_near(big, grid, config.merge_gap)
+    # Back from voxels to every point: a point belongs where its voxel does.
+    owner = np.full(len(first), -1)
+    for k, members in enumerate(big):
+        owner[members] = k
+    point_owner = owner[inverse]
+    order = np.argsort(point_owner, kind="stable")
+    edges = np.searchsorted(point_owner[order], np.arange(len(big) + 1))
+    clusters = [order[edges[k] : edges[k + 1]] for k in range(len(big))]
+    kept = sorted((c for c in clusters if len(c) >= config.min_object_points), key=lambda c: (-len(c), c[0]))
+    items = []
+    for i, members in enumerate(kept, 1):
+        box = upright_box(pts[members], config.box_trim)
+        items.append(
+            cloud.select(members).replace(name=f"object_{i:02d}", meta={"kind": "object", "bbox": box})
+        )
+    in_structure = 0
+    for name, near, plane in structure:
+        members = np.flatnonzero(near[inverse])
+        in_structure += len(members)
+        if config.keep_structure:
+            meta = {"kind": "structure", "role": name.split("_")[0], "plane": plane.tolist()}
+            items.append(cloud.select(members).replace(name=name, meta=meta))
+    dropped = len(pts) - in_structure - sum(len(c) for c in kept)
+    log.info(
+        "%s: %d structure plane(s) (%s), %d object(s); %d points of noise and small clusters dropped",
+        cloud.name, len(structure), ", ".join(n for n, _, _ in structure) or "none", len(kept), dropped,
+    )  # fmt: skip
+    if not kept:
+        log.warning(
+            "%s: no equipment found; check cluster_eps (%.3f m) against the point spacing",
+            cloud.name,
+            config.cluster_eps,
+        )
+    return Collection.of(items, PointCloud)

@@ -1,0 +1,264 @@
+"""Export: USD (usda, usdc, usdz) reopens with the same objects and counts and passes every registered
+pxr.UsdValidation validator; GLB reopens in trimesh with one node per mesh."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+
+from dtpipe import registry
+from dtpipe.artifacts import Collection, Files, Mesh, PointCloud
+from dtpipe.config import validated
+from dtpipe.errors import BadInput, ConfigError
+from dtpipe.io import usd
+from dtpipe.stage import providing
+
+ORIGIN = np.array([500123.25, 5700456.5, 210.0])
+PROVENANCE = {
+    "run_id": "20250101-120000-abcd",
+    "pipeline": "workshop",
+    "key": "f" * 64,
+    "dtpipe": "0.1.0",
+    "sources": [["scans/a.ply", "a" * 64], ["scans/b.e57", "b" * 64]],
+}
+
+
+def call(stage_type, /, *inputs, **params):
+    """Run a stage as the engine does: optional inputs left out are None."""
+    st = registry.get(stage_type)
+    padded = tuple(inputs) + (None,) * (len(st.takes) - len(inputs))
+    return st.run(padded, validated(st.config, params))
+
+
+def box(lo, hi) -> tuple[np.ndarray, np.ndarray]:
+    """vertices (8, 3), faces (12, 3) of an axis-aligned box, outward winding."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
+    v = lo + corners * (hi - lo)
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    f = [[a, b, c] for a, b, c, d in quads] + [[a, c, d] for a, b, c, d in quads]
+    return v, np.array(f)
+
+
+def rz(deg: float, t) -> np.ndarray:
+    a = np.radians(deg)
+    pose = np.eye(4)
+    pose[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    pose[:3, 3] = t
+    return pose
+
+
+def scene() -> tuple[Collection, PointCloud]:
+    v, f = box([-0.5, -0.4, 0], [0.5, 0.4, 1.8])
+    normals = v - v.mean(axis=0)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    press = Mesh(
+        vertices=v,
+        faces=f,
+        vertex_normals=normals,
+        vertex_colors=np.tile([200, 40, 40], (8, 1)),
+        pose=rz(30, [4.0, 2.5, 0.0]),
+        origin=ORIGIN,
+        name="Press 01",
+        meta={"class": "press", "bbox": [[-0.5, -0.4, 0], [0.5, 0.4, 1.8]], "source": "scans/a.ply"},
+    )
+    v2, f2 = box([0, 0, 0], [0.6, 0.6, 0.9])
+    printer = Mesh(vertices=v2, faces=f2, origin=ORIGIN, name="3d-printer", meta={"class": "printer"})
+    floor = Mesh(
+        vertices=[[-5, -5, 0], [5, -5, 0], [5, 5, 0], [-5, 5, 0]],
+        faces=[[0, 1, 2], [0, 2, 3]],
+        vertex_normals=np.tile([0, 0, 1.0], (4, 1)),
+        origin=ORIGIN,
+        name="floor",
+        meta={"kind": "structure", "class": "floor"},
+    )
+    rng = np.random.default_rng(0)
+    cloud = PointCloud(
+        points=rng.uniform([-5, -5, 0], [5, 5, 3], (2000, 3)),
+        intensity=rng.random(2000),
+        origin=ORIGIN,
+        name="scan",
+    )
+    return Collection.of([press, printer, floor], Mesh), cloud
+
+
+PATHS = {
+    "Press 01": "/World/Workshop/Press_01",
+    "3d-printer": "/World/Workshop/_3d_printer",
+    "floor": "/World/Structure/floor",
+}
+
+
+def export_usd(tmp_path, fmt, **params):
+    """Export the scene as `fmt` inside a run (provenance given) and open it; -> (stage, meshes, cloud)."""
+    from pxr import Usd
+
+    meshes, cloud = scene()
+    with providing(PROVENANCE):
+        files = call("export", meshes, cloud, formats=[fmt], name="site", **params)
+    assert isinstance(files, Files) and sorted(files.files) == [f"site.{fmt}", "site_cloud.ply"]
+    path = tmp_path / f"site.{fmt}"
+    path.write_bytes(files.files[f"site.{fmt}"])
+    stage = Usd.Stage.Open(str(path))
+    assert stage is not None
+    return stage, meshes, cloud
+
+
+@pytest.mark.parametrize("fmt", usd.FORMATS)
+def test_usd_reopens_with_the_same_objects_kinds_and_counts(tmp_path, fmt):
+    from pxr import UsdGeom
+
+    stage, meshes, cloud = export_usd(tmp_path, fmt)
+    s = usd.summary(stage)
+    assert s["metersPerUnit"] == 1.0 and s["upAxis"] == "Z" and s["defaultPrim"] == "/World"
+    prims = s["prims"]
+    assert prims["/World"]["kind"] == "assembly"
+    assert prims["/World/Workshop"]["kind"] == "group" and prims["/World/Structure"]["kind"] == "group"
+    models = {p for p, e in prims.items() if e.get("kind") == "component"}
+    assert models == {*PATHS.values(), "/World/Scan"}
+    for m in meshes:
+        xf = stage.GetPrimAtPath(PATHS[m.name])
+        assert xf.GetTypeName() == "Xform"
+        geom = prims[f"{PATHS[m.name]}/Geom"]
+        assert geom["type"] == "Mesh"
+        assert (geom["points"], geom["faces"]) == (len(m.vertices), len(m.faces))
+        assert geom["normals"] == (m.vertex_normals is not None)
+        assert geom["displayColor"] == (m.vertex_colors is not None)
+        np.testing.assert_allclose(np.array(geom["extent"]), [m.vertices.min(0), m.vertices.max(0)])
+        data = xf.GetCustomData()["dtpipe"]
+        assert data["name"] == m.name and data["class"] == m.meta["class"]
+        assert xf.GetDisplayName() == (m.name if xf.GetName() != m.name else "")
+    press = stage.GetPrimAtPath(PATHS["Press 01"]).GetCustomData()["dtpipe"]
+    assert press["source"] == "scans/a.ply"
+    np.testing.assert_allclose(np.array(press["bbox"]), [[-0.5, -0.4, 0], [0.5, 0.4, 1.8]])
+    scan = prims["/World/Scan/Points"]
+    assert scan["type"] == "Points" and scan["points"] == len(cloud) and scan["displayColor"]
+    (width,) = UsdGeom.Points(stage.GetPrimAtPath("/World/Scan/Points")).GetWidthsAttr().Get()
+    assert 0 < width < 1
+    lo, hi = np.array(scan["extent"])
+    np.testing.assert_allclose([lo, hi], [cloud.points.min(0) - width / 2, cloud.points.max(0) + width / 2])
+    assert stage.GetPrimAtPath("/World/Scan").GetDisplayName() == ""
+
+
+@pytest.mark.parametrize("fmt", usd.FORMATS)
+def test_usd_layer_data_holds_provenance_and_the_origin(tmp_path, fmt):
+    stage, _, _ = export_usd(tmp_path, fmt)
+    info = stage.GetRootLayer().customLayerData["dtpipe"]
+    assert info["runId"] == PROVENANCE["run_id"] and info["configHash"] == PROVENANCE["key"]
+    assert info["pipeline"] == "workshop" and info["dtpipeVersion"] == "0.1.0"
+    assert list(info["sources"]) == [f"scans/a.ply {'a' * 64}", f"scans/b.e57 {'b' * 64}"]
+    assert tuple(info["origin"]) == tuple(ORIGIN) and info["originApplied"] is True
+
+
+@pytest.mark.parametrize("fmt", usd.FORMATS)
+def test_usd_world_positions_are_pose_times_vertex_plus_the_origin(tmp_path, fmt):
+    from pxr import Usd, UsdGeom
+
+    stage, meshes, cloud = export_usd(tmp_path, fmt)
+    cache = UsdGeom.XformCache(Usd.TimeCode.Default())
+    for m in meshes:
+        prim = stage.GetPrimAtPath(f"{PATHS[m.name]}/Geom")
+        world = np.array(cache.GetLocalToWorldTransform(prim))  # row-vector convention
+        pts = np.array(UsdGeom.Mesh(prim).GetPointsAttr().Get(), np.float64)
+        got = np.c_[pts, np.ones(len(pts))] @ world
+        want = pts @ m.pose[:3, :3].T + m.pose[:3, 3] + m.origin
+        np.testing.assert_allclose(got[:, :3], want, rtol=0, atol=1e-6)
+    scan = np.array(cache.GetLocalToWorldTransform(stage.GetPrimAtPath("/World/Scan/Points")))
+    np.testing.assert_allclose(scan[3, :3], ORIGIN, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("fmt", usd.FORMATS)
+def test_usd_passes_every_registered_validator(tmp_path, fmt):
+    from pxr import UsdValidation
+
+    assert len(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()) >= 20
+    stage, _, _ = export_usd(tmp_path, fmt)
+    found = usd.validate(stage)
+    assert [e for e in found if e[0] == "Error"] == []
+    assert found == []  # no warnings either, today
+
+
+def test_usd_validation_does_catch_a_broken_stage():
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.Mesh.Define(stage, "/World")  # no upAxis, metersPerUnit or defaultPrim
+    names = {name for _, name, _ in usd.validate(stage)}
+    assert "usdGeomValidators:StageMetadataChecker" in names
+
+
+def test_usd_outside_a_run_has_no_provenance_and_origin_can_stay_out():
+    from pxr import UsdGeom
+
+    meshes, cloud = scene()
+    files = call("export", meshes, cloud, formats=["usda"], restore_origin=False, usd_points=False)
+    with usd.opened(files.files["twin.usda"], "usda") as stage:
+        info = stage.GetRootLayer().customLayerData["dtpipe"]
+        assert set(info) == {"units", "origin", "originApplied"} and info["originApplied"] is False
+        assert UsdGeom.Xformable(stage.GetPrimAtPath("/World")).GetOrderedXformOps() == []
+        assert not stage.GetPrimAtPath("/World/Scan")
+        assert usd.validate(stage) == []
+
+
+def test_usd_without_structure_or_cloud_has_only_the_workshop():
+    meshes, _ = scene()
+    objects = Collection.of([m for m in meshes if m.meta.get("kind") != "structure"], Mesh)
+    files = call("export", objects, formats=["usdc"])
+    with usd.opened(files.files["twin.usdc"], "usdc") as stage:
+        prims = usd.summary(stage)["prims"]
+        assert "/World/Structure" not in prims and "/World/Scan" not in prims
+        assert usd.validate(stage) == []
+
+
+def test_usdz_is_a_package_with_one_usdc_inside():
+    import zipfile
+
+    meshes, _ = scene()
+    data = call("export", meshes, formats=["usdz"], name="site").files["site.usdz"]
+    with zipfile.ZipFile(io.BytesIO(data)) as z:
+        assert z.namelist() == ["site.usdc"]
+        assert z.getinfo("site.usdc").compress_type == zipfile.ZIP_STORED
+
+
+def test_identifiers_are_valid_and_unique():
+    from pxr import Sdf
+
+    names = ["Press 01", "Press_01", "3d-printer", "", "Ölpumpe", "ok"]
+    ids = usd.unique_identifiers(names)
+    assert ids == ["Press_01", "Press_01_2", "_3d_printer", "_", "_lpumpe", "ok"]
+    assert all(Sdf.Path.IsValidIdentifier(i) for i in ids)
+
+
+def test_point_spacing_of_a_sampled_plane():
+    rng = np.random.default_rng(1)
+    for n in (1000, 100_000):
+        plane = np.c_[rng.uniform(0, 10, (n, 2)), np.zeros(n)]
+        assert usd.point_spacing(plane) == pytest.approx(np.sqrt(100 / n), rel=0.1)
+    assert usd.point_spacing(np.zeros((5, 3))) == 0.01
+
+
+def test_default_formats_are_glb_and_usdc():
+    meshes, cloud = scene()
+    assert sorted(call("export", meshes, cloud).files) == ["twin.glb", "twin.usdc", "twin_cloud.ply"]
+
+
+def test_glb_reopens_in_trimesh_with_one_node_per_mesh():
+    import trimesh
+
+    meshes, _ = scene()
+    files = call("export", meshes, formats=["glb"])
+    loaded = trimesh.load(io.BytesIO(files.files["twin.glb"]), file_type="glb")
+    assert sorted(loaded.geometry) == sorted(m.name for m in meshes)
+    assert set(meshes.names) <= set(loaded.graph.nodes_geometry)
+    for m in meshes:
+        assert len(loaded.geometry[m.name].faces) == len(m.faces)
+        assert len(loaded.geometry[m.name].vertices) == len(m.vertices)
+
+
+def test_export_rejects_an_empty_collection_and_unknown_formats():
+    with pytest.raises(BadInput, match="nothing to export"):
+        call("export", Collection.of([], Mesh), formats=["usdc"])
+    with pytest.raises(ConfigError, match="formats"):
+        validated(registry.get("export").config, {"formats": ["fbx"]})
