@@ -2,8 +2,10 @@
 
 For each size, a synthetic workshop is scanned by the virtual TLS from enough stations to give about
 that many points, written as PCD files with their station poses, and run through one pipeline in
-which every stage reads the full merged scan (downsample, denoise, segment and mesh all take the
-registered cloud), so each stage's figures are for a scan of that size. Per stage it reports the
+which every stage reads the full merged scan (downsample and denoise take the
+registered cloud; segment and mesh take the denoised one, which keeps ~99 % of it but not the stray
+returns that would stretch Poisson's octree over the whole field of view), so each stage's figures
+are for a scan of that size. Per stage it reports the
 seconds and peak resident memory measured by dtpipe (summary.json), and the same library calls in a
 bare script on the same cloud, in this process, and their ratio.
 
@@ -39,9 +41,9 @@ stages:
     radius: {radius}
     min_neighbors: 6
   - type: segment
-    inputs: [register]
+    inputs: [denoise]
   - type: mesh
-    inputs: [register]
+    inputs: [denoise]
     depth: 9
     normal_radius: {normal_radius}
   - type: decimate
@@ -98,7 +100,7 @@ def bare(folder: Path, summary: dict) -> dict[str, float]:
     out["downsample"] = time.perf_counter() - t
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
     t = time.perf_counter()
-    pc.remove_radius_outlier(nb_points=6, radius=params["denoise"]["radius"])
+    pc, _ = pc.remove_radius_outlier(nb_points=6, radius=params["denoise"]["radius"])
     out["denoise"] = time.perf_counter() - t
     t = time.perf_counter()  # segment: planes on a 5 cm grid, then DBSCAN on what is left
     grid = pc.voxel_down_sample(0.05)
@@ -115,7 +117,11 @@ def bare(folder: Path, summary: dict) -> dict[str, float]:
     )
     pcn.orient_normals_towards_camera_location([0.0, 0.0, 1.5])  # one station; dtpipe orients per station
     mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcn, depth=9, n_threads=1)
-    mesh.remove_vertices_by_mask(np.asarray(dens) < np.quantile(np.asarray(dens), 0.05))
+    low = np.asarray(dens) < np.quantile(np.asarray(dens), 0.05)
+    spacing = np.median(np.asarray(pcn.compute_nearest_neighbor_distance()))
+    far = np.asarray(o3d.geometry.PointCloud(mesh.vertices).compute_point_cloud_distance(pcn)) > 3 * spacing
+    mesh.remove_vertices_by_mask(low | far)
+    mesh.compute_vertex_normals()
     out["mesh"] = time.perf_counter() - t
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
     t = time.perf_counter()

@@ -12,7 +12,8 @@ This is the one module that knows topics:
 and the metadata records:
 
     dtpipe         run id, pipeline, dtpipe and library versions, config hash, resolved config (YAML)
-    stage/<tag>    type, status (run or cached), reason, key, seconds, counts, recorded/total points
+    stage/<tag>    type, status (run or cached), reason, key, seconds, counts, recorded/total points,
+                   and the output's meta as JSON (registration's per-pair fitness and RMSE, poses)
     summary        the run's status and totals
 
 A cloud with more points than `max_points` is recorded randomly downsampled (seeded, so a rerun
@@ -45,7 +46,7 @@ from dtpipe.io import quaternion_from_pose
 LOG_TOPIC = "/dtpipe/log"
 # Version of what `encode` makes. A payload kept in a cache entry with another version is not
 # replayed: the stage's output is encoded again (so a change here never needs a cache wipe).
-PAYLOAD_FORMAT = 2
+PAYLOAD_FORMAT = 3
 WORLD = "world"
 _LIBS = ("numpy", "open3d", "torch", "usd-core", "kiss-icp", "trimesh", "fast-simplification", "mcap")
 
@@ -211,6 +212,7 @@ class Payload:
     recorded_points: int = 0
     total_points: int = 0
     notes: tuple[str, ...] = ()
+    meta: dict[str, Any] = field(default_factory=dict)  # the artefact's meta (registration's report, ...)
 
     def to_bytes(self) -> bytes:
         head = json.dumps(
@@ -220,6 +222,7 @@ class Payload:
                 "recorded_points": self.recorded_points,
                 "total_points": self.total_points,
                 "notes": list(self.notes),
+                "meta": self.meta,
                 "messages": [[m.topic, m.schema, len(m.data)] for m in self.messages],
             }
         ).encode()
@@ -241,6 +244,7 @@ class Payload:
             head["recorded_points"],
             head["total_points"],
             tuple(head["notes"]),
+            head.get("meta", {}),
         )
 
 
@@ -280,7 +284,8 @@ def encode(art: Artifact, max_points: int) -> Payload:
         notes.append(f"cloud recorded downsampled, {recorded:,} of {total:,} points")
     if isinstance(art, Files):
         notes += [f"wrote {name} ({len(data):,} bytes)" for name, data in sorted(art.files.items())]
-    return Payload(tuple(msgs), max_points, recorded, total, tuple(notes))
+    meta = dict(art.meta) if isinstance(art, PointCloud | Mesh) and art.meta else {}
+    return Payload(tuple(msgs), max_points, recorded, total, tuple(notes), meta)
 
 
 def _message_class(schema: str):
@@ -381,6 +386,8 @@ class Recorder:
             "total_points": str(payload.total_points),
             "downsampled": "true" if payload.total_points > payload.recorded_points else "false",
         }
+        if payload.meta:  # what the stage reports about its output, e.g. registration's pairs and poses
+            meta["meta"] = json.dumps(payload.meta)
         self._writer.add_metadata(f"stage/{tag}", meta)
 
     def finish(self, results: list[Any], summary: dict[str, Any]) -> None:

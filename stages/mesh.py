@@ -21,7 +21,7 @@ from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig
 from dtpipe.stages import _o3d
 
-VERSION = 1
+VERSION = 2
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = Mesh
 
@@ -43,7 +43,7 @@ class Config(StageConfig):
     max_distance: float | None = Field(
         None,
         gt=0,
-        description="Drop vertices farther than this from the data, metres (default: 3x the median point spacing).",
+        description="Drop vertices farther than this from the data, metres (default: 3 point spacings, at least 1.5 octree cells).",
     )
     min_points: int = Field(100, ge=4, description="Fail on clouds with fewer points than this.")
     threads: int = Field(
@@ -105,8 +105,12 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
         if config.density_trim > 0
         else np.zeros(len(density), bool)
     )
-    spacing = np.asarray(pc.compute_nearest_neighbor_distance())
-    limit = config.max_distance if config.max_distance is not None else 3.0 * float(np.median(spacing))
+    if config.max_distance is not None:
+        limit = config.max_distance
+    else:  # what sampling and the octree allow: 3 point spacings, but never under 1.5 Poisson cells
+        spacing = float(np.median(np.asarray(pc.compute_nearest_neighbor_distance())))
+        cell = 1.1 * float(np.ptp(pts, axis=0).max()) / 2**config.depth  # Poisson's cube: scale 1.1
+        limit = max(3.0 * spacing, 1.5 * cell)
     verts = o3d.geometry.PointCloud(mesh.vertices)
     far = np.asarray(verts.compute_point_cloud_distance(pc)) > limit
     mesh.remove_vertices_by_mask(drop | far)

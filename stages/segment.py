@@ -29,7 +29,7 @@ from dtpipe.stage import In, StageConfig
 from dtpipe.stages import _o3d
 from dtpipe.stages._grid import voxel_index
 
-VERSION = 1
+VERSION = 2
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = Collection[PointCloud]
 
@@ -141,15 +141,22 @@ def _convex_hull(p: np.ndarray) -> np.ndarray:
     return np.array(half(pts) + half(pts[::-1]))
 
 
-def _structure_role(cloud: np.ndarray, inlier: np.ndarray, plane: np.ndarray, config: Config) -> str | None:
-    """'floor', 'ceiling', 'wall' if the plane bounds the room, else None (equipment)."""
+def _structure_role(
+    cloud: np.ndarray, inlier: np.ndarray, plane: np.ndarray, config: Config, weight: np.ndarray | None = None
+) -> str | None:
+    """'floor', 'ceiling', 'wall' if the plane bounds the room, else None (equipment).
+
+    cloud : (n, 3); inlier : (n,) bool, the plane's points; weight : (n,) points each row stands for
+    (voxel counts: an isolated stray return then weighs one point, not one voxel)
+    """
     n, d = plane[:3] / np.linalg.norm(plane[:3]), plane[3] / np.linalg.norm(plane[:3])
     tilt = np.degrees(np.arccos(min(1.0, abs(n[2]))))
     rest = cloud[~inlier]
+    w = np.ones(len(cloud)) if weight is None else weight.astype(np.float64)
     if len(rest) == 0:
         return None
     side = rest @ n + d
-    above = float(np.mean(side > 0))
+    above = float(np.average(side > 0, weights=w[~inlier]))
     one_side = max(above, 1 - above)
     if one_side < config.bound_fraction:
         return None
@@ -201,7 +208,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
         near = remaining & (np.abs(grid @ plane[:3] + plane[3]) <= config.plane_distance)
         if weight[near].sum() < config.min_plane_points:
             break
-        role = _structure_role(grid, near, plane, config)  # judged against the whole scene
+        role = _structure_role(grid, near, plane, config, weight)  # judged against the whole scene
         if role is None:  # the biggest plane left is part of the equipment: stop looking
             break
         counts[role] += 1
@@ -230,7 +237,8 @@ def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
     for k, members in enumerate(big):
         owner[members] = k
     point_owner = owner[inverse]
-    order = np.argsort(point_owner, kind="stable")
+    # A stable sort of small integers is a radix sort in numpy: linear in the number of points.
+    order = np.argsort(point_owner.astype(np.int16 if len(big) < 2**15 - 1 else np.int64), kind="stable")
     edges = np.searchsorted(point_owner[order], np.arange(len(big) + 1))
     clusters = [order[edges[k] : edges[k + 1]] for k in range(len(big))]
     kept = sorted((c for c in clusters if len(c) >= config.min_object_points), key=lambda c: (-len(c), c[0]))

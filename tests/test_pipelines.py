@@ -114,3 +114,16 @@ def test_scan_to_mesh_pipeline_makes_one_scene_mesh(site):
     s = json.loads((out / "summary.json").read_text())
     assert next(x for x in s["stages"] if x["tag"] == "decimate")["counts"]["triangles"] > 5000
     assert {"twin.glb", "twin.obj", "twin.ply", "twin_cloud.ply"} <= {o["path"] for o in s["outputs"]}
+
+
+def test_the_record_holds_registrations_report(site):
+    from mcap.reader import make_reader
+
+    root, _, _ = site
+    out = root / "registered"
+    if not (out / "run.mcap").exists():
+        dtpipe("run", str(REPO / "pipelines" / "register-only.yaml"), "--input", "scans/*.pcd", "--output", str(out), cwd=root)
+    with open(out / "run.mcap", "rb") as f:
+        meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    report = json.loads(meta["stage/register"]["meta"])["registration"]
+    assert sorted(report["poses"]) == ["st0", "st1", "st2"] and report["method"] == "icp"
