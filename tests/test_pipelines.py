@@ -34,11 +34,28 @@ def site(tmp_path_factory):
     return root, scene, poses
 
 
-def dtpipe(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    env = {**os.environ, "DTPIPE_CACHE": str(cwd / "cache")}
-    return subprocess.run(
-        [sys.executable, "-m", "dtpipe", *args], capture_output=True, text=True, env=env, cwd=cwd, timeout=600
+def run_pipeline(name: str, root: Path, out: Path, *extra: str) -> dict:
+    """`dtpipe run pipelines/<name>.yaml` on the site's scans; returns its summary.json."""
+    env = {**os.environ, "DTPIPE_CACHE": str(root / "cache")}
+    args = [
+        "run",
+        str(REPO / "pipelines" / f"{name}.yaml"),
+        "--input",
+        "scans/*.pcd",
+        "--output",
+        str(out),
+        *extra,
+    ]
+    r = subprocess.run(
+        [sys.executable, "-m", "dtpipe", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=root,
+        timeout=600,
     )
+    assert r.returncode == 0, r.stderr
+    return json.loads((out / "summary.json").read_text())
 
 
 def test_workshop_pipeline_segments_meshes_and_exports_valid_usd_and_glb(site):
@@ -49,17 +66,7 @@ def test_workshop_pipeline_segments_meshes_and_exports_valid_usd_and_glb(site):
 
     root, scene, _ = site
     out = root / "workshop"
-    r = dtpipe(
-        "run",
-        str(REPO / "pipelines" / "workshop.yaml"),
-        "--input",
-        "scans/*.pcd",
-        "--output",
-        str(out),
-        cwd=root,
-    )
-    assert r.returncode == 0, r.stderr
-    s = json.loads((out / "summary.json").read_text())
+    s = run_pipeline("workshop", root, out)
     assert [x["status"] for x in s["stages"]] == ["run"] * 8
     seg = next(x for x in s["stages"] if x["tag"] == "segment")
     mesh = next(x for x in s["stages"] if x["tag"] == "decimate")
@@ -86,16 +93,7 @@ def test_workshop_pipeline_segments_meshes_and_exports_valid_usd_and_glb(site):
 def test_register_only_pipeline_writes_the_cloud_and_the_station_poses(site):
     root, _, poses = site
     out = root / "registered"
-    r = dtpipe(
-        "run",
-        str(REPO / "pipelines" / "register-only.yaml"),
-        "--input",
-        "scans/*.pcd",
-        "--output",
-        str(out),
-        cwd=root,
-    )
-    assert r.returncode == 0, r.stderr
+    run_pipeline("register-only", root, out)
     assert (out / "registered_cloud.ply").stat().st_size > 0
     doc = json.loads((out / "registered_poses.json").read_text())
     for i, truth in enumerate(poses):
@@ -106,12 +104,7 @@ def test_register_only_pipeline_writes_the_cloud_and_the_station_poses(site):
 def test_scan_to_mesh_pipeline_makes_one_scene_mesh(site):
     root, _, _ = site
     out = root / "scene"
-    r = dtpipe(
-        "run", str(REPO / "pipelines" / "scan-to-mesh.yaml"), "--input", "scans/*.pcd", "--output", str(out),
-        "--set", "mesh.depth=8", cwd=root,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    s = json.loads((out / "summary.json").read_text())
+    s = run_pipeline("scan-to-mesh", root, out, "--set", "mesh.depth=8")
     assert next(x for x in s["stages"] if x["tag"] == "decimate")["counts"]["triangles"] > 5000
     assert {"twin.glb", "twin.obj", "twin.ply", "twin_cloud.ply"} <= {o["path"] for o in s["outputs"]}
 
@@ -121,8 +114,8 @@ def test_the_record_holds_registrations_report(site):
 
     root, _, _ = site
     out = root / "registered"
-    if not (out / "run.mcap").exists():
-        dtpipe("run", str(REPO / "pipelines" / "register-only.yaml"), "--input", "scans/*.pcd", "--output", str(out), cwd=root)
+    if not (out / "run.mcap").exists():  # when this test runs alone
+        run_pipeline("register-only", root, out)
     with open(out / "run.mcap", "rb") as f:
         meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
     report = json.loads(meta["stage/register"]["meta"])["registration"]
