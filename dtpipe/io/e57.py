@@ -2,11 +2,14 @@
 
 Reading returns every scan in data3D. Writing uses libE57 directly rather than
 `pye57.E57.write_scan_raw`, which stores coordinates as float32 (0.5 m steps at y ~ 5.7e6): here
-coordinates are float64, so georeferenced scans survive.
+coordinates are float64, so georeferenced scans survive. The file's and the scans' GUIDs are
+name-based UUIDs (RFC 4122 version 5) of the content, not random ones, so writing the same scan
+twice gives the same bytes.
 """
 
 from __future__ import annotations
 
+import hashlib
 import uuid
 from pathlib import Path
 
@@ -73,8 +76,41 @@ def write_e57(path: Path, scan: RawScan, name: str | None = None) -> None:
         index = np.arange(len(pts), dtype=np.int64)
         fields["rowIndex"], fields["columnIndex"] = index // scan.grid[1], index % scan.grid[1]
     q, t = quaternion_from_pose(scan.pose)
-    with pye57.E57(str(path), mode="w") as e57:
-        append_scan(e57, fields, name=name or scan.name, rotation=q, translation=t)
+    name = name or scan.name
+    digest = hashlib.sha256(name.encode() + np.asarray(q).tobytes() + np.asarray(t).tobytes())
+    for key, values in fields.items():
+        digest.update(key.encode() + np.ascontiguousarray(values).tobytes())
+    guid = uuid.uuid5(_NAMESPACE, digest.hexdigest())
+    with _writer(pye57)(str(path), guid) as e57:
+        append_scan(e57, fields, name=name, rotation=q, translation=t)
+
+
+_NAMESPACE = uuid.UUID("5f1d9a53-3f6e-4c1b-9a59-1d0c2f3e57e5")  # dtpipe's, for content-derived GUIDs
+
+
+def _writer(pye57):
+    """`pye57.E57` opened for writing with the file GUID given instead of a random one."""
+
+    class Writer(pye57.E57):
+        def __init__(self, path: str, guid: uuid.UUID) -> None:
+            self._guid = guid
+            super().__init__(path, mode="w")  # calls write_default_header
+
+        def write_default_header(self) -> None:
+            libe57 = pye57.libe57
+            imf, root = self.image_file, self.image_file.root()
+            imf.extensionsAdd("", libe57.E57_V1_0_URI)
+            root.set("formatName", libe57.StringNode(imf, "ASTM E57 3D Imaging Data File"))
+            root.set("guid", libe57.StringNode(imf, f"{{{self._guid}}}"))
+            root.set("versionMajor", libe57.IntegerNode(imf, libe57.E57_FORMAT_MAJOR))
+            root.set("versionMinor", libe57.IntegerNode(imf, libe57.E57_FORMAT_MINOR))
+            root.set("e57LibraryVersion", libe57.StringNode(imf, libe57.E57_LIBRARY_ID))
+            root.set("coordinateMetadata", libe57.StringNode(imf, ""))
+            root.set("creationDateTime", _struct(imf, libe57, dateTimeValue=0.0, isAtomicClockReferenced=0))
+            root.set("data3D", libe57.VectorNode(imf, True))
+            root.set("images2D", libe57.VectorNode(imf, True))
+
+    return Writer
 
 
 def append_scan(e57, fields: dict[str, np.ndarray], name: str, rotation, translation) -> None:
@@ -82,12 +118,14 @@ def append_scan(e57, fields: dict[str, np.ndarray], name: str, rotation, transla
 
     fields : {E57 point field name: (n,) array}; float64 -> double, float32 -> single precision,
       integers -> IntegerNode bounded by the data. rotation : (4,) quaternion w x y z; translation (3,).
+    The scan's GUID is derived from the file's and the scan's position in it.
     """
     libe57 = require("pye57.libe57", "pye57")
 
     imf = e57.image_file
     node = libe57.StructureNode(imf)
-    node.set("guid", libe57.StringNode(imf, f"{{{uuid.uuid4()}}}"))
+    file_guid = uuid.UUID(imf.root()["guid"].value().strip("{}"))
+    node.set("guid", libe57.StringNode(imf, f"{{{uuid.uuid5(file_guid, str(len(e57.data3d)))}}}"))
     node.set("name", libe57.StringNode(imf, name))
     node.set(
         "pose",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+from datetime import date
 from pathlib import Path
 
 import numpy as np
@@ -44,13 +45,14 @@ def read_las(path: Path) -> RawScan:
     )
 
 
-def write_las(path: Path, scan: RawScan) -> None:
+def write_las(path: Path, scan: RawScan, created: date | None = None) -> None:
     """Write LAS 1.2 (LAZ when the suffix is .laz), point format 2 with RGB or 0 without.
 
     Coordinates are stored at 0.1 mm (coarser only when the extent exceeds what int32 can hold),
     offset at the floor of the minimum. Non-finite points are dropped: LAS cannot store NaN.
     Intensity is rounded and clipped to uint16; intensities normalised to 0..1 (as in E57) are
-    first scaled to 0..65535, as the LAS specification asks.
+    first scaled to 0..65535, as the LAS specification asks. `created` is the header's creation
+    date (default today); pass a fixed one for reproducible bytes.
     """
     laspy = require("laspy", "'laspy[lazrs]'")
 
@@ -63,6 +65,7 @@ def write_las(path: Path, scan: RawScan) -> None:
     while extent / scale > 2**31 - 2:
         scale *= 10
     header.offsets, header.scales = lo, np.full(3, scale)
+    header.creation_date = created or date.today()
     las = laspy.LasData(header)
     las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
     if scan.intensity is not None:
