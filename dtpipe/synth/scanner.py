@@ -18,6 +18,9 @@ Speed: one `cast_rays` call per 2 M rays. The default 0.25 degree grid is 1440 x
 on a 2-core CPU a 5-object workshop scans in ~0.25-0.35 s end to end (2.3-3.6 M rays/s; the
 cast itself is ~40 ms, the rest is numpy noise modelling). `test_scan_speed_and_outputs_are_finite`
 in tests/test_synth.py prints the figure for the machine it runs on.
+
+The ray cast (`_Caster`: world-frame rays against one RaycastingScene) and the noise model on a
+(rows, cols) ray grid (`_returns`, `_outliers`) are shared with the moving LiDAR in `lidar`.
 """
 
 from __future__ import annotations
@@ -87,15 +90,19 @@ class Noise:
 
 @dataclass(frozen=True, eq=False)
 class Scan:
-    """One station's points.
+    """One station's (or one mobile frame's) points.
 
     points : (n, 3) float64 in the sensor frame (``pose @ [p, 1]`` is the world position), in
-        scan-grid order (elevation-major), injected outliers last
+        scan-grid order (elevation-major), injected outliers last. For a `lidar.sweep` frame
+        each point is in the sensor frame at its own firing time (see `time`), as a raw
+        LiDAR frame is, so ``pose @ [p, 1]`` is only exact for a sensor that stood still
     intensity : (n,) float32 in 0..1, or None when `Noise.intensity` is off
-    pose : (4, 4) float64 sensor -> world
+    pose : (4, 4) float64 sensor -> world (a mobile frame's: at the frame's start)
     object_index : (n,) int32 index into `scene.objects`; -1 structure (floor, walls),
         -2 injected outlier, -3 mixed pixel
     rays : number of rays cast
+    time : (n,) float64 seconds since the start of the sweep at which each point was measured,
+        or None for a static TLS scan
     """
 
     points: np.ndarray
@@ -103,6 +110,16 @@ class Scan:
     pose: np.ndarray
     object_index: np.ndarray
     rays: int
+    time: np.ndarray | None = None
+
+
+def directions(el: np.ndarray, az: np.ndarray) -> np.ndarray:
+    """Unit ray directions (n_el, n_az, 3) float64 for elevations and azimuths in radians:
+    azimuth 0 along +x, pi/2 along +y, elevation up from the xy plane."""
+    ce = np.cos(el)[:, None]
+    return np.stack(
+        [ce * np.cos(az), ce * np.sin(az), np.broadcast_to(np.sin(el)[:, None], (len(el), len(az)))], -1
+    )
 
 
 def _edges(t: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -115,55 +132,90 @@ def _edges(t: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarra
     return a[keep], b[keep]
 
 
-def scan(scene: Scene, pose: np.ndarray, tls: TLS = TLS(), noise: Noise = Noise(), seed: int = 0) -> Scan:
-    """Scan `scene` from a station at `pose` (4, 4) sensor -> world. Deterministic in `seed`."""
-    import open3d as o3d
+class _Caster:
+    """The scene's meshes in one world-frame RaycastingScene, with per-geometry labels and
+    reflectivities; built once and cast many times."""
 
-    pose = np.asarray(pose, np.float64)
-    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
-        raise ValueError(f"pose must be a finite (4, 4) sensor->world matrix, got shape {pose.shape}")
-    meshes = [*scene.objects, *scene.structure]
-    if not meshes:
-        raise ValueError("scene has no objects and no structure: nothing to scan")
-    rng = np.random.default_rng(seed)
+    def __init__(self, scene: Scene):
+        import open3d as o3d
 
-    # Cast in the sensor frame: rays start at the origin and hits are t * direction.
-    world_to_sensor = np.linalg.inv(pose)
-    rc = o3d.t.geometry.RaycastingScene()
-    labels = np.empty(len(meshes), np.int32)
-    for i, m in enumerate(meshes):
-        v = m.vertices @ world_to_sensor[:3, :3].T + world_to_sensor[:3, 3]
-        gid = rc.add_triangles(
-            o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(m.faces.astype(np.uint32))
-        )
-        labels[gid] = i if i < len(scene.objects) else STRUCTURE
+        meshes = [*scene.objects, *scene.structure]
+        if not meshes:
+            raise ValueError("scene has no objects and no structure: nothing to scan")
+        self._o3d = o3d
+        self.rc = o3d.t.geometry.RaycastingScene()
+        self.labels = np.empty(len(meshes), np.int32)
+        self.refl = np.empty(len(meshes), np.float64)
+        for i, m in enumerate(meshes):
+            gid = self.rc.add_triangles(
+                o3d.core.Tensor(np.asarray(m.vertices, np.float32)),
+                o3d.core.Tensor(np.asarray(m.faces, np.uint32)),
+            )
+            self.labels[gid] = i if i < len(scene.objects) else STRUCTURE
+            self.refl[gid] = m.reflectivity
 
-    el, az = tls.grid()
-    ce = np.cos(el)[:, None]
-    d = np.stack(
-        [ce * np.cos(az), ce * np.sin(az), np.broadcast_to(np.sin(el)[:, None], (len(el), len(az)))], -1
-    )
-    shape, n = d.shape[:2], d.shape[0] * d.shape[1]
-    rays = np.concatenate([np.zeros((n, 3), np.float32), d.reshape(n, 3).astype(np.float32)], 1)
-    t = np.empty(n, np.float32)
-    gid = np.empty(n, np.uint32)
-    nrm = np.empty((n, 3), np.float32)
-    for s in range(0, n, _CHUNK):
-        hit = rc.cast_rays(o3d.core.Tensor(rays[s : s + _CHUNK]))
-        t[s : s + _CHUNK] = hit["t_hit"].numpy()
-        gid[s : s + _CHUNK] = hit["geometry_ids"].numpy()
-        nrm[s : s + _CHUNK] = hit["primitive_normals"].numpy()
+    def cast(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World-frame rays, origins (n, 3) or (3,) and unit directions (n, 3) -> hit distance t
+        (n,) float32 (inf for a miss), geometry id (n,) uint32 and unit normal (n, 3) float32."""
+        rays = np.empty((len(dirs), 6), np.float32)
+        rays[:, :3] = origins
+        rays[:, 3:] = dirs
+        return self.cast_rays(rays)
 
+    def cast_rays(self, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`cast` for rays (n, 6) float32 C-contiguous, origin then direction."""
+        o3d = self._o3d
+        n = len(rays)
+        t = np.empty(n, np.float32)
+        gid = np.empty(n, np.uint32)
+        nrm = np.empty((n, 3), np.float32)
+        for s in range(0, n, _CHUNK):
+            hit = self.rc.cast_rays(o3d.core.Tensor.from_numpy(rays[s : s + _CHUNK]))
+            t[s : s + _CHUNK] = hit["t_hit"].numpy()
+            gid[s : s + _CHUNK] = hit["geometry_ids"].numpy()
+            nrm[s : s + _CHUNK] = hit["primitive_normals"].numpy()
+        return t, gid, nrm
+
+
+@dataclass(frozen=True, eq=False)
+class _Returns:
+    """What the rays of one scan grid return: `keep` (n,) bool rays giving a point, `r` (n,) its
+    noisy range along the ray, `intensity` (n,), `label` (n,) int32, `r_max` the farthest valid
+    hit (None when nothing was hit)."""
+
+    keep: np.ndarray
+    r: np.ndarray
+    intensity: np.ndarray
+    label: np.ndarray
+    r_max: float | None
+
+
+def _returns(
+    hits: tuple[np.ndarray, np.ndarray, np.ndarray],
+    d: np.ndarray,
+    shape: tuple[int, int],
+    caster: _Caster,
+    noise: Noise,
+    rng: np.random.Generator,
+    min_range: float,
+    max_range: float,
+    origins: np.ndarray | None = None,
+) -> _Returns:
+    """Steps 1-4 and 6 of the noise model for the rays of a (rows, cols) grid, row-major, azimuth
+    wrapping along cols. `hits` from `_Caster.cast`; `d` (n, 3) float64 unit directions and
+    `origins` (n, 3) (None: one common origin) in the frame of the hits' normals."""
+    t, gid, nrm = hits
+    n = t.size
     # Fixed-size random draws in a fixed order, so results do not depend on which rays hit.
     eps_range = rng.standard_normal(n)
     u_drop, u_mix, u_where = rng.random(n), rng.random(n), rng.random(n)
     eps_int = rng.standard_normal(n)
 
     t = t.astype(np.float64)
-    d = d.reshape(n, 3)
-    valid = np.isfinite(t) & (t >= tls.min_range) & (t <= tls.max_range)
+    valid = np.isfinite(t) & (t >= min_range) & (t <= max_range)
     t = np.where(valid, t, np.nan)
-    cos_nd = np.einsum("ij,ij->i", nrm.astype(np.float64), d)  # signed: normals may face either way
+    nrm = nrm.astype(np.float64)
+    cos_nd = np.einsum("ij,ij->i", nrm, d)  # signed: normals may face either way
     cos_i = np.abs(cos_nd)
 
     # 2. grazing dropout
@@ -173,9 +225,9 @@ def scan(scene: Scene, pose: np.ndarray, tls: TLS = TLS(), noise: Noise = Noise(
         p_drop = np.clip((inc - noise.grazing_onset_deg) / span, 0, 1)
         valid &= (inc < noise.grazing_dropout_deg) & (u_drop >= p_drop)
 
-    label = np.where(valid, labels[np.minimum(gid, len(labels) - 1)], STRUCTURE).astype(np.int32)
-    refl = np.array([m.reflectivity for m in meshes])[np.minimum(gid, len(meshes) - 1)]
-    intensity = refl * cos_i * np.exp(-np.nan_to_num(t) / INTENSITY_RANGE) * (1 + 0.02 * eps_int)
+    g = np.minimum(gid, len(caster.labels) - 1)
+    label = np.where(valid, caster.labels[g], STRUCTURE).astype(np.int32)
+    intensity = caster.refl[g] * cos_i * np.exp(-np.nan_to_num(t) / INTENSITY_RANGE) * (1 + 0.02 * eps_int)
 
     # 3. mixed pixels: grid neighbours (a, b) whose depths jump, the farther hit lying behind the
     # plane of the nearer one (a silhouette, not a slanted surface); both rays straddle the edge.
@@ -185,8 +237,11 @@ def scan(scene: Scene, pose: np.ndarray, tls: TLS = TLS(), noise: Noise = Noise(
         near = np.where(t[a] <= t[b], a, b)
         far = a + b - near
         jump = t[far] - t[near]
-        with np.errstate(divide="ignore", invalid="ignore"):  # far ray meets the near plane at pred
-            pred = t[near] * cos_nd[near] / np.einsum("ij,ij->i", nrm[near].astype(np.float64), d[far])
+        num = t[near] * cos_nd[near]  # the far ray meets the near hit's plane at pred
+        if origins is not None:
+            num = num + np.einsum("ij,ij->i", origins[near] - origins[far], nrm[near])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pred = num / np.einsum("ij,ij->i", nrm[near], d[far])
         tol = 0.02 + 0.01 * t[far]
         disc = (jump > np.maximum(MIXED_MIN_JUMP, tol)) & (~(pred > 0) | (t[far] - pred > tol))
         ray = np.concatenate([a[disc], b[disc]])
@@ -203,27 +258,60 @@ def scan(scene: Scene, pose: np.ndarray, tls: TLS = TLS(), noise: Noise = Noise(
 
     # 4. range noise
     r = r_true + eps_range * (noise.range_sigma + noise.range_sigma_per_m * r_true)
-    keep = valid & (r > 0)
-    points = d[keep] * r[keep, None]
-    inten = intensity[keep]
-    label = label[keep]
+    r_max = float(np.nanmax(t)) if np.any(valid) else None
+    return _Returns(valid & (r > 0), r, intensity, label, r_max)
 
-    # 5. outliers: random directions in the field of view, range uniform up to the farthest hit
-    n_out = int(round(noise.outlier_fraction * len(points)))
-    if n_out:
-        r_max = float(np.nanmax(t)) if np.any(valid) else tls.max_range
-        e = rng.uniform(el[0], el[-1], n_out)
-        a = rng.uniform(0, 2 * np.pi, n_out)
-        ro = rng.uniform(tls.min_range, max(r_max, tls.min_range + 1e-3), n_out)
-        dirs = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], 1)
-        points = np.vstack([points, dirs * ro[:, None]])
-        inten = np.concatenate([inten, rng.uniform(0, 0.3, n_out)])
-        label = np.concatenate([label, np.full(n_out, OUTLIER, np.int32)])
+
+def _outliers(
+    rng: np.random.Generator,
+    n_returns: int,
+    noise: Noise,
+    el_range: tuple[float, float],
+    min_range: float,
+    r_max: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """5. outliers: `noise.outlier_fraction * n_returns` random directions with elevation uniform in
+    `el_range` (radians) and azimuth in 0..2 pi, at a range uniform in min_range..r_max. Returns
+    sensor-frame points (k, 3), their azimuths (k,) and intensities (k,), or None when k is 0."""
+    n_out = int(round(noise.outlier_fraction * n_returns))
+    if not n_out:
+        return None
+    e = rng.uniform(el_range[0], el_range[1], n_out)
+    a = rng.uniform(0, 2 * np.pi, n_out)
+    ro = rng.uniform(min_range, max(r_max, min_range + 1e-3), n_out)
+    dirs = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], 1)
+    return dirs * ro[:, None], a, rng.uniform(0, 0.3, n_out)
+
+
+def scan(scene: Scene, pose: np.ndarray, tls: TLS = TLS(), noise: Noise = Noise(), seed: int = 0) -> Scan:
+    """Scan `scene` from a station at `pose` (4, 4) sensor -> world. Deterministic in `seed`."""
+    pose = np.asarray(pose, np.float64)
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        raise ValueError(f"pose must be a finite (4, 4) sensor->world matrix, got shape {pose.shape}")
+    caster = _Caster(scene)
+    rng = np.random.default_rng(seed)
+
+    el, az = tls.grid()
+    d = directions(el, az)
+    shape = d.shape[:2]
+    d = d.reshape(-1, 3)
+    d_world = d @ pose[:3, :3].T
+    ret = _returns(caster.cast(pose[:3, 3], d_world), d_world, shape, caster, noise, rng,
+                   tls.min_range, tls.max_range)  # fmt: skip
+    keep = ret.keep
+    points, inten, label = d[keep] * ret.r[keep, None], ret.intensity[keep], ret.label[keep]
+
+    r_max = tls.max_range if ret.r_max is None else ret.r_max
+    out = _outliers(rng, len(points), noise, (el[0], el[-1]), tls.min_range, r_max)
+    if out is not None:
+        points = np.vstack([points, out[0]])
+        inten = np.concatenate([inten, out[2]])
+        label = np.concatenate([label, np.full(len(out[0]), OUTLIER, np.int32)])
 
     return Scan(
         points=np.ascontiguousarray(points, np.float64),
         intensity=np.clip(inten, 0, 1).astype(np.float32) if noise.intensity else None,
         pose=pose.copy(),
         object_index=label.astype(np.int32),
-        rays=n,
+        rays=len(d),
     )
