@@ -295,7 +295,7 @@ def scan(scene: Scene, pose: np.ndarray, tls: TLS = TLS(), noise: Noise = Noise(
     d = directions(el, az)
     shape = d.shape[:2]
     d = d.reshape(-1, 3)
-    d_world = d @ pose[:3, :3].T
+    d_world = np.einsum("ij,kj->ik", d, pose[:3, :3])  # not BLAS: its threads stall a busy 2-core CPU
     ret = _returns(caster.cast(pose[:3, 3], d_world), d_world, shape, caster, noise, rng,
                    tls.min_range, tls.max_range)  # fmt: skip
     keep = ret.keep
