@@ -3,6 +3,9 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.dtpipe-setup
 
+# The example workshop: 5 procedural machines in a 10 x 7 m room, 4 TLS stations at 0.6 degrees.
+EXAMPLE_SCENE := --seed 7 --stations 4 --objects 5 --room 10x7 --resolution 0.6
+
 .PHONY: setup demo test test-all bench docs clean
 
 setup: $(STAMP)
@@ -10,8 +13,12 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml scripts/setup.sh
 	VENV=$(VENV) bash scripts/setup.sh
 
-demo: setup
+examples/scans/truth.json: | $(STAMP)
+	$(BIN)/dtpipe synth scene examples/scans $(EXAMPLE_SCENE) --force
+
+demo: setup examples/scans/truth.json
 	$(BIN)/dtpipe run examples/workshop.yaml
+	$(BIN)/dtpipe eval run examples/out --truth examples/scans/truth.json
 
 test: setup
 	$(BIN)/python -m pytest -q
@@ -21,9 +28,10 @@ test-all: setup
 
 bench: setup
 	$(BIN)/python benchmarks/engine.py
+	$(BIN)/python benchmarks/synth.py
 
 docs: setup
 	$(BIN)/dtpipe stages --markdown > docs/pipeline-reference.md
 
 clean:
-	rm -rf examples/out .pytest_cache
+	rm -rf examples/out examples/scans .pytest_cache

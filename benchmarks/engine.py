@@ -32,18 +32,27 @@ def dtpipe(*args: str, env: dict[str, str]) -> float:
     return time.perf_counter() - t
 
 
+def example_scene(folder: Path, env: dict[str, str]) -> None:
+    """`make demo`'s scene (EXAMPLE_SCENE in the Makefile) generated into folder/scans, with the example's pipeline."""
+    import re
+    import shlex
+    import shutil
+
+    args = shlex.split(re.search(r"^EXAMPLE_SCENE := (.+)$", (REPO / "Makefile").read_text(), re.M).group(1))
+    subprocess.run([sys.executable, "-m", "dtpipe", "synth", "scene", str(folder / "scans"), *args], check=True,
+                   env=env, stdout=subprocess.DEVNULL)  # fmt: skip
+    shutil.copy(REPO / "examples/workshop.yaml", folder / "workshop.yaml")
+
+
 def example(repeat: int) -> None:
     cold, warm = [], []
     for _ in range(repeat):
         with tempfile.TemporaryDirectory() as tmp:
             env = {**os.environ, "DTPIPE_CACHE": f"{tmp}/cache"}
-            cold.append(
-                dtpipe("run", str(REPO / "examples/workshop.yaml"), "--output", f"{tmp}/out", env=env)
-            )
+            example_scene(Path(tmp), env)
+            cold.append(dtpipe("run", f"{tmp}/workshop.yaml", "--output", f"{tmp}/out", env=env))
             for _ in range(3):
-                warm.append(
-                    dtpipe("run", str(REPO / "examples/workshop.yaml"), "--output", f"{tmp}/out", env=env)
-                )
+                warm.append(dtpipe("run", f"{tmp}/workshop.yaml", "--output", f"{tmp}/out", env=env))
             summary = json.loads(Path(f"{tmp}/out/summary.json").read_text())
             assert all(s["status"] == "cached" for s in summary["stages"]), "re-run was not fully cached"
     c, w = statistics.median(cold), statistics.median(warm)

@@ -52,7 +52,7 @@ def guarded(fn):
 
         try:
             return fn(*args, **kwargs)
-        except (typer.Exit, typer.Abort):
+        except (typer.Exit, typer.Abort, typer.BadParameter):  # typer prints usage errors, exit 2
             raise
         except DtpipeError as e:
             if _state["debug"]:
@@ -404,6 +404,12 @@ def inspect(
         con.print(
             f"status {summ['status']}, {summ['seconds']} s; ran {', '.join(json.loads(summ['ran'])) or 'nothing'}"
         )
+
+
+from dtpipe.cli_data import eval_app, synth_app  # noqa: E402 (it uses `guarded` above)
+
+app.add_typer(synth_app, name="synth")
+app.add_typer(eval_app, name="eval")
 
 
 def main() -> None:

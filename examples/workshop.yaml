@@ -1,8 +1,9 @@
-# The shipped example: a small procedural workshop (5 machines in a 10 x 7 m room) scanned from
-# three stations by dtpipe's virtual scanner (python -m dtpipe.synth.example examples/scans).
-# Run it with `dtpipe run examples/workshop.yaml` (or `make demo`); the twin lands in examples/out/.
+# The shipped example: a small procedural workshop (5 machines in a 10 x 7 m room) scanned from four
+# stations by dtpipe's virtual scanner. `make demo` generates the scans into examples/scans/ (with
+# `dtpipe synth scene`, see EXAMPLE_SCENE in the Makefile), runs this file, and scores the twin in
+# examples/out/ against the scene's truth (`dtpipe eval run`, examples/out/eval.json).
 name: example-workshop
-description: Three TLS stations of a procedural workshop, registered from their recorded poses.
+description: Four TLS stations of a procedural workshop, registered from their recorded poses.
 inputs: [scans/station_*.pcd]
 units: m
 output: out

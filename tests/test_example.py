@@ -1,9 +1,14 @@
-"""The shipped example, end to end on CPU: the run a new user makes first."""
+"""The shipped example, end to end on CPU, as `make demo` runs it: generate the scene, run
+examples/workshop.yaml, score the twin against the scene's truth. This is the regression suite of
+the example: its bounds say how good the twin of a known workshop must be."""
 
 from __future__ import annotations
 
 import io
 import json
+import re
+import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -15,30 +20,41 @@ REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "workshop.yaml"
 
 
+def example_scene_args() -> list[str]:
+    """The `dtpipe synth scene` arguments of the example, from the Makefile that `make demo` uses."""
+    m = re.search(r"^EXAMPLE_SCENE := (.+)$", (REPO / "Makefile").read_text(), re.M)
+    assert m, "Makefile lost EXAMPLE_SCENE"
+    return shlex.split(m.group(1))
+
+
+def dtpipe(*args: str, env: dict, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    r = subprocess.run([sys.executable, "-m", "dtpipe", *args], capture_output=True, text=True, env=env,
+                       cwd=cwd, timeout=600)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    return r
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """The example run twice from the command line on an empty cache: (first summary, second summary, output)."""
+    """`make demo` in a temporary copy: the scene generated, the example run twice on an empty cache,
+    then scored. Returns (first summary, second summary, output folder, eval.json)."""
     tmp = tmp_path_factory.mktemp("example")
     env = {"DTPIPE_CACHE": str(tmp / "cache"), "PATH": "/usr/bin:/bin", "HOME": str(tmp)}
+    shutil.copy(EXAMPLE, tmp / "workshop.yaml")
+    dtpipe("synth", "scene", str(tmp / "scans"), *example_scene_args(), env=env)
     out = tmp / "out"
     summaries = []
     for _ in range(2):
-        r = subprocess.run(
-            [sys.executable, "-m", "dtpipe", "run", str(EXAMPLE), "--output", str(out)],
-            capture_output=True,
-            text=True,
-            env=env,
-            timeout=600,
-        )
-        assert r.returncode == 0, r.stderr
+        dtpipe("run", str(tmp / "workshop.yaml"), env=env)
         summaries.append(json.loads((out / "summary.json").read_text()))
-    return summaries[0], summaries[1], out
+    dtpipe("eval", "run", str(out), "--truth", str(tmp / "scans" / "truth.json"), env=env)
+    return summaries[0], summaries[1], out, json.loads((out / "eval.json").read_text())
 
 
 def test_example_runs_end_to_end_and_writes_the_twin(runs):
     import trimesh
 
-    first, _, out = runs
+    first, _, out, _ = runs
     assert first["status"] == "ok"
     assert [s["status"] for s in first["stages"]] == ["run"] * 8
     assert {o["path"] for o in first["outputs"]} == {
@@ -54,7 +70,7 @@ def test_example_runs_end_to_end_and_writes_the_twin(runs):
 
 
 def test_example_rerun_runs_nothing_and_keeps_the_outputs(runs):
-    first, second, out = runs
+    first, second, out, _ = runs
     assert [s["status"] for s in second["stages"]] == ["cached"] * 8
     assert [s["key"] for s in second["stages"]] == [s["key"] for s in first["stages"]]
     assert {o["path"]: o["sha256"] for o in second["outputs"] if "sha256" in o} == {
@@ -65,7 +81,7 @@ def test_example_rerun_runs_nothing_and_keeps_the_outputs(runs):
 def test_example_record_has_every_stage_on_foxglove_topics(runs):
     from dtpipe.record import read_info
 
-    _, _, out = runs
+    _, _, out, _ = runs
     info = read_info(out / "run.mcap")
     schemas = {t.topic: t.schema for t in info.topics}
     assert schemas["/dtpipe/register/cloud"] == "foxglove.PointCloud"
@@ -79,19 +95,30 @@ def test_example_record_has_every_stage_on_foxglove_topics(runs):
     assert all(m["status"] == "cached" for _, m in info.stages)
 
 
-def test_committed_example_scans_are_what_the_generator_makes():
-    from dtpipe.io import read_scans
-    from dtpipe.synth.example import scans
+def test_example_twin_is_within_its_bounds_of_the_truth(runs):
+    """Bounds on the example's eval.json, each with the margin it leaves (figures from the run of
+    2026-12-13 on a 2-core CPU in the comments):
 
-    made = scans()
-    committed = sorted((REPO / "examples" / "scans").glob("station_*.pcd"))
-    assert [p.stem for p in committed] == [s.name for s in made]
-    for path, s in zip(committed, made, strict=True):
-        (c,) = read_scans(path)
-        np.testing.assert_allclose(c.pose, s.pose, atol=1e-9)
-        assert abs(len(c.points) - len(s.points)) <= 0.01 * len(s.points), (
-            "regenerate: python -m dtpipe.synth.example examples/scans"
-        )
-        np.testing.assert_allclose(
-            np.sort(c.points, axis=0)[[0, -1]], np.sort(s.points, axis=0)[[0, -1]], atol=0.01
-        )
+    - registration 0.2 degrees / 2 cm (the issue's bar; measured 0.013 degrees / 0.8 mm);
+    - 90 % of injected outliers removed (measured 96.7 %) and 98 % of surface points kept (99.8 %);
+    - every placed object found, each segment at least 85 % one object's (measured 0.93-0.99);
+    - mesh accuracy: 95th-percentile distance from each object's mesh to its true mesh under 8 cm
+      (measured 0.6-4.7 cm, the pipe rack worst). Poisson meshing at depth 8 of a cloud with
+      2-5 mm range noise rounds edges and fills the narrow gaps between pipes; 8 cm is under twice
+      the worst case, so a change that misplaces or bloats a mesh fails while that smoothing passes.
+    """
+    *_, ev = runs
+    reg = ev["registration"]
+    assert reg["registered"] == 4
+    assert reg["max_rotation_deg"] < 0.2 and reg["max_translation_m"] < 0.02
+    den = ev["denoise"]
+    assert den["outliers"]["before"] > 500 and den["outliers_removed"] >= 0.9
+    assert den["surface_kept"] >= 0.98
+    seg = ev["segmentation"]
+    assert seg["placed"] == 5 and seg["found"] == 5, seg["objects"]
+    assert min(o["purity"] for o in seg["objects"]) >= 0.85
+    meshes = ev["meshes"]["objects"]
+    assert len(meshes) == 5
+    assert ev["meshes"]["max_p95_mesh_to_truth"] < 0.08, meshes
+    # occluded sides are missing until completion fills them: completeness is worse than accuracy
+    assert all(m["mean_truth_to_mesh"] > m["mean_mesh_to_truth"] for m in meshes)

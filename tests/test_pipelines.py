@@ -15,46 +15,29 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
+def dtpipe(root: Path, *args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "DTPIPE_CACHE": str(root / "cache")}
+    r = subprocess.run([sys.executable, "-m", "dtpipe", *args], capture_output=True, text=True, env=env,
+                       cwd=root, timeout=600)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    return r
+
+
 @pytest.fixture(scope="module")
 def site(tmp_path_factory):
-    """Three stations of a 9 x 6 m workshop with four machines, as PCD files with their poses."""
-    from dtpipe.io import RawScan, write_scan
-    from dtpipe.synth.scanner import TLS, scan
-    from dtpipe.synth.scene import make_workshop, stations_for
-
+    """Three E57 stations (with their poses) of a 9 x 6 m workshop with four machines, made by
+    `dtpipe synth scene`; returns (folder, truth.json content, station poses (3, 4, 4))."""
     root = tmp_path_factory.mktemp("site")
-    (root / "scans").mkdir()
-    scene = make_workshop(
-        3, n_objects=4, size=(9.0, 6.0), kinds=["cabinet", "machine_tool", "tank", "shelving"]
-    )
-    poses = stations_for(scene, 3, 3)
-    for i, pose in enumerate(poses):
-        s = scan(scene, pose, tls=TLS(h_res_deg=0.6, v_res_deg=0.6), seed=i)
-        write_scan(root / "scans" / f"st{i}.pcd", RawScan(s.points, s.intensity, None, pose, f"st{i}", None))
-    return root, scene, poses
+    dtpipe(root, "synth", "scene", "scans", "--seed", "3", "--stations", "3", "--objects", "4", "--kinds",
+           "cabinet,machine_tool,tank,shelving", "--room", "9x6", "--resolution", "0.3", "--format", "e57")  # fmt: skip
+    truth = json.loads((root / "scans" / "truth.json").read_text())
+    return root, truth, np.array([s["pose"] for s in truth["stations"]])
 
 
 def run_pipeline(name: str, root: Path, out: Path, *extra: str) -> dict:
     """`dtpipe run pipelines/<name>.yaml` on the site's scans; returns its summary.json."""
-    env = {**os.environ, "DTPIPE_CACHE": str(root / "cache")}
-    args = [
-        "run",
-        str(REPO / "pipelines" / f"{name}.yaml"),
-        "--input",
-        "scans/*.pcd",
-        "--output",
-        str(out),
-        *extra,
-    ]
-    r = subprocess.run(
-        [sys.executable, "-m", "dtpipe", *args],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=root,
-        timeout=600,
-    )
-    assert r.returncode == 0, r.stderr
+    dtpipe(root, "run", str(REPO / "pipelines" / f"{name}.yaml"), "--input", "scans/*.e57", "--output", str(out),
+           *extra)  # fmt: skip
     return json.loads((out / "summary.json").read_text())
 
 
@@ -64,13 +47,13 @@ def test_workshop_pipeline_segments_meshes_and_exports_valid_usd_and_glb(site):
     from dtpipe.io.usd import opened, summary, validate
     from dtpipe.record import read_info
 
-    root, scene, _ = site
+    root, truth, _ = site
     out = root / "workshop"
     s = run_pipeline("workshop", root, out)
     assert [x["status"] for x in s["stages"]] == ["run"] * 8
     seg = next(x for x in s["stages"] if x["tag"] == "segment")
     mesh = next(x for x in s["stages"] if x["tag"] == "decimate")
-    assert seg["counts"]["items"] == mesh["counts"]["items"] >= len(scene.objects) + 2
+    assert seg["counts"]["items"] == mesh["counts"]["items"] >= len(truth["objects"]) + 2
     # USD: valid, a component per object under /World/Workshop and per plane under /World/Structure
     with opened((out / "twin.usdc").read_bytes(), "usdc") as stage:
         assert [e for e in validate(stage) if e[0] == "Error"] == []
@@ -79,7 +62,7 @@ def test_workshop_pipeline_segments_meshes_and_exports_valid_usd_and_glb(site):
     assert sum(m["faces"] for m in meshes.values()) == mesh["counts"]["triangles"]
     objects = [p for p in meshes if p.startswith("/World/Workshop/")]
     planes = [p for p in meshes if p.startswith("/World/Structure/")]
-    assert len(objects) >= len(scene.objects) and len(objects) + len(planes) == seg["counts"]["items"]
+    assert len(objects) >= len(truth["objects"]) and len(objects) + len(planes) == seg["counts"]["items"]
     assert all(info["prims"][p.rsplit("/", 1)[0]]["kind"] == "component" for p in objects + planes)
     faces = mesh["counts"]["triangles"]
     glb = trimesh.load(io.BytesIO((out / "twin.glb").read_bytes()), file_type="glb")
@@ -90,6 +73,30 @@ def test_workshop_pipeline_segments_meshes_and_exports_valid_usd_and_glb(site):
     assert all(v.startswith("foxglove.") for v in topics.values())
 
 
+def test_workshop_pipeline_on_a_generated_scene_is_within_its_bounds_of_the_truth(site):
+    """The regression suite of pipelines/workshop.yaml: `dtpipe eval run` on its twin of the site.
+
+    Bounds: registration 0.2 degrees and 2 cm; 90 % of injected outliers removed and 93 % of the
+    machines' points kept; every placed machine found; each machine's mesh within 8 cm of the true
+    mesh at the 95th percentile (the example's bound, justified in tests/test_example.py). Measured
+    on 2026-12-13: 0.004 degrees, 0.2 mm, 98.3 %, 95.3 %, 4 of 4, 0.4-0.8 cm.
+
+    The site is scanned at 0.3 degrees: this pipeline's denoise (6 neighbours within 5 cm, after
+    keeping half the points) is set for TLS densities; at 0.6 degrees it keeps only half of the
+    machines' points and loses one machine, which is what `dtpipe eval run` is for.
+    """
+    root, truth, _ = site
+    out = root / "workshop"
+    if not (out / "summary.json").exists():  # when this test runs alone
+        run_pipeline("workshop", root, out)
+    dtpipe(root, "eval", "run", str(out), "--truth", "scans/truth.json")
+    ev = json.loads((out / "eval.json").read_text())
+    assert ev["registration"]["max_rotation_deg"] < 0.2 and ev["registration"]["max_translation_m"] < 0.02
+    assert ev["denoise"]["outliers_removed"] >= 0.9 and ev["denoise"]["equipment_kept"] >= 0.93
+    assert ev["segmentation"]["found"] == ev["segmentation"]["placed"] == 4, ev["segmentation"]
+    assert ev["meshes"]["max_p95_mesh_to_truth"] < 0.08, ev["meshes"]
+
+
 def test_register_only_pipeline_writes_the_cloud_and_the_station_poses(site):
     root, _, poses = site
     out = root / "registered"
@@ -97,7 +104,7 @@ def test_register_only_pipeline_writes_the_cloud_and_the_station_poses(site):
     assert (out / "registered_cloud.ply").stat().st_size > 0
     doc = json.loads((out / "registered_poses.json").read_text())
     for i, truth in enumerate(poses):
-        got = np.array(doc["scans"][f"st{i}"]["pose"])
+        got = np.array(doc["scans"][f"station_{i + 1}"]["pose"])
         assert np.linalg.norm(got[:3, 3] - truth[:3, 3]) < 0.02
 
 
@@ -119,4 +126,33 @@ def test_the_record_holds_registrations_report(site):
     with open(out / "run.mcap", "rb") as f:
         meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
     report = json.loads(meta["stage/register"]["meta"])["registration"]
-    assert sorted(report["poses"]) == ["st0", "st1", "st2"] and report["method"] == "icp"
+    assert sorted(report["poses"]) == ["station_1", "station_2", "station_3"] and report["method"] == "icp"
+
+
+@pytest.mark.slow
+def test_workshop_pipeline_on_cad_equipment_from_six_unposed_stations(tmp_path, shared_data):
+    """The slow regression: five CAD meshes of shared/data (robots, conveyors, a cabinet, chosen by
+    the seed) and two procedural machines, six LAS stations without poses, so registration must
+    find every station from the points alone. Same bounds as the default suite's. Measured on
+    2026-12-13: 0.006 degrees and 0.5 mm, 99.1 % of outliers removed, 7 of 7 found, p95 0.2-2.4 cm;
+    about 60 s on 2 cores."""
+    dtpipe(tmp_path, "synth", "scene", "scans", "--seed", "11", "--stations", "6", "--objects", "2", "--meshes",
+           str(shared_data / "meshes"), "--pick", "5", "--resolution", "0.3", "--format", "las")  # fmt: skip
+    truth = json.loads((tmp_path / "scans" / "truth.json").read_text())
+    assert sum(o["source"] == "mesh" for o in truth["objects"]) == 5
+    dtpipe(
+        tmp_path,
+        "run",
+        str(REPO / "pipelines" / "workshop.yaml"),
+        "--input",
+        "scans/*.las",
+        "--output",
+        "out",
+    )
+    dtpipe(tmp_path, "eval", "run", "out", "--truth", "scans/truth.json")
+    ev = json.loads((tmp_path / "out" / "eval.json").read_text())
+    reg = ev["registration"]
+    assert reg["registered"] == 6 and reg["max_rotation_deg"] < 0.2 and reg["max_translation_m"] < 0.02
+    assert ev["denoise"]["outliers_removed"] >= 0.9 and ev["denoise"]["equipment_kept"] >= 0.93
+    assert ev["segmentation"]["found"] == ev["segmentation"]["placed"] == 7, ev["segmentation"]
+    assert ev["meshes"]["max_p95_mesh_to_truth"] < 0.08, ev["meshes"]

@@ -1,0 +1,327 @@
+"""`dtpipe synth ...` and `dtpipe eval ...`: make synthetic data with ground truth, score runs on it."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from dtpipe.cli import _console, guarded
+
+synth_app = typer.Typer(
+    help="Make synthetic scans and completion pairs with known ground truth.", no_args_is_help=True
+)
+eval_app = typer.Typer(help="Score results against ground truth.", no_args_is_help=True)
+
+SeedOpt = Annotated[int, typer.Option("--seed", help="Random seed: the same seed writes the same bytes.")]
+MeshesOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--meshes",
+        help="Folder of equipment meshes (.ply .obj .stl .off .glb); classes from its manifest.json, sub-folders or file names.",
+        show_default=False,
+    ),
+]
+
+
+def _bad(option: str, found: str, expected: str) -> typer.BadParameter:
+    return typer.BadParameter(f"got {found!r}; expected {expected}", param_hint=option)
+
+
+def _progress(con, label: str):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    return Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=con,
+                    transient=True)  # fmt: skip
+
+
+def _meshes(folder: Path | None, pick: int | None, seed: int):
+    from dtpipe.synth.library import load_meshes
+
+    if folder is None:
+        return ()
+    meshes = load_meshes(folder)
+    if pick is not None:
+        import numpy as np
+
+        if not 0 < pick <= len(meshes):
+            raise _bad("--pick", str(pick), f"1..{len(meshes)} (meshes in {folder})")
+        chosen = np.random.default_rng(seed).choice(len(meshes), pick, replace=False)
+        meshes = [meshes[i] for i in sorted(chosen)]
+    return tuple(meshes)
+
+
+@synth_app.command("scene")
+@guarded
+def synth_scene(
+    out: Annotated[
+        Path, typer.Argument(help="Folder to write the scans and truth.json into.", show_default=False)
+    ],
+    seed: SeedOpt = 0,
+    stations: Annotated[int, typer.Option("--stations", min=1, help="Scanner stations.")] = 3,
+    objects: Annotated[int, typer.Option("--objects", min=0, help="Procedural pieces of equipment.")] = 5,
+    kinds: Annotated[
+        str,
+        typer.Option("--kinds", help="Comma-separated procedural kinds to cycle through (default: random)."),
+    ] = "",
+    meshes: MeshesOpt = None,
+    pick: Annotated[
+        int | None,
+        typer.Option("--pick", help="Place this many meshes of --meshes, chosen by the seed (default: all)."),
+    ] = None,
+    room: Annotated[
+        str, typer.Option("--room", help="Room interior 'XxY' in metres, or 'auto' to fit the equipment.")
+    ] = "auto",
+    resolution: Annotated[
+        float,
+        typer.Option("--resolution", min=0.01, help="Angular step of the scanner, degrees (both axes)."),
+    ] = 0.25,
+    max_range: Annotated[float, typer.Option("--max-range", min=0.1, help="Farthest return, metres.")] = 40.0,
+    outliers: Annotated[
+        float,
+        typer.Option("--outliers", min=0.0, max=1.0, help="Injected outliers, as a fraction of the returns."),
+    ] = 0.005,
+    ideal: Annotated[
+        bool, typer.Option("--ideal", help="Exact hits: no noise, dropout, mixed pixels or outliers.")
+    ] = False,
+    scanner: Annotated[
+        str,
+        typer.Option(
+            "--scanner",
+            help="tls: a terrestrial scanner on --stations; mobile: a 32-beam LiDAR walked round the equipment.",
+        ),
+    ] = "tls",
+    frames: Annotated[
+        int | None,
+        typer.Option(
+            "--frames", min=1, help="mobile: revolutions (frames) to write (default: one loop of the path)."
+        ),
+    ] = None,
+    fmt: Annotated[
+        str,
+        typer.Option("--format", help="Scan file format: pcd, e57 (both record the pose), las, laz, ply."),
+    ] = "pcd",
+    force: Annotated[bool, typer.Option("--force", help="Replace a scene already in OUT.")] = False,
+) -> None:
+    """Generate a workshop, scan it from every station, and write the scans with their ground truth.
+
+    OUT gets station_<i>.<format>, truth.json (station poses; each object's id, class, pose and mesh;
+    the scanner and noise model) and truth/ (true meshes, per-point labels).
+
+    [bold]Examples[/]
+
+      dtpipe synth scene site --seed 3 --stations 4
+      dtpipe synth scene site --meshes ../shared/data/meshes --pick 4 --objects 2 --format e57
+    """
+    from dataclasses import replace
+
+    from dtpipe.synth.dataset import FORMATS, SCANNERS, SceneSpec, write_scene
+    from dtpipe.synth.scanner import TLS, Noise
+    from dtpipe.synth.shapes import KINDS
+
+    if fmt not in FORMATS:
+        raise _bad("--format", fmt, ", ".join(FORMATS))
+    if scanner not in SCANNERS:
+        raise _bad("--scanner", scanner, ", ".join(SCANNERS))
+    names = tuple(k for k in kinds.split(",") if k)
+    if set(names) - set(KINDS):
+        raise _bad("--kinds", kinds, "names from " + ", ".join(KINDS))
+    size = None
+    if room != "auto":
+        try:
+            size = tuple(float(v) for v in room.lower().split("x"))
+            assert len(size) == 2 and min(size) > 0
+        except (ValueError, AssertionError):
+            raise _bad("--room", room, "'auto' or 'XxY' in metres, e.g. 12x8") from None
+    if (out / "truth.json").exists() and not force:
+        raise _bad(
+            "OUT", str(out), "a folder without a scene; it holds truth.json already (pass --force to replace)"
+        )
+    noise = Noise.ideal() if ideal else replace(Noise(), outlier_fraction=outliers)
+    spec = SceneSpec(
+        seed=seed, stations=stations, objects=objects, kinds=names, meshes=_meshes(meshes, pick, seed),
+        room=size, tls=TLS(h_res_deg=resolution, v_res_deg=resolution, max_range=max_range), noise=noise, format=fmt,
+        scanner=scanner, frames=frames,
+    )  # fmt: skip
+    con = _console()
+    with _progress(con, "scanning") as bar:
+        task = bar.add_task("", total=stations if scanner == "tls" else frames)
+        try:
+            truth = write_scene(
+                out, spec, progress=lambda done, total: bar.update(task, completed=done, total=total)
+            )
+        except ValueError as err:  # the equipment does not fit the room, stations find no free floor
+            raise typer.BadParameter(str(err)) from None
+    from rich.table import Table
+
+    (x0, y0, _), (x1, y1, _) = truth["room"]["bounds"]
+    t = Table(
+        title=f"{out}: {len(truth['objects'])} objects in a {x1 - x0:g} x {y1 - y0:g} m room",
+        title_justify="left",
+    )
+    for col in ("station", "file", "points", "equipment", "floor/walls", "outliers", "mixed"):
+        t.add_column(col, justify="left" if col in ("station", "file") else "right")
+    shown = (
+        truth["stations"] if len(truth["stations"]) <= 12 else truth["stations"][:5] + truth["stations"][-5:]
+    )
+    for s in shown:
+        c = s["counts"]
+        t.add_row(s["name"], s["file"], f"{s['points']:,}", f"{c['objects']:,}", f"{c['structure']:,}",
+                  f"{c['outliers']:,}", f"{c['mixed']:,}")  # fmt: skip
+    con.print(t)
+    if len(shown) < len(truth["stations"]):
+        con.print(
+            f"({len(truth['stations']) - len(shown)} more frames, {sum(s['points'] for s in truth['stations']):,} points in all)"
+        )
+    con.print(", ".join(f"{o['id']}" for o in truth["objects"]), soft_wrap=True)
+
+
+@synth_app.command("objects")
+@guarded
+def synth_objects(
+    out: Annotated[
+        Path, typer.Argument(help="Folder to write the pairs and index.json into.", show_default=False)
+    ],
+    meshes: MeshesOpt = None,
+    objects: Annotated[
+        int | None,
+        typer.Option(
+            "--objects", min=0, help="Procedural objects to make (default: 0 with --meshes, else 100)."
+        ),
+    ] = None,
+    views: Annotated[int, typer.Option("--views", min=1, help="Partial scans (views) per object.")] = 8,
+    seed: SeedOpt = 0,
+    points: Annotated[
+        int, typer.Option("--points", min=16, help="Points per partial and per complete cloud.")
+    ] = 2048,
+    neighbours: Annotated[
+        int,
+        typer.Option(
+            "--neighbours",
+            min=0,
+            help="Random procedural objects placed around each view's object, to occlude it.",
+        ),
+    ] = 2,
+    force: Annotated[bool, typer.Option("--force", help="Replace pairs already in OUT.")] = False,
+) -> None:
+    """Write object-level (partial, complete) point-cloud pairs for learning completion.
+
+    For each object and view: what one scanner sees of it (occluded by its own parts and its
+    neighbours) and its complete outer surface, both in the object's frame, as (points, 3) float32
+    .npy files, listed in OUT/index.json.
+
+    [bold]Examples[/]
+
+      dtpipe synth objects pairs --objects 125 --views 8
+      dtpipe synth objects cad-pairs --meshes ../shared/data/meshes --views 16
+    """
+    import numpy as np
+
+    from dtpipe.synth.objects import make_pairs, write_index
+    from dtpipe.synth.shapes import KINDS
+
+    if (out / "index.json").exists() and not force:
+        raise _bad(
+            "OUT", str(out), "a folder without pairs; it holds index.json already (pass --force to replace)"
+        )
+    n = objects if objects is not None else (0 if meshes else 100)
+    sources = [(m.name, m.part) for m in _meshes(meshes, None, seed)]
+    rng = np.random.default_rng(seed)
+    kinds = list(KINDS)
+    counts: dict[str, int] = {}
+    for i in range(n):
+        kind = kinds[i % len(kinds)]
+        counts[kind] = counts.get(kind, -1) + 1
+        sources.append((f"{kind}_{counts[kind]:03d}", KINDS[kind](rng)))
+    if not sources:
+        raise _bad("--objects", "0", "at least one object: give --objects N or --meshes DIR")
+    con = _console()
+    with _progress(con, "pairs") as bar:
+        task = bar.add_task("", total=len(sources) * views)
+        entries = make_pairs(out, sources, views, seed, n_points=points, neighbours=neighbours,
+                             progress=lambda done, total: bar.update(task, completed=done))  # fmt: skip
+    meta = {"seed": seed, "n_points": points, "views": views, "neighbours": neighbours,
+            "meshes": str(meshes) if meshes else None, "procedural": n}  # fmt: skip
+    write_index(out, entries, meta)
+    classes: dict[str, int] = {}
+    for e in entries:
+        classes[e["class"]] = classes.get(e["class"], 0) + 1
+    con.print(f"{len(entries)} pairs of {len(sources)} objects in {out}/index.json: "
+              + ", ".join(f"{k} {v}" for k, v in sorted(classes.items())), soft_wrap=True)  # fmt: skip
+
+
+def _fmt(v, spec: str = ".3f") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+@eval_app.command("run")
+@guarded
+def eval_run(
+    output: Annotated[
+        Path, typer.Argument(help="Output folder of a finished `dtpipe run`.", show_default=False)
+    ],
+    truth: Annotated[
+        Path, typer.Option("--truth", help="truth.json of the scene the run processed.", show_default=False)
+    ],
+    cache: Annotated[
+        Path | None,
+        typer.Option(
+            "--cache",
+            help="Cache the run used (default: the one its summary.json names).",
+            show_default=False,
+        ),
+    ] = None,
+) -> None:
+    """Score a run of a synthetic scene against its truth and write OUTPUT/eval.json.
+
+    Registration error per station, outliers removed and surface kept by denoise, objects found by
+    segment, and per object the distances between its mesh and the true mesh (metres).
+
+    [bold]Example[/]
+
+      dtpipe eval run examples/out --truth examples/scans/truth.json
+    """
+    from rich.table import Table
+
+    from dtpipe.evaluate import evaluate
+
+    result = evaluate(output, truth, cache)
+    tmp = output / ".tmp-eval.json"
+    tmp.write_text(json.dumps(result, indent=1) + "\n")
+    os.replace(tmp, output / "eval.json")
+
+    con = _console()
+    reg = result.get("registration")
+    if reg:
+        t = Table(title=f"registration (anchored on {reg['anchor']})", title_justify="left")
+        for col in ("station", "rotation °", "translation m"):
+            t.add_column(col, justify="left" if col == "station" else "right")
+        for r in reg["stations"]:
+            t.add_row(r["station"], _fmt(r.get("rotation_deg")), _fmt(r.get("translation_m"), ".4f"))
+        con.print(t)
+    den = result.get("denoise")
+    if den:
+        con.print(f"denoise: {_fmt(den['outliers_removed'], '.1%')} of {den['outliers']['before']:,} outliers removed, "
+                  f"{_fmt(den['surface_kept'], '.1%')} of {den['surface']['before']:,} surface points kept, "
+                  f"{_fmt(den['mixed_removed'], '.1%')} of mixed pixels removed")  # fmt: skip
+    seg = result.get("segmentation")
+    if seg:
+        mesh_rows = {m["object"]: m for m in result.get("meshes", {}).get("objects", [])}
+        t = Table(title=f"objects: {seg['found']} of {seg['placed']} found ({seg['segments']} segments)",
+                  title_justify="left")  # fmt: skip
+        for col in ("object", "class", "points", "segment", "recall", "purity", "p95 m", "chamfer m"):
+            t.add_column(col, justify="left" if col in ("object", "class", "segment") else "right")
+        for r in seg["objects"]:
+            m = mesh_rows.get(r["object"], {})
+            t.add_row(r["object"], r["class"], f"{r['points']:,}", r["segment"] or "[red]not found[/]",
+                      _fmt(r["recall"], ".2f"), _fmt(r["purity"], ".2f"), _fmt(m.get("p95_mesh_to_truth")),
+                      _fmt(m.get("chamfer_l1")))  # fmt: skip
+        con.print(t)
+        con.print("p95: 95th-percentile distance from the object's mesh to its true mesh; chamfer: mean of the two mean "
+                  "distances, mesh to truth and truth to mesh (occluded sides count until completion fills them)")  # fmt: skip
+    for note in result.get("skipped", []):
+        con.print(f"[yellow]skipped[/] {note}")
+    con.print(f"Wrote [bold]{output / 'eval.json'}[/]")
