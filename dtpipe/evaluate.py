@@ -119,7 +119,7 @@ def _station_poses(truth: dict) -> dict[str, np.ndarray]:
     return {s["name"]: np.asarray(s["pose"], np.float64) for s in truth["stations"]}
 
 
-def _registration(cloud, truth: dict) -> tuple[dict, np.ndarray]:
+def _registration(cloud, truth: dict, source: str) -> tuple[dict, np.ndarray]:
     """Per-station pose errors and M: truth world -> the run's frame (anchored on the first station)."""
     true = _station_poses(truth)
     est = {
@@ -128,7 +128,7 @@ def _registration(cloud, truth: dict) -> tuple[dict, np.ndarray]:
     }
     common = [n for n in true if n in est]
     if not common:
-        raise BadInput("truth.json", f"no station of the truth ({sorted(true)}) is in the run ({sorted(est)})",
+        raise BadInput(source, f"no station of the truth ({sorted(true)}) is in the run ({sorted(est)})",
                        fix="evaluate the run of this scene's scans")  # fmt: skip
     ref = common[0]
     anchor = true[ref] @ np.linalg.inv(est[ref])  # run world -> truth world
@@ -290,7 +290,7 @@ def evaluate(output: str | Path, truth_path: str | Path, cache: str | Path | Non
         result["skipped"] = ["register: the run has no register stage, so no point can be labelled"]
         return result
     registered = run.load(reg)
-    result["registration"], to_run = _registration(registered, truth)
+    result["registration"], to_run = _registration(registered, truth, str(truth_path))
     label = _Labeller(registered, truth, root)
 
     den = run.stage("denoise")

@@ -172,7 +172,10 @@ def test_cli_writes_a_scene_and_refuses_to_overwrite_it(tmp_path):
     assert "station_2" in r.output
     again = runner.invoke(app, args)
     assert again.exit_code == 2 and "--force" in again.output
-    assert runner.invoke(app, [*args, "--force"]).exit_code == 0
+    fewer = [*args, "--stations", "1", "--force"]  # the last --stations wins
+    assert runner.invoke(app, fewer).exit_code == 0
+    assert sorted(p.name for p in (tmp_path / "s").glob("station_*")) == ["station_1.pcd"]  # no stale scan
+    assert not (tmp_path / "s" / "truth" / "station_2.labels.npy").exists()
 
 
 @pytest.mark.parametrize(

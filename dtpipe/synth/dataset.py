@@ -26,7 +26,8 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Callable
+import re
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from datetime import date
 from pathlib import Path
@@ -127,19 +128,33 @@ def _write(path: Path, writer: Callable[[Path], None]) -> None:
     os.replace(tmp, path)
 
 
-def _captures(scene: Scene, poses: np.ndarray, spec: SceneSpec) -> tuple[list[tuple[str, Scan]], dict]:
-    """The scans to write, named, and the scanner's description for truth.json."""
+def _captures(
+    scene: Scene, poses: np.ndarray, spec: SceneSpec
+) -> tuple[Iterator[tuple[str, Scan]], int, dict]:
+    """The scans to write, named and made one by one, how many, and the scanner's description."""
     if spec.scanner == "tls":
-        scans = [(f"station_{i + 1}", scan(scene, pose, tls=spec.tls, noise=spec.noise, seed=spec.seed * 1000 + i))
-                 for i, pose in enumerate(poses)]  # fmt: skip
-        return scans, {"type": "tls", **_plain(spec.tls)}
+        scans = ((f"station_{i + 1}", scan(scene, pose, tls=spec.tls, noise=spec.noise, seed=spec.seed * 1000 + i))
+                 for i, pose in enumerate(poses))  # fmt: skip
+        return scans, len(poses), {"type": "tls", **_plain(spec.tls)}
     from dtpipe.synth.lidar import deskew, sweep, walk_path
 
     path = walk_path(scene, spec.seed, speed=spec.speed)
     frames = sweep(scene, path, lidar=spec.lidar, noise=spec.noise, seed=spec.seed, frames=spec.frames)
     described = {"type": "mobile", **_plain(spec.lidar), "speed": spec.speed, "deskewed": True,
                  "trajectory": path.waypoints.tolist()}  # fmt: skip
-    return [(f"frame_{k + 1:04d}", deskew(f, path)) for k, f in enumerate(frames)], described
+    return ((f"frame_{k + 1:04d}", deskew(f, path)) for k, f in enumerate(frames)), len(frames), described
+
+
+def _clear(out: Path) -> None:
+    """Remove what an earlier `write_scene` into `out` wrote, so no stale scan is globbed with new ones."""
+    (out / "truth.json").unlink(missing_ok=True)  # first: the folder is incomplete until it is rewritten
+    for p in out.glob("*"):
+        stem, _, suffix = p.name.partition(".")
+        if suffix in FORMATS and re.fullmatch(r"(station_\d+|frame_\d{4})", stem):
+            p.unlink()
+    for p in (out / "truth").glob("*"):
+        if p.name.endswith((".ply", ".labels.npy")):
+            p.unlink()
 
 
 def _plain(config) -> dict:
@@ -156,9 +171,9 @@ def write_scene(out: str | Path, spec: SceneSpec, progress: Callable[[int, int],
     from dtpipe.io.ply import mesh_ply_bytes
 
     out = Path(out)
+    scene, poses = make_scene(spec)  # first: a spec that does not fit changes nothing on disk
+    _clear(out)
     (out / "truth").mkdir(parents=True, exist_ok=True)
-    (out / "truth.json").unlink(missing_ok=True)  # the folder is incomplete until it is rewritten
-    scene, poses = make_scene(spec)
     n_procedural = spec.objects
 
     objects = []
@@ -186,7 +201,7 @@ def write_scene(out: str | Path, spec: SceneSpec, progress: Callable[[int, int],
         "las": {"created": LAS_DATE},
         "laz": {"created": LAS_DATE},
     }
-    captures, scanner = _captures(scene, poses, spec)
+    captures, total, scanner = _captures(scene, poses, spec)
     for i, (name, s) in enumerate(captures):
         raw = RawScan(points=s.points, intensity=s.intensity, colors=None,
                       pose=s.pose if spec.format in POSE_FORMATS else None, name=name, grid=None)  # fmt: skip
@@ -203,7 +218,7 @@ def write_scene(out: str | Path, spec: SceneSpec, progress: Callable[[int, int],
                        "outliers": tally.get(OUTLIER, 0), "mixed": tally.get(MIXED, 0)},
         })  # fmt: skip
         if progress:
-            progress(i + 1, len(captures))
+            progress(i + 1, total)
 
     truth = {
         "format": TRUTH_FORMAT,
