@@ -6,25 +6,16 @@ import time
 
 import numpy as np
 import pytest
+from synth_helpers import box_object, footprint_boundary, scene_of, to_world
 
 from dtpipe.synth.lidar import MobileLidar, Trajectory, deskew, sweep, walk_path
-from dtpipe.synth.scanner import MIXED, OUTLIER, STRUCTURE, TLS, Noise, Scan, scan
+from dtpipe.synth.scanner import MIXED, OUTLIER, STRUCTURE, TLS, Noise, scan
 from dtpipe.synth.scene import Scene, SceneObject, make_workshop
-from dtpipe.synth.shapes import box
 
 COARSE = MobileLidar(rings=16, v_fov_deg=(-15.0, 15.0), h_res_deg=1.0)  # 16 x 360 rays a frame
 
 
 # --- helpers ----------------------------------------------------------------------------------
-
-
-def box_object(name: str, size, center, reflectivity=0.5) -> SceneObject:
-    v, f = box(size, center)
-    return SceneObject(name, "box", v, f, np.eye(4), reflectivity)
-
-
-def scene_of(objects=(), structure=()) -> Scene:
-    return Scene(tuple(objects), tuple(structure), np.array([[-50, -50, 0], [50, 50, 5.0]]))
 
 
 def room(half=6.0) -> tuple[SceneObject, ...]:
@@ -37,24 +28,6 @@ def room(half=6.0) -> tuple[SceneObject, ...]:
         box_object("wall_ymin", (2 * half + 1, t, h), (0, -half - t / 2, 0)),
         box_object("wall_ymax", (2 * half + 1, t, h), (0, half + t / 2, 0)),
     )
-
-
-def to_world(s: Scan) -> np.ndarray:
-    return s.points @ s.pose[:3, :3].T + s.pose[:3, 3]
-
-
-def footprint_boundary(o: SceneObject, step=0.02) -> np.ndarray:
-    """Oracle: the object's local xy bounding rectangle, densified along its edges, in world xy."""
-    local = (o.vertices - o.pose[:3, 3]) @ o.pose[:3, :3]
-    (x0, y0), (x1, y1) = local.min(0)[:2], local.max(0)[:2]
-    corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]])
-    pts = np.vstack(
-        [
-            np.linspace(a, b, int(np.linalg.norm(b - a) / step) + 2)
-            for a, b in zip(corners[:-1], corners[1:], strict=True)
-        ]
-    )
-    return pts @ o.pose[:2, :2].T + o.pose[:2, 3]
 
 
 def yaw_of(T: np.ndarray) -> float:

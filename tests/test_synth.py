@@ -6,9 +6,10 @@ import time
 
 import numpy as np
 import pytest
+from synth_helpers import box_object, footprint_boundary, scene_of, to_world
 
-from dtpipe.synth.scanner import MIXED, OUTLIER, STRUCTURE, TLS, Noise, Scan, scan
-from dtpipe.synth.scene import Scene, SceneObject, make_workshop, stations_for
+from dtpipe.synth.scanner import MIXED, OUTLIER, STRUCTURE, TLS, Noise, scan
+from dtpipe.synth.scene import make_workshop, stations_for
 from dtpipe.synth.shapes import KINDS, Part, box
 
 COARSE = TLS(h_res_deg=0.5, v_res_deg=0.5)
@@ -29,38 +30,11 @@ def volume(v: np.ndarray, f: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6)
 
 
-def box_object(name: str, size, center, reflectivity=0.5) -> SceneObject:
-    v, f = box(size, center)
-    return SceneObject(name, "box", v, f, np.eye(4), reflectivity)
-
-
-def scene_of(objects=(), structure=()) -> Scene:
-    return Scene(tuple(objects), tuple(structure), np.array([[-50, -50, 0], [50, 50, 5.0]]))
-
-
 def station(x=0.0, y=0.0, z=0.0, yaw=0.0) -> np.ndarray:
     T = np.eye(4)
     T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
     T[:3, 3] = x, y, z
     return T
-
-
-def to_world(s: Scan) -> np.ndarray:
-    return s.points @ s.pose[:3, :3].T + s.pose[:3, 3]
-
-
-def footprint_boundary(o: SceneObject, step=0.02) -> np.ndarray:
-    """Oracle: the object's local xy bounding rectangle, densified along its edges, in world xy."""
-    local = (o.vertices - o.pose[:3, 3]) @ o.pose[:3, :3]
-    (x0, y0), (x1, y1) = local.min(0)[:2], local.max(0)[:2]
-    corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]])
-    pts = np.vstack(
-        [
-            np.linspace(a, b, int(np.linalg.norm(b - a) / step) + 2)
-            for a, b in zip(corners[:-1], corners[1:], strict=True)
-        ]
-    )
-    return pts @ o.pose[:2, :2].T + o.pose[:2, 3]
 
 
 FLOOR = box_object("floor", (80, 80, 0.2), (0, 0, -0.1), 0.35)
