@@ -1,0 +1,124 @@
+"""FMPNet's training losses (paper 4.4) in the region-aware, single-partial form of P2C, whose
+recipe the paper follows (shared/docs/completion-notes.md, section 1). No complete shape is ever
+used by `self_supervised`; `supervised` is the comparison that uses them.
+
+The partial cloud (B, N, 3) is grouped into G patches (FPS + kNN, as the encoder's grouping), and
+one random permutation per batch splits them into `visible` patches (the encoder's only input),
+`completion` patches (hidden; targets of the matching loss) and `latent` patches (hidden; targets
+of the latent loss) -- P2C's [20, 40, 4] of 64, which the paper writes as "[20%, 40%, 4%]".
+
+- **recon** (alpha, Eq. 14): for each visible centre, the ``region_ratio * M`` predicted points
+  nearest to it; CD-L1 between them and the visible points.
+- **match** (beta, Eq. 15): the same around each hidden completion centre, against the hidden
+  points: the network must put surface where the scan saw surface it was not shown.
+- **latent** (gamma, Eqs. 16-17): the M predicted points nearest each latent centre, detached,
+  are encoded as patches by the same encoder; Smooth-L1 between that global feature and the
+  feature of the true latent patches.
+- **normal** (delta, Eqs. 18-19): PCA normals of the prediction (`normal_k` neighbours); the mean
+  over points of 1 - mean |cos| with its `normal_support` nearest points (|cos|: PCA normals have
+  no sign).
+
+CD-L1 is ops.chamfer(..., "l1"): half the sum of the two mean unsquared nearest distances.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from dtpipe.completion import ops
+from dtpipe.completion.model import FMPNet
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights (paper Table 2) and the patch split. JSON-able, saved with every checkpoint."""
+
+    recon: float = 1.0
+    match: float = 1000.0
+    latent: float = 0.1
+    normal: float = 0.01
+    visible: int = 20
+    completion: int = 40
+    latent_patches: int = 4
+    region_ratio: int = 2  # predicted points a region: region_ratio x group_size
+    normal_k: int = 32
+    normal_support: int = 16
+
+    def __post_init__(self) -> None:
+        if min(self.recon, self.match, self.latent, self.normal) < 0:
+            raise ValueError(
+                f"loss weights must be >= 0, got {self.recon}, {self.match}, {self.latent}, {self.normal}"
+            )
+        if self.visible < 1 or self.completion < 0 or self.latent_patches < 0:
+            raise ValueError(f"need visible >= 1, completion >= 0, latent_patches >= 0; got "
+                             f"{self.visible}, {self.completion}, {self.latent_patches}")  # fmt: skip
+
+
+def _regions(pred: torch.Tensor, centres: torch.Tensor, k: int) -> torch.Tensor:
+    """The k predicted points nearest each centre: (B, P, 3), (B, R, 3) -> (B, R, k, 3), differentiable."""
+    idx, _ = ops.knn(centres, pred, min(k, pred.shape[1]))
+    return ops.gather(pred, idx)
+
+
+def normal_consistency(pred: torch.Tensor, k: int = 32, support: int = 16) -> torch.Tensor:
+    """(B, P, 3) -> scalar: mean over points of 1 - mean |cos| between a point's PCA normal and its
+    `support` nearest points' normals (itself included, as in P2C)."""
+    n = ops.pca_normals(pred, min(k, pred.shape[1]))
+    idx, _ = ops.knn(pred.detach(), pred.detach(), min(support, pred.shape[1]))
+    cos = (n[:, :, None] * ops.gather(n, idx)).sum(-1).abs()
+    return (1 - cos.mean(-1)).mean()
+
+
+def self_supervised(model: FMPNet, partial: torch.Tensor, config: LossConfig = LossConfig(),
+                    generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:  # fmt: skip
+    """The total loss of one batch of partial scans (B, N, 3), and each weighted term."""
+    c = config
+    groups = c.visible + c.completion + c.latent_patches
+    patches, centres = model.group(partial, groups)
+    if patches.shape[1] < groups:
+        raise ValueError(
+            f"{partial.shape[1]} points make only {patches.shape[1]} patches; the split needs {groups}"
+        )
+    m = patches.shape[2]
+    perm = torch.randperm(groups, generator=generator).to(partial.device)
+    vis, com = perm[: c.visible], perm[c.visible : c.visible + c.completion]
+    lat = perm[c.visible + c.completion :]
+    absolute = patches + centres[:, :, None]
+
+    memory, _, feat = model.encode(patches[:, vis], centres[:, vis])
+    seen = absolute[:, vis].reshape(partial.shape[0], -1, 3)
+    pred = model.decode(memory, feat, seen)
+
+    terms: dict[str, torch.Tensor] = {}
+    k = c.region_ratio * m
+    terms["recon"] = (
+        c.recon * ops.chamfer(_regions(pred, centres[:, vis], k).flatten(1, 2), seen, "l1").mean()
+    )
+    if c.completion and c.match:
+        hidden = absolute[:, com].reshape(partial.shape[0], -1, 3)
+        terms["match"] = (
+            c.match * ops.chamfer(_regions(pred, centres[:, com], k).flatten(1, 2), hidden, "l1").mean()
+        )
+    if c.latent_patches and c.latent:
+        guess = _regions(pred, centres[:, lat], m).detach() - centres[:, lat][:, :, None]
+        _, _, f_true = model.encode(patches[:, lat], centres[:, lat])
+        _, _, f_pred = model.encode(guess, centres[:, lat])
+        terms["latent"] = c.latent * F.smooth_l1_loss(f_pred, f_true)
+    if c.normal:
+        terms["normal"] = c.normal * normal_consistency(pred, c.normal_k, c.normal_support)
+    total = sum(terms.values())
+    return total, {name: float(v.detach()) for name, v in terms.items()}
+
+
+def supervised(model: FMPNet, partial: torch.Tensor, complete: torch.Tensor,
+               config: LossConfig = LossConfig()) -> tuple[torch.Tensor, dict[str, float]]:  # fmt: skip
+    """For comparison, with complete shapes (B, P, 3): CD-L1 of the prediction of the whole partial
+    against them (weight `recon`), plus the normal term."""
+    pred = model(partial)
+    terms = {"complete": config.recon * ops.chamfer(pred, complete, "l1").mean()}
+    if config.normal:
+        terms["normal"] = config.normal * normal_consistency(pred, config.normal_k, config.normal_support)
+    return sum(terms.values()), {name: float(v.detach()) for name, v in terms.items()}

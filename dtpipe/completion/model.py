@@ -1,0 +1,373 @@
+"""FMPNet (paper Section 4): grouping, a geometric-attention encoder with a feature pyramid, and a
+query decoder with self- and cross-attention. Pure PyTorch; runs on CPU and CUDA.
+
+Shapes (B batch, N input points, G patches, M points a patch, T tokens, Q queries):
+
+- **Grouping** (4.1): FPS picks G centres of the cloud, each takes its M nearest points, expressed
+  relative to its centre (Eq. 1): patches (B, G, M, 3), centres (B, G, 3). A mini-PointNet
+  (shared MLP, max over the patch, second MLP on [point, patch max]) turns each patch into a token
+  (B, G, width), and an MLP of the centre is added as its position.
+- **Encoder** (4.2): `levels` blocks. Block l keeps ``ceil(T * level_ratios[l])`` tokens (FPS of
+  the previous level's centres, so later levels are coarser). Each token gathers its `knn`
+  nearest tokens of the previous level and applies the geometric attention layer of Eqs. 2-4:
+  ``max_j MLP([F(c_i), F(p_j) - F(c_i)])`` (with ``geometric_attention=False``: ``max_j
+  MLP(F(p_j))``, a plain PointNet++-style pooling). A pre-norm self-attention sub-block over the
+  level's tokens follows. The level's output F_l is the concatenation of the two, 2 x width
+  channels (768 in the paper preset, Table 1's lateral input).
+- **Feature pyramid** (4.2.2, Table 1): lateral 1x1 convs 2*width -> fpn, top-down
+  ``P_l = lateral(F_l) + Upsample(P_{l+1})`` with nearest upsampling (each token takes the value
+  of the nearest token of the coarser level, in xyz), then output convs k=3 over the token
+  sequence (FPS order); no activation (Eq. 5-6). ``pyramid=False`` uses the laterals alone.
+  The decoder's memory is every level's tokens, (B, sum T_l, fpn), plus their positions.
+- **Decoder** (4.3): queries are `input_queries` FPS samples of the input points plus
+  `predicted_queries` centres an MLP predicts from the global feature (max over the top level).
+  Each query's feature is an MLP of [global, xyz]. `decoder_depth` blocks of self-attention
+  (Eqs. 7-9), cross-attention to the memory (Eqs. 10-12; ``cross_attention=False`` drops it)
+  and an MLP, then a head maps each query to `points_per_query` offsets from its centre (Eq. 13):
+  the prediction (B, Q * points_per_query, 3).
+
+`encode` returns the memory and a global feature (B, 2*width), the "latent" of the latent-alignment
+loss. Sizes are in `FMPNetConfig`; `PRESETS` has `paper` and `small`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dtpipe.completion import ops
+
+
+@dataclass(frozen=True)
+class FMPNetConfig:
+    """Sizes and switches of an FMPNet. JSON-able (`asdict`), saved with every checkpoint."""
+
+    n_points: int = 2048  # input points (the encoder takes any number at least `groups`)
+    groups: int = 64  # G: patches (tokens) of a full input
+    group_size: int = 32  # M: points a patch
+    width: int = 384  # token channels; a level outputs 2 x width
+    embed: tuple[int, int, int] = (128, 256, 512)  # patch mini-PointNet: 3 -> a -> b, then 2b -> c -> width
+    levels: int = 6  # geometric attention layers = pyramid levels
+    level_ratios: tuple[float, ...] = (1.0, 1.0, 0.75, 0.5, 0.375, 0.25)  # tokens kept per level
+    knn: int = 16  # token neighbours of the geometric attention layer
+    heads: int = 6
+    fpn: int = 256  # pyramid channels (Table 1), and the decoder's width
+    decoder_depth: int = 8
+    decoder_heads: int = 8
+    mlp_ratio: float = 4.0
+    global_dim: int = 1024  # query generator's hidden width
+    input_queries: int = 64
+    predicted_queries: int = 64
+    points_per_query: int = 16
+    geometric_attention: bool = True  # ablation switches (paper Table 7)
+    pyramid: bool = True
+    cross_attention: bool = True
+
+    def __post_init__(self) -> None:
+        q = self.input_queries + self.predicted_queries
+        problems = []
+        if len(self.level_ratios) != self.levels:
+            problems.append(f"level_ratios has {len(self.level_ratios)} entries for {self.levels} levels")
+        if any(not 0 < r <= 1 for r in self.level_ratios) or list(self.level_ratios) != sorted(
+            self.level_ratios, reverse=True
+        ):
+            problems.append(f"level_ratios must be non-increasing in (0, 1], got {self.level_ratios}")
+        if q < 1 or self.predicted_queries < 0 or self.input_queries < 0:
+            problems.append(
+                f"need input_queries, predicted_queries >= 0 and at least one query, got {self.input_queries}, {self.predicted_queries}"
+            )
+        if self.width % self.heads or self.fpn % self.decoder_heads:
+            problems.append(
+                f"width ({self.width}) and fpn ({self.fpn}) must divide by heads ({self.heads}) and decoder_heads ({self.decoder_heads})"
+            )
+        if self.groups * self.group_size < self.n_points // 2 or self.group_size > self.n_points:
+            problems.append(
+                f"groups x group_size ({self.groups} x {self.group_size}) must cover the {self.n_points} input points"
+            )
+        if problems:
+            raise ValueError("FMPNetConfig: " + "; ".join(problems))
+
+    @property
+    def output_points(self) -> int:
+        return (self.input_queries + self.predicted_queries) * self.points_per_query
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["level_ratios"], d["embed"] = list(self.level_ratios), list(self.embed)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> FMPNetConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"FMPNetConfig: unknown keys {unknown}")
+        d = dict(d)
+        for key in ("level_ratios", "embed"):
+            if key in d:
+                d[key] = tuple(d[key])
+        return cls(**d)
+
+
+PRESETS: dict[str, FMPNetConfig] = {
+    # The paper's sizes where it gives them (6 levels, 768 -> 256 laterals, k=3 output convs);
+    # PoinTr's elsewhere (384-wide tokens, 6 heads, 8 decoder blocks).
+    "paper": FMPNetConfig(),
+    # For a 2-core CPU: a few million parameters, 64 queries of 32 points.
+    "small": FMPNetConfig(
+        width=128,
+        embed=(64, 128, 256),
+        heads=4,
+        fpn=128,
+        decoder_depth=4,
+        decoder_heads=4,
+        mlp_ratio=2.0,
+        global_dim=256,
+        input_queries=32,
+        predicted_queries=32,
+        points_per_query=32,
+    ),  # fmt: skip
+}
+
+
+def mlp(*dims: int, norm: bool = True, last_act: bool = False) -> nn.Sequential:
+    """Shared MLP over the last axis: Linear (+ BatchNorm) + LeakyReLU between layers."""
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
+        layers.append(nn.Linear(a, b))
+        if i < len(dims) - 2 or last_act:
+            if norm:
+                layers.append(_LastAxisBN(b))
+            layers.append(nn.LeakyReLU(0.2))
+    return nn.Sequential(*layers)
+
+
+class _LastAxisBN(nn.BatchNorm1d):
+    """BatchNorm1d over the channel (last) axis of (..., C) tensors."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shape = x.shape
+        return super().forward(x.reshape(-1, shape[-1])).reshape(shape)
+
+
+class PatchEmbed(nn.Module):
+    """Patches (B, T, M, 3) centre-relative -> tokens (B, T, width): mini-PointNet."""
+
+    def __init__(self, dims: tuple[int, int, int], width: int):
+        super().__init__()
+        a, b, c = dims
+        self.first = mlp(3, a, b)
+        self.second = mlp(2 * b, c, width)
+
+    def forward(self, patches: torch.Tensor) -> torch.Tensor:
+        f = self.first(patches)  # (B, T, M, 256)
+        g = f.max(2, keepdim=True).values.expand_as(f)
+        return self.second(torch.cat([f, g], -1)).max(2).values
+
+
+class GeometricAttention(nn.Module):
+    """Eqs. 2-4: each centre token aggregates its k nearest tokens of the finer level.
+
+    centres (B, T', 3), source tokens (B, T, C) at (B, T, 3), chosen (B, T') indices of the
+    centres among the sources -> (B, T', C).
+    """
+
+    def __init__(self, width: int, k: int, geometric: bool):
+        super().__init__()
+        self.k, self.geometric = k, geometric
+        self.net = mlp(2 * width if geometric else width, width, width, last_act=True)
+
+    def forward(self, feats, xyz, chosen) -> torch.Tensor:
+        centre_xyz = ops.gather(xyz, chosen)
+        idx, _ = ops.knn(centre_xyz, xyz, min(self.k, xyz.shape[1]))  # (B, T', k)
+        nb = ops.gather(feats, idx)  # (B, T', k, C)
+        if self.geometric:
+            c = ops.gather(feats, chosen)[:, :, None].expand_as(nb)
+            nb = torch.cat([c, nb - c], -1)
+        return self.net(nb).max(2).values
+
+
+class SelfAttention(nn.Module):
+    """Pre-norm multi-head self-attention plus MLP, residual (a ViT block)."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float):
+        super().__init__()
+        self.heads = heads
+        self.norm1, self.qkv, self.proj = nn.LayerNorm(dim), nn.Linear(dim, 3 * dim), nn.Linear(dim, dim)
+        self.norm2 = nn.LayerNorm(dim)
+        self.mlp = nn.Sequential(
+            nn.Linear(dim, int(dim * mlp_ratio)), nn.GELU(), nn.Linear(int(dim * mlp_ratio), dim)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, t, c = x.shape
+        q, k, v = self.qkv(self.norm1(x)).reshape(b, t, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
+        a = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, t, c)
+        x = x + self.proj(a)
+        return x + self.mlp(self.norm2(x))
+
+
+class DecoderBlock(nn.Module):
+    """Self-attention over the queries, cross-attention to the memory (optional), MLP; pre-norm."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, cross: bool):
+        super().__init__()
+        self.heads, self.cross = heads, cross
+        self.norm_q, self.qkv, self.proj = nn.LayerNorm(dim), nn.Linear(dim, 3 * dim), nn.Linear(dim, dim)
+        if cross:
+            self.norm_c, self.norm_m = nn.LayerNorm(dim), nn.LayerNorm(dim)
+            self.q, self.kv, self.cproj = nn.Linear(dim, dim), nn.Linear(dim, 2 * dim), nn.Linear(dim, dim)
+        self.norm2 = nn.LayerNorm(dim)
+        self.mlp = nn.Sequential(
+            nn.Linear(dim, int(dim * mlp_ratio)), nn.GELU(), nn.Linear(int(dim * mlp_ratio), dim)
+        )
+
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        b, t, c = x.shape
+        return x.reshape(b, t, self.heads, c // self.heads).transpose(1, 2)
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        b, t, c = x.shape
+        q, k, v = self.qkv(self.norm_q(x)).chunk(3, -1)
+        a = F.scaled_dot_product_attention(self._heads(q), self._heads(k), self._heads(v))
+        x = x + self.proj(a.transpose(1, 2).reshape(b, t, c))
+        if self.cross:
+            k, v = self.kv(self.norm_m(memory)).chunk(2, -1)
+            a = F.scaled_dot_product_attention(
+                self._heads(self.q(self.norm_c(x))), self._heads(k), self._heads(v)
+            )
+            x = x + self.cproj(a.transpose(1, 2).reshape(b, t, c))
+        return x + self.mlp(self.norm2(x))
+
+
+class FMPNet(nn.Module):
+    """The completion network. `forward(points (B, N, 3)) -> (B, output_points, 3)`."""
+
+    def __init__(self, config: FMPNetConfig):
+        super().__init__()
+        c = self.config = config
+        w = c.width
+        self.embed = PatchEmbed(c.embed, w)
+        self.pos = mlp(3, 128, w, norm=False)
+        self.geo = nn.ModuleList(GeometricAttention(w, c.knn, c.geometric_attention) for _ in range(c.levels))
+        self.attn = nn.ModuleList(SelfAttention(w, c.heads, 2.0) for _ in range(c.levels))
+        self.down = nn.ModuleList(
+            nn.Linear(2 * w, w) for _ in range(c.levels - 1)
+        )  # level output -> next input
+        self.lateral = nn.ModuleList(nn.Conv1d(2 * w, c.fpn, 1) for _ in range(c.levels))
+        self.smooth = nn.ModuleList(nn.Conv1d(c.fpn, c.fpn, 3, padding=1) for _ in range(c.levels))
+        self.mem_pos = mlp(3, 128, c.fpn, norm=False)
+        self.global_mlp = mlp(2 * w, c.global_dim, c.global_dim)
+        self.centres = (
+            mlp(c.global_dim, c.global_dim, 3 * c.predicted_queries, norm=False)
+            if c.predicted_queries
+            else None
+        )
+        self.query = mlp(c.global_dim + 3, c.global_dim, c.fpn, norm=False)
+        self.blocks = nn.ModuleList(
+            DecoderBlock(c.fpn, c.decoder_heads, c.mlp_ratio, c.cross_attention)
+            for _ in range(c.decoder_depth)
+        )
+        self.head = nn.Sequential(
+            nn.LayerNorm(c.fpn), nn.Linear(c.fpn, c.fpn), nn.GELU(), nn.Linear(c.fpn, 3 * c.points_per_query)
+        )
+
+    # --- grouping -------------------------------------------------------------------------
+
+    def group(self, points: torch.Tensor, groups: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """points (B, N, 3) -> patches (B, G, M, 3) centre-relative, centres (B, G, 3)."""
+        g = min(groups or self.config.groups, points.shape[1])
+        centres = ops.gather(points, ops.fps(points, g))
+        idx, _ = ops.knn(centres, points, min(self.config.group_size, points.shape[1]))
+        return ops.gather(points, idx) - centres[:, :, None], centres
+
+    # --- encoder --------------------------------------------------------------------------
+
+    def encode(
+        self, patches: torch.Tensor, centres: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Patches (B, T, M, 3) and centres (B, T, 3) -> memory (B, L, fpn), its xyz (B, L, 3),
+        global feature (B, 2 * width)."""
+        c = self.config
+        x = self.embed(patches) + self.pos(centres)
+        xyz = centres
+        outs, coords = [], []
+        for lvl in range(c.levels):
+            t = max(1, math.ceil(centres.shape[1] * c.level_ratios[lvl]))
+            chosen = (
+                ops.fps(xyz, t)
+                if t < xyz.shape[1]
+                else torch.arange(t, device=xyz.device).expand(xyz.shape[0], t)
+            )
+            geo = self.geo[lvl](x, xyz, chosen)
+            xyz = ops.gather(xyz, chosen)
+            att = self.attn[lvl](ops.gather(x, chosen))
+            level = torch.cat([geo, att], -1)  # (B, t, 2w)
+            outs.append(level)
+            coords.append(xyz)
+            if lvl < c.levels - 1:
+                x = self.down[lvl](level)
+        # feature pyramid, top-down
+        pyr = [None] * c.levels
+        for lvl in reversed(range(c.levels)):
+            p = self.lateral[lvl](outs[lvl].transpose(1, 2))  # (B, fpn, t)
+            if c.pyramid and lvl < c.levels - 1:
+                idx, _ = ops.knn(coords[lvl], coords[lvl + 1], 1)
+                up = ops.gather(pyr[lvl + 1].transpose(1, 2), idx[..., 0]).transpose(1, 2)
+                p = p + up
+            pyr[lvl] = p
+        mem = [self.smooth[lvl](pyr[lvl]).transpose(1, 2) for lvl in range(c.levels)]
+        memory, mem_xyz = torch.cat(mem, 1), torch.cat(coords, 1)
+        return memory + self.mem_pos(mem_xyz), mem_xyz, outs[-1].max(1).values
+
+    # --- decoder --------------------------------------------------------------------------
+
+    def decode(self, memory: torch.Tensor, global_feat: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """-> (B, Q * points_per_query, 3); input queries are FPS samples of `points` (B, N, 3)."""
+        c = self.config
+        g = self.global_mlp(global_feat)  # (B, global_dim)
+        qs = []
+        if c.input_queries:
+            qs.append(ops.gather(points, ops.fps(points, min(c.input_queries, points.shape[1]))))
+        if c.predicted_queries:
+            qs.append(self.centres(g).reshape(-1, c.predicted_queries, 3))
+        q_xyz = torch.cat(qs, 1)
+        x = self.query(torch.cat([g[:, None].expand(-1, q_xyz.shape[1], -1), q_xyz], -1))
+        for blk in self.blocks:
+            x = blk(x, memory)
+        off = self.head(x).reshape(x.shape[0], x.shape[1], c.points_per_query, 3)
+        return (q_xyz[:, :, None] + off).reshape(x.shape[0], -1, 3)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        patches, centres = self.group(points)
+        memory, _, g = self.encode(patches, centres)
+        return self.decode(memory, g, points)
+
+
+def set_bn_momentum(model: nn.Module, momentum: float) -> None:
+    """The batch-norm momentum schedule of the paper's training (P2C's), applied to every BN layer."""
+    for m in model.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            m.momentum = momentum
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def count_macs(model: FMPNet, batch: int = 1) -> int:
+    """Multiply-accumulates of one forward pass on `batch` clouds of `n_points` (torch's FLOP
+    counter, which counts matmuls, convolutions and attention: FLOPs / 2)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    x = torch.randn(batch, model.config.n_points, 3)
+    was = model.training
+    model.eval()
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        model(x)
+    model.train(was)
+    return counter.get_total_flops() // 2

@@ -1,0 +1,164 @@
+"""FMPNet's shapes, presets and switches, and its losses on clouds with known answers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from dtpipe.completion import ops
+from dtpipe.completion.losses import LossConfig, normal_consistency, self_supervised, supervised
+from dtpipe.completion.model import (
+    PRESETS,
+    FMPNet,
+    FMPNetConfig,
+    count_macs,
+    count_parameters,
+    set_bn_momentum,
+)
+
+TINY = FMPNetConfig(n_points=256, groups=16, group_size=16, width=32, embed=(16, 32, 64), heads=2, fpn=32,
+                    decoder_depth=2, decoder_heads=2, mlp_ratio=2.0, global_dim=64, input_queries=8,
+                    predicted_queries=8, points_per_query=16)  # fmt: skip
+TINY_LOSS = LossConfig(visible=5, completion=9, latent_patches=2)
+
+
+def box_surface(n: int, seed: int = 0, size=(1.0, 0.6, 0.4)) -> np.ndarray:
+    """n points uniform by area on the surface of an axis-aligned box centred on the origin."""
+    rng = np.random.default_rng(seed)
+    sx, sy, sz = size
+    areas = np.array([sy * sz, sy * sz, sx * sz, sx * sz, sx * sy, sx * sy])
+    face = rng.choice(6, n, p=areas / areas.sum())
+    p = rng.uniform(-0.5, 0.5, (n, 3)) * size
+    axis = face // 2
+    p[np.arange(n), axis] = np.where(face % 2, 0.5, -0.5) * np.array(size)[axis]
+    return p.astype(np.float32)
+
+
+def test_presets_build_with_their_sizes_and_give_2048_points():
+    small = FMPNet(PRESETS["small"]).eval()
+    assert 2e6 < count_parameters(small) < 5e6  # "a few million"
+    with torch.no_grad():
+        out = small(torch.randn(2, 2048, 3))
+    assert out.shape == (2, 2048, 3) and torch.isfinite(out).all()
+    paper = FMPNet(PRESETS["paper"])
+    assert paper.lateral[0].in_channels == 768 and paper.lateral[0].out_channels == 256  # Table 1
+    assert paper.smooth[0].kernel_size == (3,) and len(paper.lateral) == 6
+    assert count_parameters(paper) > 20e6
+
+
+def test_macs_count_matmuls_and_grow_with_batch():
+    m = FMPNet(TINY)
+    one, two = count_macs(m, 1), count_macs(m, 2)
+    assert one > 0 and two == pytest.approx(2 * one, rel=0.01)
+
+
+def test_the_encoder_takes_any_number_of_patches_and_the_pyramid_coarsens():
+    m = FMPNet(TINY).eval()
+    pts = torch.from_numpy(box_surface(256))[None]
+    for t in (5, 16):
+        patches, centres = m.group(pts, t)
+        memory, xyz, g = m.encode(patches, centres)
+        expected = sum(math.ceil(t * r) for r in TINY.level_ratios)
+        assert (
+            memory.shape == (1, expected, TINY.fpn) and xyz.shape == (1, expected, 3) and g.shape == (1, 64)
+        )
+
+
+@pytest.mark.parametrize("switch", ["geometric_attention", "pyramid", "cross_attention"])
+def test_each_ablation_switch_changes_the_network_and_still_runs(switch):
+    from dataclasses import replace
+
+    full, ablated = FMPNet(TINY), FMPNet(replace(TINY, **{switch: False}))
+    x = torch.from_numpy(box_surface(256))[None].repeat(2, 1, 1)
+    if switch == "pyramid":  # same weights, other wiring: the outputs differ
+        ablated.load_state_dict(full.state_dict())
+        assert not torch.allclose(full.eval()(x), ablated.eval()(x))
+    else:
+        assert count_parameters(ablated) < count_parameters(full)
+    assert ablated(x).shape == (2, TINY.output_points, 3)
+
+
+def test_config_round_trips_and_rejects_bad_sizes():
+    assert FMPNetConfig.from_dict(PRESETS["small"].to_dict()) == PRESETS["small"]
+    with pytest.raises(ValueError, match="level_ratios has 2 entries for 6 levels"):
+        FMPNetConfig(level_ratios=(1.0, 0.5))
+    with pytest.raises(ValueError, match="divide by heads"):
+        FMPNetConfig(width=100, heads=6)
+    with pytest.raises(ValueError, match="unknown keys"):
+        FMPNetConfig.from_dict({"depth": 3})
+
+
+def test_bn_momentum_reaches_every_batch_norm():
+    m = FMPNet(TINY)
+    set_bn_momentum(m, 0.05)
+    bns = [x for x in m.modules() if isinstance(x, torch.nn.BatchNorm1d)]
+    assert bns and all(b.momentum == 0.05 for b in bns)
+
+
+def test_normal_consistency_is_zero_on_a_plane_and_large_on_noise():
+    rng = np.random.default_rng(1)
+    plane = torch.from_numpy(np.c_[rng.uniform(-1, 1, (512, 2)), np.zeros(512)].astype(np.float32))[None]
+    assert normal_consistency(plane).item() < 1e-3
+    noise = torch.from_numpy(rng.normal(size=(1, 512, 3)).astype(np.float32))
+    assert normal_consistency(noise).item() > 0.25
+
+
+class Oracle(FMPNet):
+    """A 'network' whose decoder returns a fixed cloud (plus a learnable shift), so the losses of
+    known predictions can be read off."""
+
+    def __init__(self, config, cloud: torch.Tensor):
+        super().__init__(config)
+        self.cloud, self.shift = cloud, torch.nn.Parameter(torch.zeros(3))
+
+    def decode(self, memory, global_feat, points):
+        return self.cloud.expand(points.shape[0], -1, -1) + self.shift + 0 * global_feat.sum()
+
+
+def test_matching_loss_rewards_surface_where_the_scan_saw_what_the_encoder_did_not():
+    partial = torch.from_numpy(box_surface(256, seed=2))[None]
+    cfg = LossConfig(visible=5, completion=9, latent_patches=2, latent=0.0, normal=0.0)
+    g = torch.Generator().manual_seed(0)
+    _, knows_all = self_supervised(Oracle(TINY, partial), partial, cfg, torch.Generator().manual_seed(0))
+    # A prediction that only repeats the points the encoder was shown: recon as good, match far worse.
+    m = Oracle(TINY, partial)
+    patches, centres = m.group(partial, 16)
+    perm = torch.randperm(16, generator=g)
+    seen = (patches + centres[:, :, None])[:, perm[:5]].reshape(1, -1, 3)
+    _, knows_seen = self_supervised(Oracle(TINY, seen), partial, cfg, torch.Generator().manual_seed(0))
+    assert knows_all["recon"] < 0.05 and knows_seen["recon"] < 0.05
+    assert knows_seen["match"] > 5 * knows_all["match"]
+
+
+def test_losses_are_finite_weighted_and_reach_the_parameters():
+    m = FMPNet(TINY)
+    partial = torch.from_numpy(np.stack([box_surface(256, s) for s in range(2)]))
+    total, parts = self_supervised(m, partial, TINY_LOSS, torch.Generator().manual_seed(0))
+    assert set(parts) == {"recon", "match", "latent", "normal"}
+    assert total.item() == pytest.approx(sum(parts.values()), rel=1e-5)
+    total.backward()
+    grads = [p.grad for p in m.parameters()]
+    assert all(torch.isfinite(g).all() for g in grads if g is not None)
+    assert m.embed.first[0].weight.grad.abs().sum() > 0 and m.head[-1].weight.grad.abs().sum() > 0
+    heavier, _ = self_supervised(m, partial, LossConfig(**{**TINY_LOSS.__dict__, "match": 2000.0}),
+                                 torch.Generator().manual_seed(0))  # fmt: skip
+    assert heavier.item() > total.item()
+    sup, sparts = supervised(m, partial, partial)
+    assert set(sparts) == {"complete", "normal"} and torch.isfinite(sup)
+
+
+def test_the_split_must_fit_the_patches():
+    with pytest.raises(ValueError, match="the split needs 64"):
+        self_supervised(FMPNet(TINY), torch.randn(1, 40, 3), LossConfig())
+
+
+def test_region_of_a_centre_is_its_nearest_predicted_points():
+    from dtpipe.completion.losses import _regions
+
+    pred = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [10, 0, 0]]])
+    r = _regions(pred, torch.tensor([[[1.9, 0, 0]]]), 2)
+    assert sorted(r[0, 0, :, 0].tolist()) == [1.0, 2.0]
+    assert ops.chamfer(r.flatten(1, 2), pred[:, 1:3], "l1").item() == 0.0
