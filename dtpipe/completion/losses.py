@@ -66,9 +66,10 @@ def _regions(pred: torch.Tensor, centres: torch.Tensor, k: int) -> torch.Tensor:
 def normal_consistency(pred: torch.Tensor, k: int = 32, support: int = 16) -> torch.Tensor:
     """(B, P, 3) -> scalar: mean over points of 1 - mean |cos| between a point's PCA normal and its
     `support` nearest points' normals (itself included, as in P2C)."""
-    n = ops.pca_normals(pred, min(k, pred.shape[1]))
-    idx, _ = ops.knn(pred.detach(), pred.detach(), min(support, pred.shape[1]))
-    cos = (n[:, :, None] * ops.gather(n, idx)).sum(-1).abs()
+    k, support = min(k, pred.shape[1]), min(support, k, pred.shape[1])
+    idx, _ = ops.knn(pred.detach(), pred.detach(), k)  # nearest first: the support is a prefix
+    n = ops.pca_normals_of(pred, idx)
+    cos = (n[:, :, None] * ops.gather(n, idx[..., :support])).sum(-1).abs()
     return (1 - cos.mean(-1)).mean()
 
 

@@ -63,6 +63,13 @@ def fps_reference(points, m: int, start: int = 0) -> list[int]:
     return chosen
 
 
+def sq_dist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Squared distances (B, M, N) between a (B, M, 3) and b (B, N, 3), as |a|^2 + |b|^2 - 2 a.b
+    in one batched matmul (no square root, unlike cdist), clamped at 0."""
+    aa, bb = (a * a).sum(-1), (b * b).sum(-1)
+    return torch.baddbmm(bb[:, None, :], a, b.transpose(1, 2), alpha=-2).add_(aa[:, :, None]).clamp_min_(0)
+
+
 @torch.no_grad()
 def knn(query: torch.Tensor, ref: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The k nearest `ref` points of each query: (B, M, 3), (B, N, 3) -> indices (B, M, k) and
@@ -74,8 +81,11 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int) -> tuple[torch.Tensor, t
     step = max(1, CHUNK_BYTES // max(1, b * n * query.element_size()))
     out_i, out_d = [], []
     for s in range(0, m, step):
-        d = torch.cdist(query[:, s : s + step], ref) ** 2
-        dd, ii = d.topk(k, dim=-1, largest=False, sorted=True)
+        d = sq_dist(query[:, s : s + step], ref)
+        if k == 1:
+            dd, ii = d.min(-1, keepdim=True)
+        else:
+            dd, ii = d.topk(k, dim=-1, largest=False, sorted=True)
         out_i.append(ii)
         out_d.append(dd)
     return torch.cat(out_i, 1), torch.cat(out_d, 1)
@@ -129,7 +139,12 @@ def chamfer_reference(a: torch.Tensor, b: torch.Tensor, kind: str = "l2") -> tor
 def pca_normals(points: torch.Tensor, k: int = 32) -> torch.Tensor:
     """Unit normals (B, N, 3): the least-variance axis of each point's k nearest neighbours
     (itself included). Sign is arbitrary, as for any PCA normal; gradients flow through `points`."""
-    idx, _ = knn(points.detach(), points.detach(), k)
+    return pca_normals_of(points, knn(points.detach(), points.detach(), k)[0])
+
+
+def pca_normals_of(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """`pca_normals` with the neighbourhoods given: idx (B, N, k) from `knn(points, points, k)`."""
+    k = idx.shape[-1]
     nb = gather(points, idx)  # (B, N, k, 3)
     c = nb - nb.mean(2, keepdim=True)
     cov = c.transpose(-1, -2) @ c / k  # (B, N, 3, 3)
