@@ -27,6 +27,7 @@ BUILTIN: dict[str, str] = {
     "downsample": "dtpipe.stages.downsample",
     "denoise": "dtpipe.stages.denoise",
     "segment": "dtpipe.stages.segment",
+    "complete": "dtpipe.stages.complete",
     "mesh": "dtpipe.stages.mesh",
     "decimate": "dtpipe.stages.decimate",
     "export": "dtpipe.stages.export",

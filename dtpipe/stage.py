@@ -217,7 +217,10 @@ def _param(name: str, f: FieldInfo) -> Param:
                 bounds.append(f"{sym} {getattr(m, attr)}")
         if isinstance(m, annotated_types.MinLen):
             bounds.append("non-empty" if m.min_length == 1 else f"at least {m.min_length} items")
-    if f.default_factory is not None:
+    extra = f.json_schema_extra if isinstance(f.json_schema_extra, dict) else {}
+    if "shown_default" in extra:  # a default computed where dtpipe is installed, e.g. a shipped file
+        default = extra["shown_default"]
+    elif f.default_factory is not None:
         default = f.default_factory()  # type: ignore[call-arg]
         if isinstance(default, BaseModel):
             default = default.model_dump()

@@ -1,6 +1,7 @@
 """Surface a cloud: normals, screened Poisson reconstruction, then trim what the data does not support.
 
-Normals are estimated from `normal_neighbors` neighbours within `normal_radius` and turned towards the
+A cloud that carries oriented normals (a completed object's) is meshed with them. Otherwise normals
+are estimated from `normal_neighbors` neighbours within `normal_radius` and turned towards the
 scanner that saw each point when the cloud knows its scanners (one tenth of a second on a million
 points), otherwise made consistent over a `orient_neighbors`-nearest-neighbour graph (slow on big
 clouds). Poisson (Kazhdan and Hoppe 2013) at octree `depth` closes every surface, so two trims follow:
@@ -21,7 +22,7 @@ from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig
 from dtpipe.stages import _o3d
 
-VERSION = 2
+VERSION = 3
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = Mesh
 
@@ -79,13 +80,16 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
             fix="check the upstream filters or lower min_points",
         )
     pts = cloud.points.astype(np.float64)
-    pc = _o3d.cloud(pts)
-    pc.estimate_normals(
-        o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius, max_nn=config.normal_neighbors)
-    )
+    pc = _o3d.cloud(pts, cloud.normals)
+    if cloud.normals is None:
+        pc.estimate_normals(
+            o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius, max_nn=config.normal_neighbors)
+        )
     progress.report(0.1, "normals")
     normals = np.asarray(pc.normals)
-    if len(cloud.sensors) and (cloud.sensor_index is not None or len(cloud.sensors) == 1):
+    if cloud.normals is not None:
+        how = "as the cloud carries them"
+    elif len(cloud.sensors) and (cloud.sensor_index is not None or len(cloud.sensors) == 1):
         pc.normals = o3d.utility.Vector3dVector(
             orient_to_sensors(pts, normals, cloud.sensors, cloud.sensor_index)
         )

@@ -8,7 +8,7 @@ surfaces facing it (incidence < 45 deg from PCA normals), with each scanner's 1 
 Omega being its measured angular area per point. All clouds get the same treatment: returns nearer
 than 0.3 m and exact repeats are dropped. Real files are read in place; only the PNG is written.
 
-Run from the repository root (needs matplotlib, e.g. the `docs` extra):
+Run from the repository root (matplotlib is a dependency of dtpipe):
 
     .venv/bin/python docs/figures/scans.py [--data ../shared/data] [--out docs/img/synthetic-vs-real.png]
 

@@ -24,7 +24,9 @@ Shapes (B batch, N input points, G patches, M points a patch, T tokens, Q querie
   Each query's feature is an MLP of [global, xyz]. `decoder_depth` blocks of self-attention
   (Eqs. 7-9), cross-attention to the memory (Eqs. 10-12; ``cross_attention=False`` drops it)
   and an MLP, then a head maps each query to `points_per_query` offsets from its centre (Eq. 13):
-  the prediction (B, Q * points_per_query, 3).
+  the prediction (B, Q * points_per_query, 3). Predicted centres are bounded to +-`centre_range`
+  and start at 0, offsets to +-`offset_range` (the input is normalised to +-0.5): self-supervision
+  only constrains predicted points near some patch of the scan, and unbounded ones drift away.
 
 `encode` returns the memory and a global feature (B, 2*width), the "latent" of the latent-alignment
 loss. Sizes are in `FMPNetConfig`; `PRESETS` has `paper` and `small`.
@@ -63,6 +65,8 @@ class FMPNetConfig:
     input_queries: int = 64
     predicted_queries: int = 64
     points_per_query: int = 16
+    centre_range: float = 0.75  # predicted query centres lie within +-this (the input is normalised to +-0.5)
+    offset_range: float = 0.25  # a query's points lie within +-this of its centre
     geometric_attention: bool = True  # ablation switches (paper Table 7)
     pyramid: bool = True
     cross_attention: bool = True
@@ -334,12 +338,12 @@ class FMPNet(nn.Module):
         if c.input_queries:
             qs.append(ops.gather(points, ops.fps(points, min(c.input_queries, points.shape[1]))))
         if c.predicted_queries:
-            qs.append(self.centres(g).reshape(-1, c.predicted_queries, 3))
+            qs.append(c.centre_range * torch.tanh(self.centres(g)).reshape(-1, c.predicted_queries, 3))
         q_xyz = torch.cat(qs, 1)
         x = self.query(torch.cat([g[:, None].expand(-1, q_xyz.shape[1], -1), q_xyz], -1))
         for blk in self.blocks:
             x = blk(x, memory)
-        off = self.head(x).reshape(x.shape[0], x.shape[1], c.points_per_query, 3)
+        off = c.offset_range * torch.tanh(self.head(x)).reshape(x.shape[0], x.shape[1], c.points_per_query, 3)
         return (q_xyz[:, :, None] + off).reshape(x.shape[0], -1, 3)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:

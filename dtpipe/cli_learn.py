@@ -1,0 +1,252 @@
+"""`dtpipe train`, `dtpipe finetune` and `dtpipe eval completion`: the learned completion's commands."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from dtpipe.cli import _console, guarded
+from dtpipe.cli_data import _bad, _progress, eval_app
+
+DataArg = Annotated[
+    Path, typer.Argument(help="Folder of pairs with index.json (`dtpipe synth objects`).", show_default=False)
+]
+OutOpt = Annotated[
+    Path, typer.Option("--out", "-o", help="Folder for the model, its training state and loss curves.")
+]
+StepsOpt = Annotated[
+    int, typer.Option("--steps", min=1, help="Optimiser steps (a rerun with more steps resumes).")
+]
+BatchOpt = Annotated[int, typer.Option("--batch", min=1, help="Clouds a step (the paper: 8).")]
+SeedOpt = Annotated[
+    int, typer.Option("--seed", help="Seed of initialisation, batches, splits and augmentation.")
+]
+ExcludeOpt = Annotated[
+    list[str],
+    typer.Option(
+        "--exclude",
+        help="Leave out the pairs of this object (repeatable): a held-out test set.",
+        show_default=False,
+    ),
+]
+
+
+def _pairs(data: Path, exclude: list[str]):
+    from dtpipe.completion.data import PairSet
+
+    pairs = PairSet.load(data)
+    if exclude:
+        unknown = sorted(set(exclude) - set(pairs.objects))
+        if unknown:
+            raise _bad("--exclude", ", ".join(unknown), f"objects of {data}/index.json")
+        pairs, _ = pairs.split(set(exclude))
+    return pairs
+
+
+def _run(pairs, out: Path, config, label: str) -> None:
+    from dtpipe.completion.train import train
+
+    con = _console()
+    con.print(
+        f"[bold]{label}[/] · {len(pairs)} pairs · {config.steps} steps of {config.batch} · out {out}",
+        soft_wrap=True,
+    )
+    with _progress(con, "training") as bar:
+        task = bar.add_task("", total=config.steps)
+
+        def progress(step: int, total: int, parts: dict) -> None:
+            bar.update(task, completed=step, description=" ".join(f"{k} {v:.4g}" for k, v in parts.items()))
+
+        desc = train(pairs, out, config, progress=progress)
+    last = desc["final_loss"] or {}
+    con.print(f"{desc['steps']} steps in {desc['seconds']:.0f} s; last losses " +
+              ", ".join(f"{k} {v:.4g}" for k, v in last.items() if k not in ("step", "epoch", "lr", "seconds")))  # fmt: skip
+    con.print(
+        f"Model in [bold]{out}/model.safetensors[/] (+ model.json); curves in {out}/curves.png and curves.mcap"
+    )
+
+
+def train_command(
+    data: DataArg,
+    out: OutOpt = Path("model"),
+    preset: Annotated[str, typer.Option("--preset", help="Network size: small (CPU) or paper.")] = "small",
+    self_supervised: Annotated[
+        bool,
+        typer.Option(
+            "--self-supervised/--supervised",
+            help="Learn from the partial scans alone (the paper), or against the complete shapes (a comparison).",
+        ),
+    ] = True,
+    steps: StepsOpt = 10_000,
+    batch: BatchOpt = 8,
+    lr: Annotated[float, typer.Option("--lr", min=0.0, help="AdamW learning rate.")] = 1e-4,
+    seed: SeedOpt = 0,
+    exclude: ExcludeOpt = [],  # noqa: B006
+) -> None:
+    """Train FMPNet on partial/complete pairs; rerun the same command to resume.
+
+    [bold]Example[/]
+
+      dtpipe synth objects pairs --objects 140 --views 8
+      dtpipe train pairs --preset small --self-supervised --out models/pretrain
+    """
+    from dtpipe.completion.train import TrainConfig
+
+    try:
+        config = TrainConfig(preset=preset, mode="self-supervised" if self_supervised else "supervised", steps=steps,
+                             batch=batch, lr=lr, seed=seed)  # fmt: skip
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from None
+    _run(_pairs(data, exclude), out, config, f"train {preset} ({config.mode})")
+
+
+def _levels(text: str) -> tuple[int, ...]:
+    out: list[int] = []
+    for part in filter(None, text.split(",")):
+        a, _, b = part.partition("-")
+        out += range(int(a), int(b or a) + 1)
+    if any(not 1 <= v <= 6 for v in out):
+        raise ValueError
+    return tuple(sorted(set(out)))
+
+
+def finetune_command(
+    data: DataArg,
+    init: Annotated[
+        Path,
+        typer.Option(
+            "--from",
+            help="The pretrained model (model.json / model.safetensors, or their folder).",
+            show_default=False,
+        ),
+    ],
+    out: OutOpt = Path("model-finetuned"),
+    freeze: Annotated[
+        str, typer.Option("--freeze", help="Encoder levels to keep fixed, e.g. 1-3 or 1,2 ('' for none).")
+    ] = "1-3",
+    level_lr: Annotated[
+        str,
+        typer.Option("--level-lr", help="Per-level learning rates: LEVELS=LR,... with levels 1-6 or fpn."),
+    ] = "4-5=1e-5,6=1e-4,fpn=1e-4",
+    lr: Annotated[
+        float,
+        typer.Option(
+            "--lr", min=0.0, help="Learning rate of the decoder and of levels --level-lr leaves out."
+        ),
+    ] = 1e-4,
+    steps: StepsOpt = 2000,
+    batch: BatchOpt = 8,
+    seed: SeedOpt = 0,
+    exclude: ExcludeOpt = [],  # noqa: B006
+) -> None:
+    """Fine-tune a pretrained FMPNet on the target domain (paper 4.5, Table 4's defaults).
+
+    [bold]Example[/]
+
+      dtpipe finetune cad-pairs --from models/pretrain --out models/finetuned --exclude ur10e
+    """
+    from dtpipe.completion.train import TrainConfig
+
+    try:
+        frozen = _levels(freeze)
+    except ValueError:
+        raise _bad("--freeze", freeze, "levels 1-6 as a list or ranges, e.g. 1-3") from None
+    rates: dict[str, float] = {}
+    try:
+        for item in filter(None, level_lr.split(",")):
+            key, _, value = item.partition("=")
+            for lvl in ["fpn"] if key == "fpn" else _levels(key):
+                rates[str(lvl)] = float(value)
+    except ValueError:
+        raise _bad("--level-lr", level_lr, "LEVELS=LR pairs, e.g. 4-5=1e-5,6=1e-4,fpn=1e-4") from None
+    stem = init / "model" if init.is_dir() else init
+    try:
+        config = TrainConfig(
+            init=str(stem), steps=steps, batch=batch, lr=lr, seed=seed, freeze=frozen, level_lr=rates
+        )
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from None
+    _run(_pairs(data, exclude), out, config, f"fine-tune {stem}")
+
+
+def _fmt_row(m: dict) -> list[str]:
+    return [f"{m['cd_l2']:.2f}", f"{m['cd_l1']:.1f}", f"{m['ucd_l2']:.2f}"]
+
+
+@eval_app.command("completion")
+@guarded
+def eval_completion(
+    data: DataArg,
+    model: Annotated[
+        str, typer.Option("--model", help="A trained model (its .json/.safetensors or folder), or 'shipped'.")
+    ] = "shipped",
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Also write the table as JSON here.", show_default=False)
+    ] = None,
+    save: Annotated[
+        Path | None, typer.Option("--save", help="Write each prediction as DIR/<i>.npy.", show_default=False)
+    ] = None,
+    only: Annotated[
+        list[str],
+        typer.Option("--only", help="Score only this object's pairs (repeatable).", show_default=False),
+    ] = [],  # noqa: B006
+) -> None:
+    """Score a completion model per class (CD-l2, CD-l1, UCD-l2 x 1e4) next to the identity baseline.
+
+    [bold]Example[/]
+
+      dtpipe eval completion test-pairs --model models/finetuned --json table.json
+    """
+    from rich.table import Table
+
+    from dtpipe.completion import checkpoint
+    from dtpipe.completion.data import PairSet
+    from dtpipe.completion.evaluate import score
+
+    pairs = PairSet.load(data, set(only) if only else None)
+    path = Path(model)
+    if model == "shipped":
+        from dtpipe.completion.shipped import SHIPPED
+
+        path = SHIPPED
+    net, doc = checkpoint.load(path / "model" if path.is_dir() else path)
+    con = _console()
+    with _progress(con, "completing") as bar:
+        task = bar.add_task("", total=len(pairs))
+        result = score(net, pairs, save=save, progress=lambda done, total: bar.update(task, completed=done))
+    result["model"] = {"path": str(path), "weights_sha256": doc["weights_sha256"]}
+    t = Table(title=f"{data}: {result['convention']}", title_justify="left")
+    for col in (
+        "class",
+        "n",
+        "CD-l2",
+        "CD-l1",
+        "UCD-l2",
+        "identity CD-l2",
+        "identity CD-l1",
+        "identity UCD-l2",
+    ):
+        t.add_column(col, justify="left" if col == "class" else "right")
+    for r in result["rows"]:
+        t.add_row(r["class"], str(r["n"]), *_fmt_row(r["model"]), *_fmt_row(r["identity"]))
+    t.add_row(
+        "[bold]mean[/]",
+        str(result["pairs"]),
+        *_fmt_row(result["mean"]["model"]),
+        *_fmt_row(result["mean"]["identity"]),
+    )
+    con.print(t)
+    gain = 1 - result["mean"]["model"]["cd_l2"] / result["mean"]["identity"]["cd_l2"]
+    con.print(
+        f"CD-l2 {gain:+.1%} against the identity baseline"
+        if gain < 0
+        else f"CD-l2 {gain:.1%} below the identity baseline"
+    )
+    if json_out:
+        tmp = json_out.with_name(f".tmp-{json_out.name}")
+        tmp.write_text(json.dumps(result, indent=1) + "\n")
+        os.replace(tmp, json_out)

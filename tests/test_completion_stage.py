@@ -1,0 +1,96 @@
+"""The `complete` stage on one object, and its model in the cache key."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dtpipe import registry
+from dtpipe.artifacts import PointCloud
+from dtpipe.completion import checkpoint, ops
+from dtpipe.completion.model import FMPNet, FMPNetConfig
+
+TINY = FMPNetConfig(n_points=256, groups=16, group_size=16, width=32, embed=(16, 32, 64), heads=2, fpn=32,
+                    decoder_depth=1, decoder_heads=2, mlp_ratio=2.0, global_dim=64, input_queries=8,
+                    predicted_queries=8, points_per_query=16)  # fmt: skip
+
+
+def half_box(n: int = 600, seed: int = 0) -> np.ndarray:
+    """The x- and y- faces and the top of a 1 x 0.6 x 0.8 m box standing at (3, 2): what a scanner
+    at the origin sees of it."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform([2.5, 1.7, 0.0], [3.5, 2.3, 0.8], (n, 3))
+    face = rng.integers(0, 3, n)
+    p[face == 0, 0] = 2.5
+    p[face == 1, 1] = 1.7
+    p[face == 2, 2] = 0.8
+    return p.astype(np.float32)
+
+
+@pytest.fixture
+def model_file(tmp_path):
+    torch.manual_seed(0)
+    return checkpoint.save(tmp_path / "m", FMPNet(TINY))
+
+
+def run(cloud: PointCloud, **params) -> PointCloud:
+    stage = registry.get("complete")
+    return stage.run((cloud,), stage.config.model_validate(params))
+
+
+def test_completion_keeps_every_observed_point_and_adds_only_far_predictions(model_file):
+    pts = half_box()
+    sensors = np.eye(4)[None]
+    cloud = PointCloud(pts, intensity=np.linspace(0, 1, len(pts), dtype=np.float32),
+                       sensor_index=np.zeros(len(pts), np.uint16), sensors=sensors, sensor_names=("st",),
+                       name="object_01", meta={"kind": "object"})  # fmt: skip
+    out = run(cloud, model=model_file, fill_distance=0.05)
+    info = out.meta["completion"]
+    assert info["observed"] == len(pts) and info["added"] == len(out) - len(pts) > 0
+    np.testing.assert_array_equal(out.points[: len(pts)], pts)
+    added = torch.tensor(np.array(out.points[len(pts) :]))[None]
+    _, d2 = ops.knn(added, torch.from_numpy(pts)[None], 1)
+    assert d2.sqrt().min() > 0.05  # every added point fills a gap
+    assert info["model"] == checkpoint.weights_sha256(model_file)
+    np.testing.assert_allclose(np.linalg.norm(out.normals, axis=1), 1.0, atol=1e-5)
+    # observed normals face the scanner at the origin
+    assert np.all(np.einsum("ij,ij->i", out.normals[: len(pts)], -pts) >= 0)
+    assert out.intensity.shape == (len(out),) and out.sensor_index.shape == (len(out),)
+
+
+def test_structure_and_tiny_objects_pass_through(model_file):
+    floor = PointCloud(half_box(), name="floor", meta={"kind": "structure"})
+    assert run(floor, model=model_file) is floor
+    few = PointCloud(half_box(20), name="object_02", meta={"kind": "object"})
+    assert run(few, model=model_file, min_points=64) is few
+
+
+def test_test_time_adaptation_changes_the_prediction_not_the_observed_points(model_file):
+    cloud = PointCloud(half_box(), name="object_03", meta={"kind": "object"})
+    plain = run(cloud, model=model_file, fill_distance=0.02)
+    adapted = run(cloud, model=model_file, fill_distance=0.02, adapt_steps=2, adapt_lr=1e-3)
+    np.testing.assert_array_equal(adapted.points[: len(cloud)], cloud.points)
+    assert adapted.meta["completion"]["adapt_steps"] == 2
+    assert len(plain) != len(adapted) or not np.allclose(plain.points, adapted.points)
+
+
+def test_the_weights_file_is_in_the_cache_key_by_content(tmp_path, model_file):
+    from dtpipe import config, engine
+    from dtpipe.cache import Cache
+    from dtpipe.io import RawScan, write_scan
+
+    write_scan(tmp_path / "s.ply", RawScan(half_box().astype(np.float64), None, None, None, "s", None))
+    yaml = (
+        "name: c\ninputs: [s.ply]\nstages:\n  - type: ingest\n  - type: complete\n    model: m.safetensors\n"
+    )
+    (tmp_path / "p.yaml").write_text(yaml)
+
+    def key():
+        p = engine.plan(config.load(tmp_path / "p.yaml"), Cache(tmp_path / "cache"))
+        return next(s.key for s in p.steps if s.tag == "complete")
+
+    first = key()
+    torch.manual_seed(1)
+    checkpoint.save(tmp_path / "m", FMPNet(TINY))  # same file name, other weights
+    assert key() != first
