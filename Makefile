@@ -6,7 +6,7 @@ STAMP := $(VENV)/.dtpipe-setup
 # The example workshop: 5 procedural machines in a 10 x 7 m room, 4 TLS stations at 0.6 degrees.
 EXAMPLE_SCENE := --seed 7 --stations 4 --objects 5 --room 10x7 --resolution 0.6
 
-.PHONY: setup demo test test-all bench docs clean
+.PHONY: setup demo test test-all bench docs weights clean
 
 setup: $(STAMP)
 
@@ -29,6 +29,11 @@ test-all: setup
 bench: setup
 	$(BIN)/python benchmarks/engine.py
 	$(BIN)/python benchmarks/synth.py
+	$(BIN)/python benchmarks/completion.py
+
+# The completion model shipped in dtpipe/completion/weights/ (needs ../shared/data/meshes; < 2 h on 2 cores).
+weights: setup
+	bash scripts/train_shipped.sh
 
 docs: setup
 	$(BIN)/dtpipe stages --markdown > docs/pipeline-reference.md
