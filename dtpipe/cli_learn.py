@@ -229,23 +229,29 @@ def eval_completion(
         "identity CD-l2",
         "identity CD-l1",
         "identity UCD-l2",
+        "mirror CD-l2",
+        "mirror CD-l1",
+        "mirror UCD-l2",
     ):
         t.add_column(col, justify="left" if col == "class" else "right")
     for r in result["rows"]:
-        t.add_row(r["class"], str(r["n"]), *_fmt_row(r["model"]), *_fmt_row(r["identity"]))
+        t.add_row(
+            r["class"], str(r["n"]), *_fmt_row(r["model"]), *_fmt_row(r["identity"]), *_fmt_row(r["mirror"])
+        )
     t.add_row(
         "[bold]mean[/]",
         str(result["pairs"]),
         *_fmt_row(result["mean"]["model"]),
         *_fmt_row(result["mean"]["identity"]),
+        *_fmt_row(result["mean"]["mirror"]),
     )
     con.print(t)
-    gain = 1 - result["mean"]["model"]["cd_l2"] / result["mean"]["identity"]["cd_l2"]
-    con.print(
-        f"CD-l2 {gain:+.1%} against the identity baseline"
-        if gain < 0
-        else f"CD-l2 {gain:.1%} below the identity baseline"
-    )
+    mean = result["mean"]
+    for who in ("identity", "mirror"):
+        gain = {k: 1 - mean["model"][k] / mean[who][k] for k in ("cd_l2", "ucd_l2")}
+        con.print(
+            f"against the {who} baseline: CD-l2 {gain['cd_l2']:+.1%} lower, UCD-l2 {gain['ucd_l2']:+.1%} lower"
+        )
     if json_out:
         tmp = json_out.with_name(f".tmp-{json_out.name}")
         tmp.write_text(json.dumps(result, indent=1) + "\n")

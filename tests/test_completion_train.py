@@ -146,9 +146,12 @@ def test_score_puts_the_identity_next_to_the_model_and_saves_predictions(pairs, 
     data = PairSet.load(pairs)
     result = score(FMPNet(TINY), data, batch=5, save=tmp_path)
     assert [r["class"] for r in result["rows"]] == ["cabinet", "table", "tank"]
-    assert all(r["n"] == 4 and set(r) == {"class", "n", "model", "identity"} for r in result["rows"])
-    ident = result["mean"]["identity"]
+    assert all(
+        r["n"] == 4 and set(r) == {"class", "n", "model", "identity", "mirror"} for r in result["rows"]
+    )
+    ident, mirror = result["mean"]["identity"], result["mean"]["mirror"]
     assert ident["cd_l2"] > ident["ucd_l2"] > 0  # the partial lies on the shape but misses its back
+    assert mirror["cd_l2"] < ident["cd_l2"]  # boxes and tanks are symmetric: the half-turn fills some
     assert "longest bounding-box side is 1" in result["convention"]
     saved = sorted(tmp_path.glob("*.npy"), key=lambda p: int(p.stem))
     assert [p.stem for p in saved] == [str(i) for i in range(12)]
@@ -175,6 +178,6 @@ def test_cli_trains_finetunes_and_scores(pairs, tmp_path, monkeypatch):
     assert r.exit_code == 0, r.output
     doc = json.loads(out.read_text())
     assert [row["class"] for row in doc["rows"]] == ["tank"] and doc["pairs"] == 4
-    assert set(doc["mean"]) == {"model", "identity"} and "identity baseline" in r.output
+    assert set(doc["mean"]) == {"model", "identity", "mirror"} and "identity baseline" in r.output
     bad = runner.invoke(app, ["finetune", str(pairs), "--from", str(tmp_path / "pre"), "--freeze", "9"])
     assert bad.exit_code == 2 and "--freeze" in bad.output

@@ -11,8 +11,11 @@ the prediction back. Per sample, at batch size 1 semantics (each sample scored a
 - UCD-l2 = mean over prediction of the squared distance to the nearest ground-truth point
   (direction prediction -> ground truth, paper Eq. 22: does the output lie on the object).
 
-All x 1e4, averaged per class; "mean" averages the classes (as the 3D-EPN tables' Avg). The
-identity baseline scores the partial input itself as the prediction.
+All x 1e4, averaged per class; "mean" averages the classes (as the 3D-EPN tables' Avg). Two
+baselines are scored on the same samples: **identity**, the partial input itself, and **mirror**,
+the partial plus its copy turned 180 degrees about the vertical axis through its bounding-box
+centre (a symmetry prior that needs no learning), resampled to the same number of points. CD-l2
+alone rewards covering missing regions even with points off the surface, so read it with UCD-l2.
 """
 
 from __future__ import annotations
@@ -48,11 +51,21 @@ def metrics(pred: torch.Tensor, gt: torch.Tensor) -> dict[str, torch.Tensor]:
     }
 
 
+def mirrored(partial: torch.Tensor) -> torch.Tensor:
+    """The mirror baseline: partial (B, N, 3) plus its half-turn about the vertical axis through its
+    bounding-box centre, every second point kept: (B, N, 3)."""
+    centre, _ = box_frame(partial)
+    turned = partial.clone()
+    turned[..., :2] = 2 * centre[:, None, :2] - partial[..., :2]
+    both = torch.cat([partial, turned], 1)
+    return both[:, ::2] if partial.shape[1] % 2 == 0 else both[:, : partial.shape[1]]
+
+
 def score(model: FMPNet | None, pairs: PairSet, batch: int = 8, save: Path | None = None,
           progress=None) -> dict:  # fmt: skip
     """The per-class table as a dict (the `--json` format); `model` None scores the identity only.
     `save` writes each prediction as save/<i>.npy, i its pair's position in index.json."""
-    per: dict[str, list[np.ndarray]] = {"model": [], "identity": []}
+    per: dict[str, list[np.ndarray]] = {"model": [], "identity": [], "mirror": []}
     if save is not None:
         save.mkdir(parents=True, exist_ok=True)
     if model is not None:
@@ -61,8 +74,9 @@ def score(model: FMPNet | None, pairs: PairSet, batch: int = 8, save: Path | Non
         gt_raw, part_raw = pairs.complete[s : s + batch], pairs.partial[s : s + batch]
         frame = box_frame(gt_raw)
         gt, part = normalise(gt_raw, *frame), normalise(part_raw, *frame)
-        m_id = metrics(part, gt)
-        per["identity"].append(np.stack([m_id[k].numpy() for k in METRICS], 1))
+        for who, guess in (("identity", part), ("mirror", mirrored(part))):
+            m_b = metrics(guess, gt)
+            per[who].append(np.stack([m_b[k].numpy() for k in METRICS], 1))
         if model is not None:
             pred = complete(model, part)
             m = metrics(pred, gt)
