@@ -739,7 +739,9 @@ class Registration:
         from kiss_icp.kiss_icp import KissICP
 
         c = self.config
-        voxel = c.kiss_voxel_size or c.kiss_max_range / 100.0
+        sensors = [_sensor(s.cloud) for s in self.scans]
+        sensors = [np.eye(4) if S is None else S for S in sensors]
+        voxel = c.kiss_voxel_size or _kiss_voxel(self.scans[0].cloud.points, sensors[0], c.kiss_max_range)
         odometry = KissICP(
             KISSConfig(  # every section given, so no kiss_icp_* environment variable changes it
                 out_dir="results",
@@ -751,8 +753,6 @@ class Registration:
                 adaptive_threshold=AdaptiveThresholdConfig(initial_threshold=2.0, min_motion_th=0.1),
             )
         )
-        sensors = [_sensor(s.cloud) for s in self.scans]
-        sensors = [np.eye(4) if S is None else S for S in sensors]
         world = self.scans[0].pose @ sensors[0]
         poses = {}
         with progress.scaled(0.0, 0.8):
@@ -784,6 +784,14 @@ class Registration:
                     f"fitness {fit.fitness:.2f} against {a.name} after kiss-icp, below min_fitness {c.min_fitness}"
                 )
         return kept
+
+
+def _kiss_voxel(points: np.ndarray, sensor: np.ndarray, max_range: float) -> float:
+    """kiss-icp's map voxel from the data: 1 % of the first frame's 95th-percentile range (capped at
+    max_range), as kiss-icp's max_range / 100 but for the ranges the sensor actually sees, so an
+    indoor frame (walls ~10 m away) gets 0.1 m voxels, not 1 m."""
+    r = np.linalg.norm(np.asarray(points, np.float64) - sensor[:3, 3], axis=1)
+    return max(0.02, min(max_range, float(np.percentile(r, 95)) if len(r) else max_range) / 100.0)
 
 
 def _components(n: int, edges: list[tuple[int, int]]) -> list[set[int]]:

@@ -52,7 +52,7 @@ from dtpipe.stage import In, StageConfig
 from dtpipe.stages import _o3d
 from dtpipe.stages._registration import Registration, Scan, pose_matrix
 
-VERSION = 2
+VERSION = 3
 TAKES = (In(Collection[PointCloud], "scans"),)
 GIVES = PointCloud
 
@@ -138,7 +138,7 @@ class Config(StageConfig):
     kiss_voxel_size: float | None = Field(
         None,
         gt=0,
-        description="kiss-icp: map voxel, metres (default kiss_max_range / 100, as kiss-icp's own).",
+        description="kiss-icp: map voxel, metres (default 1 % of the first frame's 95th-percentile range, at most kiss_max_range / 100).",
     )
     seed: int = Field(0, ge=0, description="Seed of the RANSAC draws.")
 

@@ -222,6 +222,28 @@ def test_kiss_icp_tracks_a_short_sequence(workshop):
         assert angle < 1.0 and shift < 0.05, f"{f.name}: {angle:.3f} deg, {shift * 1000:.1f} mm"
 
 
+def test_kiss_icp_with_its_default_voxel_tracks_mobile_lidar_frames_indoors(workshop):
+    """Forty deskewed frames of the 32-beam mobile LiDAR walked through the workshop, registered
+    with kiss-icp's defaults. The map voxel comes from the frames' ranges (1 % of the 95th
+    percentile); kiss-icp's own max_range / 100 (1 m) loses the track entirely (errors of 150
+    degrees). Measured: 1.1 degrees and 7 cm at worst over the 5.6 m walked, growing with the
+    distance: kiss-icp's point-to-point steps drift on these sparse planes. The bounds guard the
+    track, with a margin over that drift."""
+    from dtpipe.synth.lidar import deskew, sweep, walk_path
+
+    scene, _, _ = workshop
+    path = walk_path(scene, 0)
+    frames = [deskew(f, path) for f in sweep(scene, path, seed=0, frames=40)]
+    clouds = [cloud(f.points, f"frame_{k:02d}") for k, f in enumerate(frames)]
+    merged = register(clouds)  # auto: more than 10 unposed scans are a sequence
+    assert merged.meta["registration"]["method"] == "kiss-icp"
+    for k, f in enumerate(frames[1:], 1):
+        angle, shift = error(
+            relative(merged, "frame_00", f"frame_{k:02d}"), np.linalg.inv(frames[0].pose) @ f.pose
+        )
+        assert angle < 2.0 and shift < 0.12, f"frame {k}: {angle:.3f} deg, {shift * 1000:.1f} mm"
+
+
 # ---- config and bad input
 
 
