@@ -213,6 +213,12 @@ def eval_completion(
         from dtpipe.completion.shipped import SHIPPED
 
         path = SHIPPED
+        if not SHIPPED.with_suffix(".json").is_file():
+            raise _bad(
+                "--model",
+                "shipped",
+                "a model you trained: no model is shipped in this installation yet (make weights trains one)",
+            )
     net, doc = checkpoint.load(path / "model" if path.is_dir() else path)
     con = _console()
     with _progress(con, "completing") as bar:

@@ -1,5 +1,7 @@
-"""The model shipped inside the package: the `small` preset, pretrained on procedural equipment
-and fine-tuned on virtual scans of CAD meshes (docs/model-card.md says how, and how well)."""
+"""Where the model shipped inside the package lives: the `small` preset, pretrained on procedural
+equipment and fine-tuned on virtual scans of CAD meshes by `make weights` (scripts/train_shipped.sh).
+Until that model is committed the files are absent, and `complete` / `dtpipe eval completion` need
+a model given explicitly."""
 
 from __future__ import annotations
 
