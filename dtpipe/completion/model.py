@@ -25,8 +25,10 @@ Shapes (B batch, N input points, G patches, M points a patch, T tokens, Q querie
   (Eqs. 7-9), cross-attention to the memory (Eqs. 10-12; ``cross_attention=False`` drops it)
   and an MLP, then a head maps each query to `points_per_query` offsets from its centre (Eq. 13):
   the prediction (B, Q * points_per_query, 3). Predicted centres are bounded to +-`centre_range`
-  and start at 0, offsets to +-`offset_range` (the input is normalised to +-0.5): self-supervision
-  only constrains predicted points near some patch of the scan, and unbounded ones drift away.
+  and start spread over +-0.4, offsets to +-`offset_range` (the input is normalised to +-0.5):
+  self-supervision only constrains predicted points near some patch of the scan, and unbounded
+  ones drift away. Both presets predict every query (`input_queries` 0): with input queries on
+  the scan's surface the region losses always pick those, and the predicted ones never learn.
 
 `encode` returns the memory and a global feature (B, 2*width), the "latent" of the latent-alignment
 loss. Sizes are in `FMPNetConfig`; `PRESETS` has `paper` and `small`.
@@ -62,8 +64,8 @@ class FMPNetConfig:
     decoder_heads: int = 8
     mlp_ratio: float = 4.0
     global_dim: int = 1024  # query generator's hidden width
-    input_queries: int = 64
-    predicted_queries: int = 64
+    input_queries: int = 0  # queries on FPS samples of the input (self-supervision never moves them off it)
+    predicted_queries: int = 128
     points_per_query: int = 16
     centre_range: float = 0.75  # predicted query centres lie within +-this (the input is normalised to +-0.5)
     offset_range: float = 0.25  # a query's points lie within +-this of its centre
@@ -131,8 +133,8 @@ PRESETS: dict[str, FMPNetConfig] = {
         decoder_heads=4,
         mlp_ratio=2.0,
         global_dim=256,
-        input_queries=32,
-        predicted_queries=32,
+        input_queries=0,
+        predicted_queries=64,
         points_per_query=32,
     ),  # fmt: skip
 }
@@ -271,6 +273,12 @@ class FMPNet(nn.Module):
             if c.predicted_queries
             else None
         )
+        if self.centres is not None:  # predicted queries start spread inside the normalised input
+            last = self.centres[-1]
+            nn.init.normal_(last.weight, std=1e-3)
+            with torch.no_grad():
+                start = (torch.rand(last.bias.shape) * 2 - 1) * min(0.4, 0.9 * c.centre_range)
+                last.bias.copy_(torch.atanh(start / c.centre_range))
         self.query = mlp(c.global_dim + 3, c.global_dim, c.fpn, norm=False)
         self.blocks = nn.ModuleList(
             DecoderBlock(c.fpn, c.decoder_heads, c.mlp_ratio, c.cross_attention)
