@@ -20,15 +20,17 @@ Shapes (B batch, N input points, G patches, M points a patch, T tokens, Q querie
   sequence (FPS order); no activation (Eq. 5-6). ``pyramid=False`` uses the laterals alone.
   The decoder's memory is every level's tokens, (B, sum T_l, fpn), plus their positions.
 - **Decoder** (4.3): queries are `input_queries` FPS samples of the input points plus
-  `predicted_queries` centres an MLP predicts from the global feature (max over the top level).
+  `predicted_queries` centres: a fixed spread of seeds in a ball, each moved by one MLP of
+  [global feature (max over the top level), seed], shared by all (a folding-style deformation, so
+  what the losses teach about some queries moves all of them).
   Each query's feature is an MLP of [global, xyz]. `decoder_depth` blocks of self-attention
   (Eqs. 7-9), cross-attention to the memory (Eqs. 10-12; ``cross_attention=False`` drops it)
   and an MLP, then a head maps each query to `points_per_query` offsets from its centre (Eq. 13):
-  the prediction (B, Q * points_per_query, 3). Predicted centres are bounded to +-`centre_range`
-  and start spread over +-0.4, offsets to +-`offset_range` (the input is normalised to +-0.5):
-  self-supervision only constrains predicted points near some patch of the scan, and unbounded
-  ones drift away. Both presets predict every query (`input_queries` 0): with input queries on
-  the scan's surface the region losses always pick those, and the predicted ones never learn.
+  the prediction (B, Q * points_per_query, 3). Predicted centres are bounded to +-`centre_range`,
+  offsets to +-`offset_range` (the input is normalised to +-0.5): self-supervision only
+  constrains predicted points near some patch of the scan. Both presets predict every query
+  (`input_queries` 0): with input queries on the scan's surface the region losses always pick
+  those, and the predicted ones never learn.
 
 `encode` returns the memory and a global feature (B, 2*width), the "latent" of the latent-alignment
 loss. Sizes are in `FMPNetConfig`; `PRESETS` has `paper` and `small`.
@@ -268,17 +270,11 @@ class FMPNet(nn.Module):
         self.smooth = nn.ModuleList(nn.Conv1d(c.fpn, c.fpn, 3, padding=1) for _ in range(c.levels))
         self.mem_pos = mlp(3, 128, c.fpn, norm=False)
         self.global_mlp = mlp(2 * w, c.global_dim, c.global_dim)
-        self.centres = (
-            mlp(c.global_dim, c.global_dim, 3 * c.predicted_queries, norm=False)
-            if c.predicted_queries
-            else None
-        )
-        if self.centres is not None:  # predicted queries start spread inside the normalised input
-            last = self.centres[-1]
-            nn.init.normal_(last.weight, std=1e-3)
-            with torch.no_grad():
-                start = (torch.rand(last.bias.shape) * 2 - 1) * min(0.4, 0.9 * c.centre_range)
-                last.bias.copy_(torch.atanh(start / c.centre_range))
+        if c.predicted_queries:  # a fixed spread of seeds, moved by one MLP shared by every query
+            self.register_buffer("seeds", _fibonacci_ball(c.predicted_queries, 0.4))
+            self.centres = mlp(c.global_dim + 3, c.global_dim, c.global_dim // 2, 3, norm=False)
+        else:
+            self.centres = None
         self.query = mlp(c.global_dim + 3, c.global_dim, c.fpn, norm=False)
         self.blocks = nn.ModuleList(
             DecoderBlock(c.fpn, c.decoder_heads, c.mlp_ratio, c.cross_attention)
@@ -346,7 +342,9 @@ class FMPNet(nn.Module):
         if c.input_queries:
             qs.append(ops.gather(points, ops.fps(points, min(c.input_queries, points.shape[1]))))
         if c.predicted_queries:
-            qs.append(c.centre_range * torch.tanh(self.centres(g)).reshape(-1, c.predicted_queries, 3))
+            seeds = self.seeds.expand(g.shape[0], -1, -1)
+            moved = self.centres(torch.cat([g[:, None].expand(-1, seeds.shape[1], -1), seeds], -1))
+            qs.append(c.centre_range * torch.tanh(torch.atanh(seeds / c.centre_range) + moved))
         q_xyz = torch.cat(qs, 1)
         x = self.query(torch.cat([g[:, None].expand(-1, q_xyz.shape[1], -1), q_xyz], -1))
         for blk in self.blocks:
@@ -358,6 +356,17 @@ class FMPNet(nn.Module):
         patches, centres = self.group(points)
         memory, _, g = self.encode(patches, centres)
         return self.decode(memory, g, points)
+
+
+def _fibonacci_ball(n: int, radius: float) -> torch.Tensor:
+    """n points (n, 3) spread evenly through a ball: Fibonacci directions, radii by cube root."""
+    i = torch.arange(n, dtype=torch.float64) + 0.5
+    z = 1 - 2 * i / n
+    r_xy = torch.sqrt(1 - z**2)
+    a = i * math.pi * (3 - math.sqrt(5))
+    u = torch.stack([r_xy * torch.cos(a), r_xy * torch.sin(a), z], 1)
+    r = radius * ((i / n) ** (1 / 3))[torch.randperm(n, generator=torch.Generator().manual_seed(0))]
+    return (u * r[:, None]).float()
 
 
 def set_bn_momentum(model: nn.Module, momentum: float) -> None:
