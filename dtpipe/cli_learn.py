@@ -174,7 +174,13 @@ def finetune_command(
 
 
 def _fmt_row(m: dict) -> list[str]:
-    return [f"{m['cd_l2']:.2f}", f"{m['cd_l1']:.1f}", f"{m['ucd_l2']:.2f}"]
+    return [f"{m['cd_l2']:.1f}", f"{m['cd_l1']:.1f}", f"{m['ucd_l2']:.1f}"]
+
+
+def _change(name: str, value: float, baseline: float) -> str:
+    """'CD-l2 42.0% lower' (or higher) of a model's mean against a baseline's."""
+    gain = 1 - value / baseline if baseline else 0.0
+    return f"{name} {abs(gain):.1%} {'lower' if gain >= 0 else 'higher'}"
 
 
 @eval_app.command("completion")
@@ -201,6 +207,7 @@ def eval_completion(
 
       dtpipe eval completion test-pairs --model models/finetuned --json table.json
     """
+    from rich import box
     from rich.table import Table
 
     from dtpipe.completion import checkpoint
@@ -225,25 +232,24 @@ def eval_completion(
         task = bar.add_task("", total=len(pairs))
         result = score(net, pairs, save=save, progress=lambda done, total: bar.update(task, completed=done))
     result["model"] = {"path": str(path), "weights_sha256": doc["weights_sha256"]}
-    t = Table(title=f"{data}: {result['convention']}", title_justify="left")
-    for col in (
-        "class",
-        "n",
-        "CD-l2",
-        "CD-l1",
-        "UCD-l2",
-        "identity CD-l2",
-        "identity CD-l1",
-        "identity UCD-l2",
-        "mirror CD-l2",
-        "mirror CD-l1",
-        "mirror UCD-l2",
-    ):
-        t.add_column(col, justify="left" if col == "class" else "right")
+    t = Table(
+        title=f"{data} ({result['pairs']} pairs), x 1e4",
+        caption=result["convention"],
+        title_justify="left",
+        caption_justify="left",
+        box=box.SIMPLE_HEAD,
+        pad_edge=False,
+    )
+    t.add_column("class", no_wrap=True)
+    t.add_column("n", justify="right")
+    for who in ("model", "identity", "mirror"):
+        for metric in ("CD-l2", "CD-l1", "UCD-l2"):
+            t.add_column(f"{who}\n{metric}", justify="right", no_wrap=True)
     for r in result["rows"]:
         t.add_row(
             r["class"], str(r["n"]), *_fmt_row(r["model"]), *_fmt_row(r["identity"]), *_fmt_row(r["mirror"])
         )
+    t.add_section()
     t.add_row(
         "[bold]mean[/]",
         str(result["pairs"]),
@@ -254,10 +260,9 @@ def eval_completion(
     con.print(t)
     mean = result["mean"]
     for who in ("identity", "mirror"):
-        gain = {k: 1 - mean["model"][k] / mean[who][k] for k in ("cd_l2", "ucd_l2")}
-        con.print(
-            f"against the {who} baseline: CD-l2 {gain['cd_l2']:+.1%} lower, UCD-l2 {gain['ucd_l2']:+.1%} lower"
-        )
+        con.print(f"against the {who} baseline: " + ", ".join(
+            _change(name, mean["model"][k], mean[who][k]) for name, k in (("CD-l2", "cd_l2"), ("UCD-l2", "ucd_l2"))
+        ))  # fmt: skip
     if json_out:
         tmp = json_out.with_name(f".tmp-{json_out.name}")
         tmp.write_text(json.dumps(result, indent=1) + "\n")

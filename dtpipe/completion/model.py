@@ -21,9 +21,10 @@ Shapes (B batch, N input points, G patches, M points a patch, T tokens, Q querie
   The decoder's memory is every level's tokens, (B, sum T_l, fpn), plus their positions.
 - **Decoder** (4.3): queries are `input_queries` FPS samples of the input points plus
   `predicted_queries` centres: a fixed spread of seeds in a ball, each moved by one MLP of
-  [global feature (max over the top level), seed], shared by all (a folding-style deformation, so
-  what the losses teach about some queries moves all of them).
-  Each query's feature is an MLP of [global, xyz]. `decoder_depth` blocks of self-attention
+  [global feature (max over the top level, layer-normed), Fourier code of the seed], shared by all
+  (a folding-style deformation, so what the losses teach about some queries moves all of them).
+  Each query's feature is an MLP of [global, Fourier code of its xyz] (`fourier`: a 3-d position
+  next to a wide global feature would barely tell the queries apart). `decoder_depth` blocks of self-attention
   (Eqs. 7-9), cross-attention to the memory (Eqs. 10-12; ``cross_attention=False`` drops it)
   and an MLP, then a head maps each query to `points_per_query` offsets from its centre (Eq. 13):
   the prediction (B, Q * points_per_query, 3). Predicted centres are bounded to +-`centre_range`,
@@ -269,13 +270,13 @@ class FMPNet(nn.Module):
         self.lateral = nn.ModuleList(nn.Conv1d(2 * w, c.fpn, 1) for _ in range(c.levels))
         self.smooth = nn.ModuleList(nn.Conv1d(c.fpn, c.fpn, 3, padding=1) for _ in range(c.levels))
         self.mem_pos = mlp(3, 128, c.fpn, norm=False)
-        self.global_mlp = mlp(2 * w, c.global_dim, c.global_dim)
+        self.global_mlp = nn.Sequential(mlp(2 * w, c.global_dim, c.global_dim), nn.LayerNorm(c.global_dim))
         if c.predicted_queries:  # a fixed spread of seeds, moved by one MLP shared by every query
             self.register_buffer("seeds", _fibonacci_ball(c.predicted_queries, 0.4))
-            self.centres = mlp(c.global_dim + 3, c.global_dim, c.global_dim // 2, 3, norm=False)
+            self.centres = mlp(c.global_dim + FOURIER, c.global_dim, c.global_dim // 2, 3, norm=False)
         else:
             self.centres = None
-        self.query = mlp(c.global_dim + 3, c.global_dim, c.fpn, norm=False)
+        self.query = mlp(c.global_dim + FOURIER, c.global_dim, c.fpn, norm=False)
         self.blocks = nn.ModuleList(
             DecoderBlock(c.fpn, c.decoder_heads, c.mlp_ratio, c.cross_attention)
             for _ in range(c.decoder_depth)
@@ -343,10 +344,10 @@ class FMPNet(nn.Module):
             qs.append(ops.gather(points, ops.fps(points, min(c.input_queries, points.shape[1]))))
         if c.predicted_queries:
             seeds = self.seeds.expand(g.shape[0], -1, -1)
-            moved = self.centres(torch.cat([g[:, None].expand(-1, seeds.shape[1], -1), seeds], -1))
+            moved = self.centres(torch.cat([g[:, None].expand(-1, seeds.shape[1], -1), fourier(seeds)], -1))
             qs.append(c.centre_range * torch.tanh(torch.atanh(seeds / c.centre_range) + moved))
         q_xyz = torch.cat(qs, 1)
-        x = self.query(torch.cat([g[:, None].expand(-1, q_xyz.shape[1], -1), q_xyz], -1))
+        x = self.query(torch.cat([g[:, None].expand(-1, q_xyz.shape[1], -1), fourier(q_xyz)], -1))
         for blk in self.blocks:
             x = blk(x, memory)
         off = c.offset_range * torch.tanh(self.head(x)).reshape(x.shape[0], x.shape[1], c.points_per_query, 3)
@@ -356,6 +357,17 @@ class FMPNet(nn.Module):
         patches, centres = self.group(points)
         memory, _, g = self.encode(patches, centres)
         return self.decode(memory, g, points)
+
+
+FOURIER_OCTAVES = 6
+FOURIER = 3 + 6 * FOURIER_OCTAVES
+
+
+def fourier(xyz: torch.Tensor) -> torch.Tensor:
+    """(..., 3) -> (..., FOURIER): xyz with sines and cosines of 2^k pi xyz, k < FOURIER_OCTAVES, so
+    that nearby points get distinct codes next to a wide global feature."""
+    f = xyz[..., None] * (math.pi * 2.0 ** torch.arange(FOURIER_OCTAVES, device=xyz.device))
+    return torch.cat([xyz, f.sin().flatten(-2), f.cos().flatten(-2)], -1)
 
 
 def _fibonacci_ball(n: int, radius: float) -> torch.Tensor:
