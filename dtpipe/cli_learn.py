@@ -11,6 +11,7 @@ import typer
 
 from dtpipe.cli import _console, guarded
 from dtpipe.cli_data import _bad, _progress, eval_app
+from dtpipe.completion import ABLATIONS
 
 DataArg = Annotated[
     Path, typer.Argument(help="Folder of pairs with index.json (`dtpipe synth objects`).", show_default=False)
@@ -86,6 +87,16 @@ def train_command(
     lr: Annotated[float, typer.Option("--lr", min=0.0, help="AdamW learning rate.")] = 1e-4,
     seed: SeedOpt = 0,
     exclude: ExcludeOpt = [],  # noqa: B006
+    without: Annotated[
+        list[str],
+        typer.Option(
+            "--without",
+            help="Ablation (repeatable, paper Table 7): "
+            + "; ".join(f"{k}: {v}" for k, v in ABLATIONS.items())
+            + ".",
+            show_default=False,
+        ),
+    ] = [],  # noqa: B006
 ) -> None:
     """Train FMPNet on partial/complete pairs; rerun the same command to resume.
 
@@ -98,10 +109,11 @@ def train_command(
 
     try:
         config = TrainConfig(preset=preset, mode="self-supervised" if self_supervised else "supervised", steps=steps,
-                             batch=batch, lr=lr, seed=seed)  # fmt: skip
+                             batch=batch, lr=lr, seed=seed, without=tuple(without))  # fmt: skip
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None
-    _run(_pairs(data, exclude), out, config, f"train {preset} ({config.mode})")
+    label = f"train {preset} ({config.mode})" + (f" without {', '.join(without)}" if without else "")
+    _run(_pairs(data, exclude), out, config, label)
 
 
 def _levels(text: str) -> tuple[int, ...]:

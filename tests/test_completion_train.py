@@ -181,3 +181,19 @@ def test_cli_trains_finetunes_and_scores(pairs, tmp_path, monkeypatch):
     assert set(doc["mean"]) == {"model", "identity", "mirror"} and "identity baseline" in r.output
     bad = runner.invoke(app, ["finetune", str(pairs), "--from", str(tmp_path / "pre"), "--freeze", "9"])
     assert bad.exit_code == 2 and "--freeze" in bad.output
+
+
+def test_ablations_switch_off_what_they_name(pairs, tiny, tmp_path):
+    from dataclasses import replace
+
+    ablated = replace(tiny, without=("pyramid", "normal-term"), steps=1)
+    net = ablated.network()
+    assert not net.pyramid and net.geometric_attention and net.cross_attention
+    assert ablated.losses().normal == 0 and tiny.losses().normal == LOSS.normal
+    desc = train(PairSet.load(pairs), tmp_path, ablated)
+    model, _ = checkpoint.load(tmp_path / "model")
+    assert model.config == replace(TINY, pyramid=False) and "normal" not in desc["final_loss"]
+    with pytest.raises(ValueError, match="ablations"):
+        replace(tiny, without=("dropout",))
+    bad = CliRunner().invoke(app, ["train", str(pairs), "--without", "dropout"])
+    assert bad.exit_code == 2 and "without" in bad.output

@@ -28,10 +28,10 @@ from pathlib import Path
 
 import torch
 
-from dtpipe.completion import checkpoint
+from dtpipe.completion import ABLATIONS, checkpoint
 from dtpipe.completion.data import Augment, PairSet, box_frame, normalise
 from dtpipe.completion.losses import LossConfig, self_supervised, supervised
-from dtpipe.completion.model import PRESETS, FMPNet, set_bn_momentum
+from dtpipe.completion.model import PRESETS, FMPNet, FMPNetConfig, set_bn_momentum
 from dtpipe.errors import BadInput
 
 MODES = ("self-supervised", "supervised")
@@ -58,6 +58,7 @@ class TrainConfig:
     init: str | None = None  # a model to start from (fine-tuning)
     freeze: tuple[int, ...] = ()  # encoder levels kept fixed
     level_lr: dict[str, float] = field(default_factory=dict)  # "1".."6" or "fpn" -> learning rate
+    without: tuple[str, ...] = ()  # ablations (ABLATIONS), for a new model
     augment: Augment = Augment()
     loss: LossConfig = LossConfig()
 
@@ -73,10 +74,26 @@ class TrainConfig:
         bad = sorted(set(self.level_lr) - {*map(str, range(1, 7)), "fpn"})
         if bad:
             raise ValueError(f"level_lr keys are encoder levels '1'..'6' or 'fpn', got {bad}")
+        unknown = sorted(set(self.without) - set(ABLATIONS))
+        if unknown:
+            raise ValueError(f"without names ablations {sorted(ABLATIONS)}, got {unknown}")
+        if self.init and set(self.without) - {"normal-term"}:
+            raise ValueError(
+                "an ablated network is trained from scratch: without takes only normal-term with init"
+            )
+
+    def network(self) -> FMPNetConfig:
+        """The preset's network with this config's ablations applied."""
+        off = set(self.without)
+        return replace(PRESETS[self.preset], geometric_attention="geometric-attention" not in off,
+                       pyramid="pyramid" not in off, cross_attention="cross-attention" not in off)  # fmt: skip
+
+    def losses(self) -> LossConfig:
+        return replace(self.loss, normal=0.0) if "normal-term" in self.without else self.loss
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        d["freeze"] = list(self.freeze)
+        d["freeze"], d["without"] = list(self.freeze), list(self.without)
         d["augment"]["scale"] = list(self.augment.scale)
         return d
 
@@ -212,7 +229,7 @@ def train(data: PairSet, out: str | Path, config: TrainConfig,
         model, init_doc = checkpoint.load(config.init)
         model.train()
     else:
-        model, init_doc = FMPNet(PRESETS[config.preset]), None
+        model, init_doc = FMPNet(config.network()), None
     opt = torch.optim.AdamW(param_groups(model, config), lr=config.lr, weight_decay=config.weight_decay)
     base = [grp["lr"] for grp in opt.param_groups]
     history: list[dict] = []
@@ -231,6 +248,8 @@ def train(data: PairSet, out: str | Path, config: TrainConfig,
 
     per_epoch = max(1, len(data) // config.batch)
     title = f"FMPNet {config.preset if not config.init else 'fine-tuning'} ({config.mode}), {len(data)} pairs"
+    if config.without:
+        title += ", without " + ", ".join(config.without)
     info_base = {"data": str(data.root), "pairs": len(data), "train": config.to_dict(),
                  "init": init_doc.get("weights_sha256") if init_doc else None}  # fmt: skip
 
@@ -260,10 +279,10 @@ def train(data: PairSet, out: str | Path, config: TrainConfig,
         x = normalise(partial, *frame)
         if config.mode == "self-supervised":
             x = config.augment(x, g)
-            loss, parts = self_supervised(model, x, config.loss, g)
+            loss, parts = self_supervised(model, x, config.losses(), g)
         else:
             x, y = config.augment(x, g, normalise(data.complete[idx], *frame))
-            loss, parts = supervised(model, x, y, config.loss)
+            loss, parts = supervised(model, x, y, config.losses())
         if not math.isfinite(loss.item()):
             raise FloatingPointError(
                 f"loss became {loss.item()} at step {step}; lower --lr or check the data"
