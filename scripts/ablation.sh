@@ -43,7 +43,7 @@ for v in variants:
 for who in ("identity", "mirror"):
     m = doc["mean"][who]
     rows.append(f"| {who} baseline | {m['cd_l2']:.1f} | {m['cd_l1']:.1f} | {m['ucd_l2']:.1f} |")
-text = f"{doc['pairs']} held-out pairs; x 1e4; {doc['convention']}\n\n" + "\n".join(rows) + "\n"
+text = f"{doc['pairs']} held-out pairs; {doc['convention']}\n\n" + "\n".join(rows) + "\n"
 (work / "ablation.md").write_text(text)
 print(text)
 EOF

@@ -73,9 +73,12 @@ def test_each_ablation_switch_changes_the_network_and_still_runs(switch):
 
     full, ablated = FMPNet(TINY), FMPNet(replace(TINY, **{switch: False}))
     x = torch.from_numpy(box_surface(256))[None].repeat(2, 1, 1)
-    if switch == "pyramid":  # same weights, other wiring: the outputs differ
+    if switch == "pyramid":  # same weights, other wiring: the decoder's memory differs
         ablated.load_state_dict(full.state_dict())
-        assert not torch.allclose(full.eval()(x), ablated.eval()(x))
+        patches, centres = full.group(x)
+        assert not torch.allclose(
+            full.eval().encode(patches, centres)[0], ablated.eval().encode(patches, centres)[0]
+        )
     else:
         assert count_parameters(ablated) < count_parameters(full)
     assert ablated(x).shape == (2, TINY.output_points, 3)
@@ -162,3 +165,19 @@ def test_region_of_a_centre_is_its_nearest_predicted_points():
     r = _regions(pred, torch.tensor([[[1.9, 0, 0]]]), 2)
     assert sorted(r[0, 0, :, 0].tolist()) == [1.0, 2.0]
     assert ops.chamfer(r.flatten(1, 2), pred[:, 1:3], "l1").item() == 0.0
+
+
+def test_a_new_decoder_starts_its_input_queries_on_the_scan_and_keeps_them_apart():
+    torch.manual_seed(0)
+    m = FMPNet(TINY).eval()
+    x = torch.from_numpy(box_surface(256))[None]
+    seen = {}
+    m.query_pos.register_forward_pre_hook(lambda mod, args: seen.update(xyz=args[0][..., :3]))
+    with torch.no_grad():
+        out = m(x).reshape(1, -1, TINY.points_per_query, 3)
+    q_xyz = seen["xyz"][0]  # the query centres, the first 3 channels of their Fourier code
+    to_scan = torch.cdist(q_xyz[: TINY.input_queries], x[0]).min(1).values
+    assert q_xyz.shape == (TINY.input_queries + TINY.predicted_queries, 3) and to_scan.max() < 1e-3
+    # every query predicts its own shape, not one template shared by all
+    spread = out - out.mean(2, keepdim=True)
+    assert spread.std(1).mean() > 0.1 * spread.std(2).mean()

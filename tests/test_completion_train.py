@@ -129,7 +129,7 @@ def test_finetuning_freezes_encoder_levels_and_sets_their_rates(pairs, tiny, tmp
     assert torch.equal(sd["geo.0.net.0.weight"], before["geo.0.net.0.weight"])  # level 1: frozen
     assert torch.equal(sd["embed.first.0.weight"], before["embed.first.0.weight"])
     assert not torch.equal(sd["geo.5.net.0.weight"], before["geo.5.net.0.weight"])  # level 6 learns
-    assert not torch.equal(sd["head.1.weight"], before["head.1.weight"])  # the decoder learns
+    assert not torch.equal(sd["head.0.weight"], before["head.0.weight"])  # the decoder learns
     assert doc["init"] == checkpoint.weights_sha256(tmp_path / "pre" / "model")
 
 

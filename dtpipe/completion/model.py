@@ -19,19 +19,20 @@ Shapes (B batch, N input points, G patches, M points a patch, T tokens, Q querie
   of the nearest token of the coarser level, in xyz), then output convs k=3 over the token
   sequence (FPS order); no activation (Eq. 5-6). ``pyramid=False`` uses the laterals alone.
   The decoder's memory is every level's tokens, (B, sum T_l, fpn), plus their positions.
-- **Decoder** (4.3): queries are `input_queries` FPS samples of the input points plus
-  `predicted_queries` centres: a fixed spread of seeds in a ball, each moved by one MLP of
-  [global feature (max over the top level, layer-normed), Fourier code of the seed], shared by all
-  (a folding-style deformation, so what the losses teach about some queries moves all of them).
-  Each query's feature is an MLP of [global, Fourier code of its xyz] (`fourier`: a 3-d position
-  next to a wide global feature would barely tell the queries apart). `decoder_depth` blocks of self-attention
-  (Eqs. 7-9), cross-attention to the memory (Eqs. 10-12; ``cross_attention=False`` drops it)
-  and an MLP, then a head maps each query to `points_per_query` offsets from its centre (Eq. 13):
-  the prediction (B, Q * points_per_query, 3). Predicted centres are bounded to +-`centre_range`,
-  offsets to +-`offset_range` (the input is normalised to +-0.5): self-supervision only
-  constrains predicted points near some patch of the scan. Both presets predict every query
-  (`input_queries` 0): with input queries on the scan's surface the region losses always pick
-  those, and the predicted ones never learn.
+- **Decoder** (4.3): each query starts at an FPS sample of the input (`input_queries`) or at a
+  fixed seed in a ball (`predicted_queries`), and one MLP of [global feature (max over the top
+  level, layer-normed), Fourier code of the start] moves it (zero at first; bounded to
+  +-`centre_range`, the input being normalised to +-0.5). A query's feature is an MLP of the global
+  feature plus a position embedding of its Fourier code, which is added again before every
+  attention (as DETR's query positions): without it the residual branches drown the position,
+  every query carries the same feature, and the head predicts one shape for all of them.
+  `decoder_depth` blocks of self-attention (Eqs. 7-9), cross-attention to the memory (Eqs. 10-12;
+  ``cross_attention=False`` drops it) and an MLP, each residual branch starting at zero; then a
+  head maps each query to `points_per_query` offsets within +-`offset_range` of its centre
+  (Eq. 13): the prediction (B, Q * points_per_query, 3).
+  Both presets start every query on the input. Seeded queries must learn where the object is from
+  the global feature alone: measured on the small preset, they still predicted one blob for every
+  input after 500 steps (UCD-l2 350 x 1e4), where input queries reach UCD-l2 15 in 300.
 
 `encode` returns the memory and a global feature (B, 2*width), the "latent" of the latent-alignment
 loss. Sizes are in `FMPNetConfig`; `PRESETS` has `paper` and `small`.
@@ -67,8 +68,8 @@ class FMPNetConfig:
     decoder_heads: int = 8
     mlp_ratio: float = 4.0
     global_dim: int = 1024  # query generator's hidden width
-    input_queries: int = 0  # queries on FPS samples of the input (self-supervision never moves them off it)
-    predicted_queries: int = 128
+    input_queries: int = 128  # queries starting on FPS samples of the input
+    predicted_queries: int = 0  # queries starting on a fixed spread of seeds
     points_per_query: int = 16
     centre_range: float = 0.75  # predicted query centres lie within +-this (the input is normalised to +-0.5)
     offset_range: float = 0.25  # a query's points lie within +-this of its centre
@@ -136,8 +137,8 @@ PRESETS: dict[str, FMPNetConfig] = {
         decoder_heads=4,
         mlp_ratio=2.0,
         global_dim=256,
-        input_queries=0,
-        predicted_queries=64,
+        input_queries=64,
+        predicted_queries=0,
         points_per_query=32,
     ),  # fmt: skip
 }
@@ -234,20 +235,30 @@ class DecoderBlock(nn.Module):
         self.mlp = nn.Sequential(
             nn.Linear(dim, int(dim * mlp_ratio)), nn.GELU(), nn.Linear(int(dim * mlp_ratio), dim)
         )
+        # Each residual branch starts at zero, so a new decoder passes its queries through unchanged:
+        # otherwise the branches add one shared vector to every query and the head sees a single
+        # query, repeated (every query then predicted the same 32 offsets, and training stalled).
+        for out in (self.proj, self.mlp[-1], *((self.cproj,) if cross else ())):
+            nn.init.zeros_(out.weight)
+            nn.init.zeros_(out.bias)
 
     def _heads(self, x: torch.Tensor) -> torch.Tensor:
         b, t, c = x.shape
         return x.reshape(b, t, self.heads, c // self.heads).transpose(1, 2)
 
-    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, memory: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        """x (B, Q, C) queries, memory (B, L, C), pos (B, Q, C) the queries' position embedding,
+        added before every attention (as DETR's) so that the queries stay apart."""
         b, t, c = x.shape
         q, k, v = self.qkv(self.norm_q(x)).chunk(3, -1)
+        qk_pos = F.linear(pos, self.qkv.weight[: 2 * c])  # (h + pos) W for queries and keys
+        q, k = q + qk_pos[..., :c], k + qk_pos[..., c:]
         a = F.scaled_dot_product_attention(self._heads(q), self._heads(k), self._heads(v))
         x = x + self.proj(a.transpose(1, 2).reshape(b, t, c))
         if self.cross:
             k, v = self.kv(self.norm_m(memory)).chunk(2, -1)
             a = F.scaled_dot_product_attention(
-                self._heads(self.q(self.norm_c(x))), self._heads(k), self._heads(v)
+                self._heads(self.q(self.norm_c(x) + pos)), self._heads(k), self._heads(v)
             )
             x = x + self.cproj(a.transpose(1, 2).reshape(b, t, c))
         return x + self.mlp(self.norm2(x))
@@ -271,18 +282,22 @@ class FMPNet(nn.Module):
         self.smooth = nn.ModuleList(nn.Conv1d(c.fpn, c.fpn, 3, padding=1) for _ in range(c.levels))
         self.mem_pos = mlp(3, 128, c.fpn, norm=False)
         self.global_mlp = nn.Sequential(mlp(2 * w, c.global_dim, c.global_dim), nn.LayerNorm(c.global_dim))
-        if c.predicted_queries:  # a fixed spread of seeds, moved by one MLP shared by every query
+        if c.predicted_queries:  # a fixed spread of seeds in a ball
             self.register_buffer("seeds", _fibonacci_ball(c.predicted_queries, 0.4))
-            self.centres = mlp(c.global_dim + FOURIER, c.global_dim, c.global_dim // 2, 3, norm=False)
-        else:
-            self.centres = None
-        self.query = mlp(c.global_dim + FOURIER, c.global_dim, c.fpn, norm=False)
+        # One MLP moves every query's starting point (input sample or seed); it starts at zero, so
+        # input queries start on the scan and seeds in their ball.
+        self.centres = mlp(c.global_dim + FOURIER, c.global_dim, c.global_dim // 2, 3, norm=False)
+        nn.init.zeros_(self.centres[-1].weight)
+        nn.init.zeros_(self.centres[-1].bias)
+        self.query = mlp(c.global_dim, c.global_dim, c.fpn, norm=False)
+        self.query_pos = mlp(FOURIER, c.fpn, c.fpn, norm=False)
         self.blocks = nn.ModuleList(
             DecoderBlock(c.fpn, c.decoder_heads, c.mlp_ratio, c.cross_attention)
             for _ in range(c.decoder_depth)
         )
+        self.head_norm = nn.LayerNorm(c.fpn)
         self.head = nn.Sequential(
-            nn.LayerNorm(c.fpn), nn.Linear(c.fpn, c.fpn), nn.GELU(), nn.Linear(c.fpn, 3 * c.points_per_query)
+            nn.Linear(c.fpn, c.fpn), nn.GELU(), nn.Linear(c.fpn, 3 * c.points_per_query)
         )
 
     # --- grouping -------------------------------------------------------------------------
@@ -339,18 +354,21 @@ class FMPNet(nn.Module):
         """-> (B, Q * points_per_query, 3); input queries are FPS samples of `points` (B, N, 3)."""
         c = self.config
         g = self.global_mlp(global_feat)  # (B, global_dim)
-        qs = []
+        starts = []
         if c.input_queries:
-            qs.append(ops.gather(points, ops.fps(points, min(c.input_queries, points.shape[1]))))
+            starts.append(ops.gather(points, ops.fps(points, min(c.input_queries, points.shape[1]))))
         if c.predicted_queries:
-            seeds = self.seeds.expand(g.shape[0], -1, -1)
-            moved = self.centres(torch.cat([g[:, None].expand(-1, seeds.shape[1], -1), fourier(seeds)], -1))
-            qs.append(c.centre_range * torch.tanh(torch.atanh(seeds / c.centre_range) + moved))
-        q_xyz = torch.cat(qs, 1)
-        x = self.query(torch.cat([g[:, None].expand(-1, q_xyz.shape[1], -1), fourier(q_xyz)], -1))
+            starts.append(self.seeds.expand(g.shape[0], -1, -1))
+        start = torch.cat(starts, 1)  # (B, Q, 3)
+        moved = self.centres(torch.cat([g[:, None].expand(-1, start.shape[1], -1), fourier(start)], -1))
+        r = c.centre_range
+        q_xyz = r * torch.tanh(torch.atanh((start / r).clamp(-0.999, 0.999)) + moved)
+        pos = self.query_pos(fourier(q_xyz))  # (B, Q, fpn)
+        x = self.query(g)[:, None] + pos
         for blk in self.blocks:
-            x = blk(x, memory)
-        off = c.offset_range * torch.tanh(self.head(x)).reshape(x.shape[0], x.shape[1], c.points_per_query, 3)
+            x = blk(x, memory, pos)
+        off = self.head(self.head_norm(x) + pos)
+        off = c.offset_range * torch.tanh(off).reshape(x.shape[0], x.shape[1], c.points_per_query, 3)
         return (q_xyz[:, :, None] + off).reshape(x.shape[0], -1, 3)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
