@@ -16,8 +16,9 @@ SEED=${SEED:-0}
 OBJECTS=${OBJECTS:-140}            # procedural training objects (x 8 views)
 TEST_OBJECTS=${TEST_OBJECTS:-28}   # procedural test objects (x 4 views)
 CAD_VIEWS=${CAD_VIEWS:-24}         # views per CAD mesh
-PRETRAIN_STEPS=${PRETRAIN_STEPS:-6000}
-FINETUNE_STEPS=${FINETUNE_STEPS:-1500}
+PRETRAIN_STEPS=${PRETRAIN_STEPS:-3000}
+FINETUNE_STEPS=${FINETUNE_STEPS:-800}
+LR=${LR:-5e-4}                     # pretraining; the paper's 1e-4 needs far more steps than a CPU has
 # CAD meshes held out for testing: one object of each class that has two or more.
 TEST_MESHES=${TEST_MESHES:-"kuka_kr6r900sixx ur10e ifra_conveyor aws_desk_c gz_cabinet"}
 INSTALL=${INSTALL:-dtpipe/completion/weights/fmpnet-small}
@@ -35,7 +36,7 @@ exclude=() only=()
 for m in $TEST_MESHES; do exclude+=(--exclude "$m"); only+=(--only "$m"); done
 
 step "pretraining on procedural equipment"
-"$DTPIPE" train "$WORK/proc-train" --preset small --self-supervised --steps "$PRETRAIN_STEPS" --seed "$SEED" --out "$WORK/pretrained"
+"$DTPIPE" train "$WORK/proc-train" --preset small --self-supervised --steps "$PRETRAIN_STEPS" --lr "$LR" --seed "$SEED" --out "$WORK/pretrained"
 step "fine-tuning on the CAD meshes' scans (test meshes excluded)"
 "$DTPIPE" finetune "$WORK/cad" --from "$WORK/pretrained" --steps "$FINETUNE_STEPS" --seed "$SEED" --out "$WORK/finetuned" "${exclude[@]}"
 

@@ -2,7 +2,9 @@
 
 Runs once per object of a segmented collection (items whose meta `kind` is "structure", floor and
 walls, pass through unchanged). The object's points are resampled to the model's input size
-(seeded), normalised to their bounding box, completed, and mapped back; observed points are all
+(seeded), turned about Z so that the minimum-area rectangle of their footprint is axis-aligned
+(the model learns on axis-aligned objects, `data.Augment`), normalised to their bounding box,
+completed, and mapped back; observed points are all
 kept, and the predicted points farther than `fill_distance` from every observed point are added
 (so completion only fills what is missing). Added points copy the intensity and colour of their
 nearest observed point, and are counted in meta["completion"]. The output carries oriented normals
@@ -17,6 +19,7 @@ object's own partial scan (test-time adaptation), with augmented copies as the b
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +29,7 @@ from dtpipe.artifacts import PointCloud
 from dtpipe.errors import BadInput
 from dtpipe.stage import AssetPath, In, StageConfig
 
-VERSION = 1
+VERSION = 2
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = PointCloud
 
@@ -93,6 +96,26 @@ def _normals(points: np.ndarray, cloud: PointCloud, observed: int, spacing: floa
     return n.astype(np.float32)
 
 
+def _footprint_turn(points: np.ndarray) -> np.ndarray:
+    """Rotation (3, 3) about Z that aligns the minimum-area rectangle of the points' XY footprint
+    (n, 3) with the axes, by the smallest such turn (within +-45 degrees): a search over angles,
+    0.5 degrees apart, then 0.02 around the best."""
+    xy = points[:, :2]
+
+    def best(angles: np.ndarray) -> float:
+        c, s = np.cos(angles), np.sin(angles)
+        u = xy[:, :1] * c + xy[:, 1:] * s  # (n, angles): the footprint turned by -angle
+        v = -xy[:, :1] * s + xy[:, 1:] * c
+        area = np.ptp(u, 0) * np.ptp(v, 0)
+        return float(angles[np.argmin(area)])
+
+    coarse = best(np.radians(np.arange(-45.0, 45.0, 0.5)))
+    a = best(coarse + np.radians(np.arange(-0.5, 0.5, 0.02)))
+    a = (a + math.pi / 4) % (math.pi / 2) - math.pi / 4
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def _adapt(model, x, config: Config):
     import copy
 
@@ -104,7 +127,7 @@ def _adapt(model, x, config: Config):
     model = copy.deepcopy(model).train()
     g = torch.Generator().manual_seed(config.seed)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=config.adapt_lr)
-    aug = Augment(rotate_deg=10.0)
+    aug = Augment()  # as in training: right angles, small turns, mirrors
     for _ in range(config.adapt_steps):
         loss, _ = self_supervised(model, aug(x.repeat(4, 1, 1).cpu(), g).to(x.device), generator=g)
         opt.zero_grad()
@@ -139,13 +162,16 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     rng = np.random.default_rng(config.seed)
     world = cloud.points.astype(np.float64) @ cloud.pose[:3, :3].T + cloud.pose[:3, 3]
     pick = rng.choice(len(world), n, replace=len(world) < n)
-    x = torch.from_numpy(world[pick].astype(np.float32))[None].to(device)
+    centre = world.mean(0)
+    turn = _footprint_turn(world - centre)
+    x = torch.from_numpy(((world[pick] - centre) @ turn.T).astype(np.float32))[None].to(device)
     frame = box_frame(x)
     x = normalise(x, *frame)
     if config.adapt_steps:
         model = _adapt(model, x, config)
     with torch.no_grad():
-        pred = denormalise(model(x), *frame)[0].cpu()
+        aligned = denormalise(model(x), *frame)[0].cpu().double().numpy()
+    pred = torch.from_numpy((aligned @ turn + centre).astype(np.float32))
 
     obs = torch.from_numpy(world.astype(np.float32))[None]
     idx, d2 = ops.knn(pred[None], obs, 1)

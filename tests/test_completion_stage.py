@@ -94,3 +94,20 @@ def test_the_weights_file_is_in_the_cache_key_by_content(tmp_path, model_file):
     torch.manual_seed(1)
     checkpoint.save(tmp_path / "m", FMPNet(TINY))  # same file name, other weights
     assert key() != first
+
+
+def test_completion_turns_with_the_object(model_file):
+    """The stage aligns each footprint with the axes first: an object turned about Z is completed
+    as the same object, turned."""
+    pts = half_box().astype(np.float64)
+    a = np.radians(30.0)
+    rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    centre = np.array([3.0, 2.0, 0.0])
+    turned = ((pts - centre) @ rz.T + centre).astype(np.float32)
+    outs = [run(PointCloud(p, name="object_01", meta={"kind": "object"}), model=model_file, fill_distance=0.05)
+            for p in (pts.astype(np.float32), turned)]  # fmt: skip
+    added = [o.points[len(pts) :].astype(np.float64) for o in outs]
+    back = (added[1] - centre) @ rz + centre  # the turned object's additions, turned back
+    assert len(added[0]) > 0 and abs(len(added[0]) - len(added[1])) <= 0.02 * len(added[0])
+    a_, b_ = (torch.from_numpy(v.astype(np.float32))[None] for v in (added[0], back))
+    assert float(ops.chamfer(a_, b_, "l1")) < 1e-3

@@ -102,10 +102,17 @@ class PairSet:
 @dataclass(frozen=True)
 class Augment:
     """Paper 5.1's augmentation, in the model-input frame (Z up): mirror x and/or y, rotate about Z
-    within +-`rotate_deg`, resample the points with replacement, add Gaussian noise."""
+    by a random multiple of 90 degrees (`right_angles`) plus up to +-`rotate_deg`, resample the
+    points with replacement, add Gaussian noise.
+
+    Right angles, not any angle: equipment is box-like, and completion learns far more when its
+    input stays axis-aligned (the `complete` stage aligns each object's footprint with the axes
+    first). Measured, small preset, 300 steps: CD-l2 300 x 1e4 without rotation against 338 with
+    rotations anywhere in +-180 degrees (identity 450)."""
 
     mirror: float = 0.5  # probability, per axis
-    rotate_deg: float = 180.0
+    right_angles: bool = True
+    rotate_deg: float = 10.0
     resample: bool = True
     noise: float = 0.003  # sigma, in units of the longest side
     scale: tuple[float, float] = (0.85, 1.15)  # per-axis stretch: the evaluation frame differs a little
@@ -116,6 +123,8 @@ class Augment:
         b, n, _ = x.shape
         flip = torch.where(torch.rand(b, 2, generator=g) < self.mirror, -1.0, 1.0)
         a = (torch.rand(b, generator=g) * 2 - 1) * math.radians(self.rotate_deg)
+        if self.right_angles:
+            a = a + torch.randint(0, 4, (b,), generator=g) * (math.pi / 2)
         c, s = torch.cos(a), torch.sin(a)
         rot = torch.zeros(b, 3, 3)
         rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1
