@@ -162,8 +162,8 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     rng = np.random.default_rng(config.seed)
     world = cloud.points.astype(np.float64) @ cloud.pose[:3, :3].T + cloud.pose[:3, 3]
     pick = rng.choice(len(world), n, replace=len(world) < n)
-    centre = world.mean(0)
-    turn = _footprint_turn(world - centre)
+    centre = world[pick].mean(0)
+    turn = _footprint_turn(world[pick] - centre)  # on the resampled points: (n_points, 180) at most
     x = torch.from_numpy(((world[pick] - centre) @ turn.T).astype(np.float32))[None].to(device)
     frame = box_frame(x)
     x = normalise(x, *frame)
