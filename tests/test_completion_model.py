@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -123,7 +124,7 @@ class Oracle(FMPNet):
 
 def test_matching_loss_rewards_surface_where_the_scan_saw_what_the_encoder_did_not():
     partial = torch.from_numpy(box_surface(256, seed=2))[None]
-    cfg = LossConfig(visible=5, completion=9, latent_patches=2, latent=0.0, normal=0.0)
+    cfg = LossConfig(visible=5, completion=9, latent_patches=2, latent=0.0, normal=0.0, per_branch=False)
     g = torch.Generator().manual_seed(0)
     _, knows_all = self_supervised(Oracle(TINY, partial), partial, cfg, torch.Generator().manual_seed(0))
     # A prediction that only repeats the points the encoder was shown: recon as good, match far worse.
@@ -134,6 +135,22 @@ def test_matching_loss_rewards_surface_where_the_scan_saw_what_the_encoder_did_n
     _, knows_seen = self_supervised(Oracle(TINY, seen), partial, cfg, torch.Generator().manual_seed(0))
     assert knows_all["recon"] < 0.05 and knows_seen["recon"] < 0.05
     assert knows_seen["match"] > 5 * knows_all["match"]
+
+
+def test_per_branch_regions_ask_the_seeded_queries_to_explain_the_scan_too():
+    partial = torch.from_numpy(box_surface(256, seed=2))[None]
+    cfg = LossConfig(visible=5, completion=9, latent_patches=2, latent=0.0, normal=0.0)
+    n_seeded = TINY.predicted_queries * TINY.points_per_query
+    # the input-started queries' points lie on the scan, the seeded queries' far off it
+    far = torch.full((1, n_seeded, 3), 5.0)
+    pred = torch.cat(
+        [partial[:, : 256 - n_seeded].repeat(1, 2, 1)[:, : TINY.output_points - n_seeded], far], 1
+    )
+    m = Oracle(TINY, pred)
+    assert m.branches(pred)[1].shape == (1, n_seeded, 3)
+    _, pooled = self_supervised(m, partial, replace(cfg, per_branch=False), torch.Generator().manual_seed(0))
+    _, each = self_supervised(m, partial, cfg, torch.Generator().manual_seed(0))
+    assert pooled["match"] < 0.2 * each["match"]  # pooled, the far half is never picked
 
 
 def test_losses_are_finite_weighted_and_reach_the_parameters():

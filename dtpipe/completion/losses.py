@@ -11,6 +11,8 @@ of the latent loss) -- P2C's [20, 40, 4] of 64, which the paper writes as "[20%,
   nearest to it; CD-L1 between them and the visible points.
 - **match** (beta, Eq. 15): the same around each hidden completion centre, against the hidden
   points: the network must put surface where the scan saw surface it was not shown.
+- With `per_branch` (default), recon and match are summed over the two kinds of query (those
+  started on the input, those started on seeds; `FMPNet.branches`), each scored alone.
 - **latent** (gamma, Eqs. 16-17): the M predicted points nearest each latent centre, detached,
   are encoded as patches by the same encoder; Smooth-L1 between that global feature and the
   feature of the true latent patches.
@@ -44,6 +46,7 @@ class LossConfig:
     completion: int = 40
     latent_patches: int = 4
     region_ratio: int = 2  # predicted points a region: region_ratio x group_size
+    per_branch: bool = True  # recon and match on input-started and seeded queries' points separately
     normal_k: int = 32
     normal_support: int = 16
 
@@ -95,14 +98,17 @@ def self_supervised(model: FMPNet, partial: torch.Tensor, config: LossConfig = L
 
     terms: dict[str, torch.Tensor] = {}
     k = c.region_ratio * m
-    terms["recon"] = (
-        c.recon * ops.chamfer(_regions(pred, centres[:, vis], k).flatten(1, 2), seen, "l1").mean()
-    )
+    # with per_branch, each kind of query must explain the scan by itself: otherwise the regions
+    # always pick the points of the queries that start on the scan, and the seeded ones never learn
+    parts = [p for p in model.branches(pred) if p.shape[1]] if c.per_branch else [pred]
+
+    def region_cd(targets_at: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        return sum(ops.chamfer(_regions(p, targets_at, k).flatten(1, 2), targets, "l1").mean() for p in parts)
+
+    terms["recon"] = c.recon * region_cd(centres[:, vis], seen)
     if c.completion and c.match:
         hidden = absolute[:, com].reshape(partial.shape[0], -1, 3)
-        terms["match"] = (
-            c.match * ops.chamfer(_regions(pred, centres[:, com], k).flatten(1, 2), hidden, "l1").mean()
-        )
+        terms["match"] = c.match * region_cd(centres[:, com], hidden)
     if c.latent_patches and c.latent:
         guess = _regions(pred, centres[:, lat], m).detach() - centres[:, lat][:, :, None]
         _, _, f_true = model.encode(patches[:, lat], centres[:, lat])

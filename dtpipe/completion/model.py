@@ -30,9 +30,12 @@ Shapes (B batch, N input points, G patches, M points a patch, T tokens, Q querie
   ``cross_attention=False`` drops it) and an MLP, each residual branch starting at zero; then a
   head maps each query to `points_per_query` offsets within +-`offset_range` of its centre
   (Eq. 13): the prediction (B, Q * points_per_query, 3).
-  Both presets start every query on the input. Seeded queries must learn where the object is from
-  the global feature alone: measured on the small preset, they still predicted one blob for every
-  input after 500 steps (UCD-l2 350 x 1e4), where input queries reach UCD-l2 15 in 300.
+  Both presets use both kinds, half and half, and the losses ask each half to explain the scan
+  on its own (`losses.LossConfig.per_branch`). Queries on the input learn fast (UCD-l2 15 x 1e4 in
+  300 steps, small preset) but only reproduce the scan; seeded ones are the only ones that can
+  fill a side no scan saw, since a seed covers the same place of every axis-aligned object, but
+  alone they stayed one blob for every input (UCD-l2 340 after 700 steps); beside input queries,
+  with their own region losses, they learn (UCD-l2 253 at 350 steps, 200 at 700).
 
 `encode` returns the memory and a global feature (B, 2*width), the "latent" of the latent-alignment
 loss. Sizes are in `FMPNetConfig`; `PRESETS` has `paper` and `small`.
@@ -68,8 +71,8 @@ class FMPNetConfig:
     decoder_heads: int = 8
     mlp_ratio: float = 4.0
     global_dim: int = 1024  # query generator's hidden width
-    input_queries: int = 128  # queries starting on FPS samples of the input
-    predicted_queries: int = 0  # queries starting on a fixed spread of seeds
+    input_queries: int = 64  # queries starting on FPS samples of the input
+    predicted_queries: int = 64  # queries starting on a fixed spread of seeds
     points_per_query: int = 16
     centre_range: float = 0.75  # predicted query centres lie within +-this (the input is normalised to +-0.5)
     offset_range: float = 0.25  # a query's points lie within +-this of its centre
@@ -137,8 +140,8 @@ PRESETS: dict[str, FMPNetConfig] = {
         decoder_heads=4,
         mlp_ratio=2.0,
         global_dim=256,
-        input_queries=64,
-        predicted_queries=0,
+        input_queries=32,
+        predicted_queries=32,
         points_per_query=32,
     ),  # fmt: skip
 }
@@ -370,6 +373,12 @@ class FMPNet(nn.Module):
         off = self.head(self.head_norm(x) + pos)
         off = c.offset_range * torch.tanh(off).reshape(x.shape[0], x.shape[1], c.points_per_query, 3)
         return (q_xyz[:, :, None] + off).reshape(x.shape[0], -1, 3)
+
+    def branches(self, pred: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A prediction (B, P, 3) split into the points of the queries that started on the input and
+        of those that started on seeds, (B, P_in, 3) and (B, P_seed, 3); either may be empty."""
+        k = pred.shape[1] - self.config.predicted_queries * self.config.points_per_query
+        return pred[:, :k], pred[:, k:]
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         patches, centres = self.group(points)
