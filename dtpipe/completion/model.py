@@ -32,7 +32,7 @@ Shapes (B batch, N input points, G patches, M points a patch, T tokens, Q querie
   (Eq. 13): the prediction (B, Q * points_per_query, 3).
   Both presets use both kinds, half and half, and the losses ask each half to explain the scan
   on its own (`losses.LossConfig.per_branch`). Queries on the input learn fast (UCD-l2 15 x 1e4 in
-  300 steps, small preset) but only reproduce the scan; seeded ones are the only ones that can
+  300 steps, small preset) but only reproduce the scan; seeded ones are the only ones that could
   fill a side no scan saw, since a seed covers the same place of every axis-aligned object, but
   alone they stayed one blob for every input (UCD-l2 340 after 700 steps); beside input queries,
   with their own region losses, they learn (UCD-l2 253 at 350 steps, 200 at 700).
