@@ -35,7 +35,7 @@ Shapes (B batch, N input points, G patches, M points a patch, T tokens, Q querie
   300 steps, small preset) but only reproduce the scan; seeded ones are the only ones that could
   fill a side no scan saw, since a seed covers the same place of every axis-aligned object, but
   alone they stayed one blob for every input (UCD-l2 340 after 700 steps); beside input queries,
-  with their own region losses, they learn (UCD-l2 253 at 350 steps, 200 at 700).
+  with their own region losses, they learn (UCD-l2 269 at 250 steps, 148 at 750).
 
 `encode` returns the memory and a global feature (B, 2*width), the "latent" of the latent-alignment
 loss. Sizes are in `FMPNetConfig`; `PRESETS` has `paper` and `small`.
