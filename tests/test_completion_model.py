@@ -70,8 +70,6 @@ def test_the_encoder_takes_any_number_of_patches_and_the_pyramid_coarsens():
 
 @pytest.mark.parametrize("switch", ["geometric_attention", "pyramid", "cross_attention"])
 def test_each_ablation_switch_changes_the_network_and_still_runs(switch):
-    from dataclasses import replace
-
     full, ablated = FMPNet(TINY), FMPNet(replace(TINY, **{switch: False}))
     x = torch.from_numpy(box_surface(256))[None].repeat(2, 1, 1)
     if switch == "pyramid":  # same weights, other wiring: the decoder's memory differs
