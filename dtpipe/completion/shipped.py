@@ -1,7 +1,7 @@
 """Where the model shipped inside the package lives: the `small` preset, pretrained on procedural
-equipment and fine-tuned on virtual scans of CAD meshes by `make weights` (scripts/train_shipped.sh).
-Until that model is committed the files are absent, and `complete` / `dtpipe eval completion` need
-a model given explicitly."""
+equipment and fine-tuned on virtual scans of CAD meshes by `make weights` (scripts/train_shipped.sh);
+data, recipe and scores in docs/model-card.md. It is the `complete` stage's default model and
+`dtpipe eval completion`'s."""
 
 from __future__ import annotations
 
