@@ -1,6 +1,6 @@
 """Print a `dtpipe eval completion --json` file as a Markdown table (the model card's tables).
 
-    python scripts/score_table.py build/weights/score-cad.json
+python scripts/score_table.py build/weights/score-cad.json
 """
 
 from __future__ import annotations
@@ -15,7 +15,9 @@ def table(doc: dict) -> str:
     lines = [head, "|---|---:|" + "---:|" * 9]
 
     def cells(row: dict) -> str:
-        return " | ".join(f"{row[w]['cd_l2']:.1f} | {row[w]['cd_l1']:.1f} | {row[w]['ucd_l2']:.1f}" for w in who)
+        return " | ".join(
+            f"{row[w]['cd_l2']:.1f} | {row[w]['cd_l1']:.1f} | {row[w]['ucd_l2']:.1f}" for w in who
+        )
 
     for r in doc["rows"]:
         lines.append(f"| {r['class']} | {r['n']} | {cells(r)} |")

@@ -6,7 +6,8 @@ walls, pass through unchanged). The object's points are resampled to the model's
 (the model learns on axis-aligned objects, `data.Augment`), normalised to their bounding box,
 completed, and mapped back; observed points are all
 kept, and the predicted points farther than `fill_distance` from every observed point are added
-(so completion only fills what is missing). Added points copy the intensity and colour of their
+(so completion only fills what is missing), unless `free_space` finds that a scanner which saw the
+object would have seen them too (`_hidden`). Added points copy the intensity and colour of their
 nearest observed point, and are counted in meta["completion"]. The output carries oriented normals
 for the mesh stage: observed points' face the scanner that saw them, added points' face away from
 the object's bounding-box centre (no scanner saw them). The model's weights file enters
@@ -29,7 +30,7 @@ from dtpipe.artifacts import PointCloud
 from dtpipe.errors import BadInput
 from dtpipe.stage import AssetPath, In, StageConfig
 
-VERSION = 2
+VERSION = 3
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = PointCloud
 
@@ -52,6 +53,10 @@ class Config(StageConfig):
         None,
         gt=0,
         description="Add predicted points farther than this from every observed point, metres (default: 3x the observed points' median spacing).",
+    )
+    free_space: bool = Field(
+        True,
+        description="Add only predicted points that every scanner which saw the object could not have seen: behind its observed surface, not in front of it or beside it.",
     )
     min_points: int = Field(
         64, ge=1, description="Objects with fewer observed points are passed through uncompleted."
@@ -94,6 +99,59 @@ def _normals(points: np.ndarray, cloud: PointCloud, observed: int, spacing: floa
     inward = start + np.flatnonzero(np.einsum("ij,ij->i", n[start:], pts[start:] - centre) < 0)
     n[inward] *= -1
     return n.astype(np.float32)
+
+
+def _hidden(points: np.ndarray, cloud: PointCloud, min_seen: int = 32, margin: float = 0.0) -> np.ndarray:
+    """Which of `points` (m, 3), in the cloud's frame, no scanner that saw the object could have
+    seen -> bool (m,). Per sensor with at least `min_seen` of the cloud's points: its points make a
+    depth map over (azimuth, elevation) cells of twice their median angular spacing; a point is
+    seen if its cell and the eight around it are empty (the rays there passed the object) or it is
+    nearer than their nearest point by more than `margin`. Sensors that saw none of the object say nothing (out of range, or occluded
+    by something else). Without sensors every point counts as hidden. Occluders other than the object
+    itself are not in the cloud, so a point they hide from a sensor that saw the object is seen."""
+    import torch
+
+    from dtpipe.completion import ops
+
+    hidden = np.ones(len(points), bool)
+    if not len(cloud.sensors) or (cloud.sensor_index is None and len(cloud.sensors) > 1):
+        return hidden
+    index = np.zeros(len(cloud), int) if cloud.sensor_index is None else np.asarray(cloud.sensor_index)
+    rng = np.random.default_rng(0)
+
+    def polar(xyz: np.ndarray, origin: np.ndarray, towards: float) -> tuple[np.ndarray, np.ndarray]:
+        """(azimuth from `towards` x cos(elevation), elevation) (n, 2) and range (n,) from `origin`."""
+        v = xyz.astype(np.float64) - origin
+        r = np.linalg.norm(v, axis=1)
+        el = np.arcsin(np.clip(v[:, 2] / np.maximum(r, 1e-9), -1, 1))
+        az = (np.arctan2(v[:, 1], v[:, 0]) - towards + np.pi) % (2 * np.pi) - np.pi
+        return np.stack([az * np.cos(el), el], 1), r
+
+    for s in range(len(cloud.sensors)):
+        seen = cloud.points[index == s]
+        if len(seen) < min_seen:
+            continue
+        origin = cloud.sensors[s, :3, 3]
+        middle = seen.mean(0) - origin
+        towards = float(np.arctan2(middle[1], middle[0]))
+        ang, r = polar(seen, origin, towards)
+        sub = ang[rng.choice(len(ang), min(len(ang), 1024), replace=False)]
+        _, d2 = ops.knn(torch.from_numpy(np.pad(sub, ((0, 0), (0, 1))).astype(np.float32))[None],
+                        torch.from_numpy(np.pad(ang, ((0, 0), (0, 1))).astype(np.float32))[None], 2)  # fmt: skip
+        cell = 2 * max(float(np.median(np.sqrt(d2[0, :, 1].numpy()))), 1e-6)
+        keys, inverse = np.unique(np.floor(ang / cell).astype(np.int64), axis=0, return_inverse=True)
+        nearest = np.full(len(keys), np.inf)
+        np.minimum.at(nearest, inverse.ravel(), r)
+        lookup = {k: i for i, k in enumerate(map(tuple, keys.tolist()))}
+        p_ang, p_r = polar(points, origin, towards)
+        cells = np.floor(p_ang / cell).astype(np.int64).tolist()
+        # a point's depth: the nearest return of its cell and the 8 around it (random thinning leaves
+        # single cells empty; nine of them hold about 8 points)
+        depth = np.array([min((nearest[lookup[k]] for k in ((a + i, b + j) for i in (-1, 0, 1) for j in (-1, 0, 1))
+                               if k in lookup), default=np.inf) for a, b in cells])  # fmt: skip
+        # seen: in an empty cell (depth inf, the rays there passed the object), or in front of its surface
+        hidden &= np.isfinite(depth) & (p_r >= depth - margin)
+    return hidden
 
 
 def _footprint_turn(points: np.ndarray) -> np.ndarray:
@@ -176,11 +234,12 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     obs = torch.from_numpy(world.astype(np.float32))[None]
     idx, d2 = ops.knn(pred[None], obs, 1)
     limit = config.fill_distance or 3 * _spacing(world)
-    new = (d2[0, :, 0].sqrt() > limit).numpy()
-    nearest = idx[0, :, 0].numpy()[new]
-    added = pred.numpy()[new].astype(np.float64)
     inv = np.linalg.inv(cloud.pose)
-    local = added @ inv[:3, :3].T + inv[:3, 3]
+    local = pred.numpy().astype(np.float64) @ inv[:3, :3].T + inv[:3, 3]
+    far = (d2[0, :, 0].sqrt() > limit).numpy()
+    new = far & _hidden(local, cloud, margin=limit) if config.free_space else far
+    nearest = idx[0, :, 0].numpy()[new]
+    local = local[new]
 
     def extend(arr):
         return None if arr is None else np.concatenate([arr, arr[nearest]])
@@ -188,7 +247,8 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     points = np.concatenate([cloud.points, local.astype(np.float32)])
     normals = _normals(points, cloud, len(cloud), limit)
     meta = {**cloud.meta, "completion": {"added": int(new.sum()), "observed": len(cloud), "fill_distance": limit,
-                                          "model": doc["weights_sha256"], "adapt_steps": config.adapt_steps}}  # fmt: skip
+                                          "seen_dropped": int((far & ~new).sum()), "model": doc["weights_sha256"],
+                                          "adapt_steps": config.adapt_steps}}  # fmt: skip
     log.info("%s: %d observed points, %d predicted points added", cloud.name, len(cloud), int(new.sum()))
     return PointCloud(
         points=points,

@@ -28,6 +28,9 @@ def half_box(n: int = 600, seed: int = 0) -> np.ndarray:
     return p.astype(np.float32)
 
 
+HEAD = np.array([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 1.6], [0, 0, 0, 1]])  # a scanner 1.6 m up
+
+
 @pytest.fixture
 def model_file(tmp_path):
     torch.manual_seed(0)
@@ -57,6 +60,39 @@ def test_completion_keeps_every_observed_point_and_adds_only_far_predictions(mod
     # observed normals face the scanner at the origin
     assert np.all(np.einsum("ij,ij->i", out.normals[: len(pts)], -pts) >= 0)
     assert out.intensity.shape == (len(out),) and out.sensor_index.shape == (len(out),)
+
+
+def test_free_space_keeps_only_what_the_scanner_could_not_have_seen():
+    """A scanner 1.6 m above the origin saw two faces and the top of a box: a point behind them is
+    hidden; a point in front of them, or beside the box where the scanner's rays passed it, was seen."""
+    from dtpipe.stages.complete import _hidden
+
+    pts = half_box(4000)
+    cloud = PointCloud(pts, sensor_index=np.zeros(len(pts), np.uint16), sensors=HEAD[None],
+                       sensor_names=("st",), name="object_01", meta={"kind": "object"})  # fmt: skip
+    probes = np.array([
+        [3.4, 2.2, 0.4],  # inside the box, behind the near faces: hidden
+        [3.5, 2.0, 0.3],  # on the far face: hidden
+        [2.2, 1.9, 0.4],  # between the scanner and the near x face: seen
+        [3.0, 3.2, 0.4],  # beside the box, no point of it in that direction: seen
+        [3.0, 2.0, 1.5],  # above the top: seen
+    ])  # fmt: skip
+    np.testing.assert_array_equal(_hidden(probes, cloud, margin=0.05), [True, True, False, False, False])
+    # without any scanner pose nothing can be ruled out
+    assert _hidden(probes, PointCloud(pts, name="object_01")).all()
+
+
+def test_with_free_space_every_added_point_lies_behind_the_scanned_surface(model_file):
+    pts = half_box(4000)
+    cloud = PointCloud(pts, sensor_index=np.zeros(len(pts), np.uint16), sensors=HEAD[None],
+                       sensor_names=("st",), name="object_01", meta={"kind": "object"})  # fmt: skip
+    free, full = (run(cloud, model=model_file, fill_distance=0.05, free_space=f) for f in (True, False))
+    info = free.meta["completion"]
+    assert info["added"] + info["seen_dropped"] == full.meta["completion"]["added"]
+    assert info["seen_dropped"] > 0
+    added = free.points[len(pts) :]
+    # hidden from the scanner: beyond the near faces x = 2.5 and y = 1.7, below the top z = 0.8
+    assert np.all((added[:, 2] < 0.85) & ((added[:, 0] > 2.45) & (added[:, 1] > 1.65)))
 
 
 def test_structure_and_tiny_objects_pass_through(model_file):

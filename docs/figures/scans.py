@@ -128,7 +128,7 @@ def draw(clouds: list[tuple[str, str, np.ndarray]], out: Path) -> None:
         c_obl, q_obl = binned(r[~facing], rho[~facing])
         k, k_obl, omega = slope(centres, med), slope(c_obl, q_obl[1]), step_deg2(pts)
         msg = f"{short}: exponent {k:.2f} facing, {k_obl:.2f} oblique, over {centres[0]:.2f}-{centres[-1]:.2f} m"
-        print(f"{msg}; {omega:.4f} deg^2 per point; {len(pts)} points")  # noqa: T201
+        print(f"{msg}; {omega:.4f} deg^2 per point; {len(pts)} points")
         dens.fill_between(centres, q1, q3, color=c, alpha=0.15, lw=0)
         dens.plot(
             centres, med, "-o", ms=4, color=c, label=f"{short}: fit $r^{{{k:.2f}}}$, Ω = {omega:.2g} deg²"
