@@ -19,6 +19,7 @@ stages:
   - type: segment           # floor and walls (RANSAC), machines (DBSCAN)
     cluster_eps: 0.25
     min_object_points: 100
+  - type: complete          # FMPNet (the shipped model) fills each machine's occluded sides
   - type: mesh              # once per machine and per floor or wall
     depth: 8
     normal_radius: 0.15

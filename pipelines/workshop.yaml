@@ -1,9 +1,10 @@
-# The scan-to-twin framework of the FMPNet paper (Figure 1), without the learned completion yet:
-# register the stations, thin and clean the cloud, split it into equipment and structure, mesh each
-# piece, simplify, and export a USD stage (Omniverse, Unreal) and a GLB (Unity, web).
+# The scan-to-twin framework of the FMPNet paper (Figure 1): register the stations, thin and clean
+# the cloud, split it into equipment and structure, complete each machine's unseen sides with the
+# shipped FMPNet model, mesh each piece, simplify, and export a USD stage (Omniverse, Unreal) and a
+# GLB (Unity, web).
 #   dtpipe run pipelines/workshop.yaml --input 'site/*.e57' --output site/twin
 name: workshop
-description: Registered, cleaned, segmented and meshed workshop, one USD component per machine.
+description: Registered, cleaned, segmented, completed and meshed workshop, one USD component per machine.
 inputs: [scans/*]            # replace with your scans, or pass --input
 units: m
 output: out
@@ -16,6 +17,7 @@ stages:
     radius: 0.05
     min_neighbors: 6
   - type: segment            # floor and walls by RANSAC, machines by DBSCAN
+  - type: complete           # FMPNet fills each machine's occluded sides; floor and walls pass through
   - type: mesh               # runs once per machine and per structure plane
     depth: 8
   - type: decimate

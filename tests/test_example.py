@@ -56,7 +56,7 @@ def test_example_runs_end_to_end_and_writes_the_twin(runs):
 
     first, _, out, _ = runs
     assert first["status"] == "ok"
-    assert [s["status"] for s in first["stages"]] == ["run"] * 8
+    assert [s["status"] for s in first["stages"]] == ["run"] * 9
     assert {o["path"] for o in first["outputs"]} == {
         "twin.usdc", "twin.glb", "twin.obj", "twin_cloud.ply", "twin_poses.json", "run.mcap"
     }  # fmt: skip
@@ -71,7 +71,7 @@ def test_example_runs_end_to_end_and_writes_the_twin(runs):
 
 def test_example_rerun_runs_nothing_and_keeps_the_outputs(runs):
     first, second, out, _ = runs
-    assert [s["status"] for s in second["stages"]] == ["cached"] * 8
+    assert [s["status"] for s in second["stages"]] == ["cached"] * 9
     assert [s["key"] for s in second["stages"]] == [s["key"] for s in first["stages"]]
     assert {o["path"]: o["sha256"] for o in second["outputs"] if "sha256" in o} == {
         o["path"]: o["sha256"] for o in first["outputs"] if "sha256" in o
@@ -89,7 +89,17 @@ def test_example_record_has_every_stage_on_foxglove_topics(runs):
     assert schemas["/dtpipe/register/tf"] == "foxglove.FrameTransform"
     assert schemas["/dtpipe/log"] == "foxglove.Log"
     assert all(s.startswith("foxglove.") for s in schemas.values())
-    tags = ["ingest", "register", "downsample", "denoise", "segment", "mesh", "decimate", "export"]
+    tags = [
+        "ingest",
+        "register",
+        "downsample",
+        "denoise",
+        "segment",
+        "complete",
+        "mesh",
+        "decimate",
+        "export",
+    ]
     assert sorted(tag for tag, _ in info.stages) == sorted(tags)
     assert schemas["/dtpipe/segment/boxes"] == "foxglove.SceneUpdate"
     assert all(m["status"] == "cached" for _, m in info.stages)
@@ -97,15 +107,16 @@ def test_example_record_has_every_stage_on_foxglove_topics(runs):
 
 def test_example_twin_is_within_its_bounds_of_the_truth(runs):
     """Bounds on the example's eval.json, each with the margin it leaves (figures from the run of
-    2026-12-13 on a 2-core CPU in the comments):
+    2026-12-15 on a 2-core CPU in the comments):
 
     - registration 0.2 degrees / 2 cm (the issue's bar; measured 0.013 degrees / 0.8 mm);
     - 90 % of injected outliers removed (measured 96.7 %) and 98 % of surface points kept (99.8 %);
     - every placed object found, each segment at least 85 % one object's (measured 0.93-0.99);
     - mesh accuracy: 95th-percentile distance from each object's mesh to its true mesh under 8 cm
-      (measured 0.6-4.7 cm, the pipe rack worst). Poisson meshing at depth 8 of a cloud with
-      2-5 mm range noise rounds edges and fills the narrow gaps between pipes; 8 cm is under twice
-      the worst case, so a change that misplaces or bloats a mesh fails while that smoothing passes.
+      (measured 1.7-6.6 cm with completion, the pipe rack worst; 0.6-4.7 cm without it: predicted
+      points are less exact than scanned ones). Poisson meshing at depth 8 of a cloud with
+      2-5 mm range noise rounds edges and fills the narrow gaps between pipes; 8 cm is above the
+      worst case with completion, so a change that misplaces or bloats a mesh fails.
     """
     *_, ev = runs
     reg = ev["registration"]
@@ -122,3 +133,25 @@ def test_example_twin_is_within_its_bounds_of_the_truth(runs):
     assert ev["meshes"]["max_p95_mesh_to_truth"] < 0.08, meshes
     # occluded sides are missing until completion fills them: completeness is worse than accuracy
     assert all(m["mean_truth_to_mesh"] > m["mean_mesh_to_truth"] for m in meshes)
+
+
+def test_completion_brings_the_meshes_closer_to_the_unseen_sides(runs, tmp_path):
+    """The same run without `complete` (its upstream stages come from the cache): completion fills
+    occluded sides, so the true surface is nearer the meshes. Measured on 2026-12-15: the mean
+    distance from the true surface to each mesh falls from 4.5 to 3.8 cm over the five objects."""
+    *_, out, ev = runs
+    root = out.parent
+    env = {"DTPIPE_CACHE": str(root / "cache"), "PATH": "/usr/bin:/bin", "HOME": str(root)}
+    plain = root / "without-complete.yaml"
+    text = (root / "workshop.yaml").read_text().replace("output: out", "output: without-complete")
+    plain.write_text("\n".join(line for line in text.splitlines() if "type: complete" not in line) + "\n")
+    dtpipe("run", str(plain), env=env)
+    dtpipe(
+        "eval", "run", str(root / "without-complete"), "--truth", str(root / "scans" / "truth.json"), env=env
+    )
+    before = json.loads((root / "without-complete" / "eval.json").read_text())["meshes"]["objects"]
+
+    def completeness(rows):
+        return float(np.mean([m["mean_truth_to_mesh"] for m in rows]))
+
+    assert completeness(ev["meshes"]["objects"]) < 0.9 * completeness(before)

@@ -50,9 +50,14 @@ def test_workshop_pipeline_segments_meshes_and_exports_valid_usd_and_glb(site):
     root, truth, _ = site
     out = root / "workshop"
     s = run_pipeline("workshop", root, out)
-    assert [x["status"] for x in s["stages"]] == ["run"] * 8
+    assert [x["status"] for x in s["stages"]] == ["run"] * 9
     seg = next(x for x in s["stages"] if x["tag"] == "segment")
+    done = next(x for x in s["stages"] if x["tag"] == "complete")
     mesh = next(x for x in s["stages"] if x["tag"] == "decimate")
+    assert (
+        done["counts"]["items"] == seg["counts"]["items"]
+        and done["counts"]["points"] > seg["counts"]["points"]
+    )
     assert seg["counts"]["items"] == mesh["counts"]["items"] >= len(truth["objects"]) + 2
     # USD: valid, a component per object under /World/Workshop and per plane under /World/Structure
     with opened((out / "twin.usdc").read_bytes(), "usdc") as stage:
@@ -79,7 +84,9 @@ def test_workshop_pipeline_on_a_generated_scene_is_within_its_bounds_of_the_trut
     Bounds: registration 0.2 degrees and 2 cm; 90 % of injected outliers removed and 93 % of the
     machines' points kept; every placed machine found; each machine's mesh within 8 cm of the true
     mesh at the 95th percentile (the example's bound, justified in tests/test_example.py). Measured
-    on 2026-12-13: 0.004 degrees, 0.2 mm, 98.3 %, 95.3 %, 4 of 4, 0.4-0.8 cm.
+    on 2026-12-15: 0.004 degrees, 0.2 mm, 98.3 %, 95.3 %, 4 of 4, 0.4-0.8 cm (as without
+    `complete`, which adds little here: the mean distance from the true surface to the meshes
+    falls from 17.9 to 17.3 cm).
 
     The site is scanned at 0.3 degrees: this pipeline's denoise (6 neighbours within 5 cm, after
     keeping half the points) is set for TLS densities; at 0.6 degrees it keeps only half of the
