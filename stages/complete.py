@@ -106,9 +106,10 @@ def _hidden(points: np.ndarray, cloud: PointCloud, min_seen: int = 32, margin: f
     seen -> bool (m,). Per sensor with at least `min_seen` of the cloud's points: its points make a
     depth map over (azimuth, elevation) cells of twice their median angular spacing; a point is
     seen if its cell and the eight around it are empty (the rays there passed the object) or it is
-    nearer than their nearest point by more than `margin`. Sensors that saw none of the object say nothing (out of range, or occluded
-    by something else). Without sensors every point counts as hidden. Occluders other than the object
-    itself are not in the cloud, so a point they hide from a sensor that saw the object is seen."""
+    nearer than their nearest point by more than `margin`. Sensors that saw none of the object say
+    nothing (out of range, or occluded by something else). Without sensors every point counts as
+    hidden. Occluders other than the object itself are not in the cloud, so a point they hide from
+    a sensor that saw the object counts as seen."""
     import torch
 
     from dtpipe.completion import ops
@@ -249,7 +250,8 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     meta = {**cloud.meta, "completion": {"added": int(new.sum()), "observed": len(cloud), "fill_distance": limit,
                                           "seen_dropped": int((far & ~new).sum()), "model": doc["weights_sha256"],
                                           "adapt_steps": config.adapt_steps}}  # fmt: skip
-    log.info("%s: %d observed points, %d predicted points added", cloud.name, len(cloud), int(new.sum()))
+    log.info("%s: %d observed points, %d predicted points added, %d dropped as seen", cloud.name, len(cloud),
+             int(new.sum()), int((far & ~new).sum()))  # fmt: skip
     return PointCloud(
         points=points,
         colors=extend(cloud.colors),
