@@ -69,13 +69,16 @@ class Config(StageConfig):
     seed: int = Field(0, description="Seed of resampling and test-time adaptation.")
 
 
-def _spacing(points: np.ndarray) -> float:
+def _spacing(points: np.ndarray, samples: int = 2048) -> float:
+    """Median distance from a point (n, 3) to its nearest neighbour, over `samples` seeded points
+    (against all of them: the work grows as n, not n^2)."""
     import torch
 
     from dtpipe.completion import ops
 
     p = torch.from_numpy(points.astype(np.float32))[None]
-    _, d2 = ops.knn(p, p, 2)
+    pick = np.random.default_rng(0).choice(len(points), min(samples, len(points)), replace=False)
+    _, d2 = ops.knn(p[:, np.sort(pick)], p, 2)
     return float(np.median(np.sqrt(d2[0, :, 1].numpy())))
 
 
