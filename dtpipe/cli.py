@@ -406,6 +406,7 @@ def inspect(
         )
 
 
+import dtpipe.cli_batch  # noqa: E402, F401 (registers `dtpipe batch`; uses `guarded` above)
 from dtpipe.cli_data import eval_app, synth_app  # noqa: E402 (they use `guarded` above)
 from dtpipe.cli_learn import finetune_command, train_command  # noqa: E402
 

@@ -133,6 +133,26 @@ def summary_table(summary: dict[str, Any]) -> Table:
     return t
 
 
+def _short(text: str, n: int) -> str:
+    return text if len(text) <= n else text[: n - 1] + "…"
+
+
+def batch_table(batch: Any) -> Table:
+    """One row per folder of a `dtpipe.batch.Batch`: status, attempts, seconds, stages run, error
+    (its first 60 characters: the whole message is in batch.json)."""
+    c = batch.counts()
+    t = Table(title=f"batch · {len(batch.outcomes)} folders · {batch.executor} · {batch.seconds:.1f} s · "
+              f"ok {c['ok']}, up to date {c['cached']}, failed {c['failed']}", title_justify="left")  # fmt: skip
+    for col, just in (("folder", "left"), ("status", "left"), ("attempts", "right"), ("seconds", "right"),
+                      ("stages run", "right"), ("error", "left")):  # fmt: skip
+        t.add_column(col, justify=just)  # type: ignore[arg-type]
+    for o in batch.outcomes.values():
+        style = {"ok": "green", "cached": "cyan", "failed": "bold red"}.get(o.status, "")
+        t.add_row(o.name, f"[{style}]{o.status}[/]", str(o.attempts or ""), f"{o.seconds:.1f}" if o.attempts else "",
+                  str(o.stages_run) if o.status == "ok" else "", _short(o.error or "", 60))  # fmt: skip
+    return t
+
+
 def dry_run_table(plan: Plan) -> Table:
     t = Table(title=f"{plan.pipeline.name}: dry run", title_justify="left", show_edge=False)
     t.add_column("stage")

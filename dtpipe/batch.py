@@ -1,0 +1,290 @@
+"""Batch reprocessing: one run of a pipeline per scan folder, handed to an executor.
+
+`folders(root)` finds the scan folders; `jobs(...)` turns each into a `Job` (its scans as the
+pipeline's inputs, OUTPUT/<folder> as its output, one cache for all); `run_batch` runs them on an
+`Executor`: in this process (`InProcess`), or a pool of local processes (`Processes`). Every run
+uses the same cache, which is safe to share (entries appear by atomic rename under a per-key lock),
+so stage work that two folders share is done once.
+
+A folder whose run fails is retried up to `retries` times (not when the failure is bad input or
+configuration, which fail the same way every time), then recorded as failed with its error, and
+the batch goes on. A folder whose outputs are up to date (its last run succeeded and every stage
+is cached under the current configuration) is not run again: a re-run of a batch after a crash or
+a failure runs only what is left. OUTPUT/batch.json is rewritten (atomically) after every event,
+so it always says what finished.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import json
+import multiprocessing
+import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Protocol
+
+from dtpipe.errors import ConfigError
+
+STATE = "batch.json"
+FORMAT = 1
+
+
+@dataclass(frozen=True)
+class Job:
+    """One folder's run. Paths are absolute, so a job runs the same on any worker."""
+
+    name: str  # the folder, relative to the batch root (posix)
+    pipeline: str
+    inputs: tuple[str, ...]
+    output: str
+    cache: str
+    overrides: tuple[str, ...] = ()
+    command: str = "dtpipe batch"  # what to run again: the engine names it in a failed stage's message
+
+
+@dataclass
+class Outcome:
+    """What became of a folder. status: 'ok', 'failed', 'cached' (up to date, not run) or 'pending'."""
+
+    name: str
+    status: str = "pending"
+    attempts: int = 0
+    seconds: float = 0.0
+    stages_run: int = 0
+    error: str | None = None
+    exit_code: int = 0
+    summary: str | None = None
+
+
+def run_job(job: Job) -> Outcome:
+    """Run one folder's pipeline (in whatever process this is). Never raises for a failed run: the
+    outcome carries the one-line error and its exit code (2: bad input or configuration)."""
+    from dtpipe import config, engine
+    from dtpipe.cache import Cache
+    from dtpipe.errors import DtpipeError
+
+    t0 = time.perf_counter()
+    summary = Path(job.output) / engine.SUMMARY
+    try:
+        pipe = config.load(job.pipeline, overrides=job.overrides, output=job.output, inputs=job.inputs)
+        result = engine.run(pipe, Cache(job.cache), command=job.command)
+    except DtpipeError as e:
+        return Outcome(job.name, "failed", 1, time.perf_counter() - t0, error=str(e), exit_code=e.exit_code,
+                       summary=str(summary) if summary.is_file() else None)  # fmt: skip
+    except Exception as e:  # a bug or a crash inside a stage's library: still one folder's failure
+        return Outcome(job.name, "failed", 1, time.perf_counter() - t0, error=f"{type(e).__name__}: {e}",
+                       exit_code=1, summary=str(summary) if summary.is_file() else None)  # fmt: skip
+    ran = sum(st["status"] == "run" for st in result.summary["stages"])
+    return Outcome(job.name, "ok", 1, time.perf_counter() - t0, stages_run=ran, summary=str(summary))
+
+
+def up_to_date(job: Job) -> bool:
+    """Whether the folder's last run succeeded and nothing of it would run again now (same
+    configuration and scans, every stage in the cache)."""
+    from dtpipe import config, engine
+    from dtpipe.cache import Cache
+    from dtpipe.errors import DtpipeError
+
+    previous = engine.previous_summary(Path(job.output))
+    if not previous or previous.get("status") != "ok":
+        return False
+    try:
+        pipe = config.load(job.pipeline, overrides=job.overrides, output=job.output, inputs=job.inputs)
+        plan = engine.plan(pipe, Cache(job.cache))
+    except DtpipeError:
+        return False
+    return not plan.to_run and previous.get("config_hash") == engine.config_hash(pipe)
+
+
+# ---------------------------------------------------------------------------------- folders
+
+
+def scans_in(folder: Path) -> list[Path]:
+    """The scan files directly in `folder` (by suffix, see dtpipe.io.SUFFIXES), sorted."""
+    from dtpipe.io import SUFFIXES
+
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in SUFFIXES)
+
+
+def folders(root: Path, pattern: str | None = None, exclude: Iterable[Path] = ()) -> list[Path]:
+    """The scan folders under `root`: those matching `pattern` (a glob relative to root), or else
+    every folder that holds scan files and is not inside another such folder (a site's `truth/`
+    belongs to the site). Folders under `exclude` (the batch's output) are left out."""
+    root = root.resolve()
+    skip = [Path(p).resolve() for p in exclude]
+
+    def excluded(p: Path) -> bool:
+        return any(p == s or s in p.parents for s in skip)
+
+    if pattern:
+        return sorted(p.resolve() for p in root.glob(pattern) if p.is_dir() and not excluded(p.resolve()))
+    from dtpipe.io import SUFFIXES
+
+    holding = sorted({f.parent for f in root.rglob("*") if f.suffix.lower() in SUFFIXES and f.is_file()})
+    chosen: list[Path] = []
+    for d in holding:
+        if not excluded(d) and not any(c in d.parents for c in chosen):
+            chosen.append(d)
+    return chosen
+
+
+def jobs(root: Path, pipeline: Path, output: Path, cache: Path, *, pattern: str | None = None,
+         overrides: Sequence[str] = (), command: str = "dtpipe batch") -> list[Job]:  # fmt: skip
+    """One job per scan folder under `root`. Raises ConfigError when there is none."""
+    root, output = root.resolve(), output.resolve()
+    if not root.is_dir():
+        raise ConfigError("not a folder; give the folder that holds the scan folders", file=root)
+    found = folders(root, pattern, exclude=[output])
+    if not found:
+        what = f"no folder matches --pattern {pattern!r}" if pattern else "no folder holds scan files"
+        raise ConfigError(f"{what}; check ROOT and --pattern", file=root)
+    out = []
+    for d in found:
+        name = d.relative_to(root).as_posix() if d != root else d.name
+        scans = tuple(str(p) for p in scans_in(d))
+        out.append(
+            Job(name, str(pipeline.resolve()), scans, str(output / name), str(cache), tuple(overrides))
+        )
+    return out
+
+
+# -------------------------------------------------------------------------------- executors
+
+
+class Executor(Protocol):
+    """Where jobs run. `slots`: how many run at once; `submit` returns a concurrent.futures.Future
+    of the job's Outcome; `close` waits for nothing and frees the workers."""
+
+    slots: int
+
+    def submit(self, job: Job) -> cf.Future: ...
+    def close(self) -> None: ...
+
+
+class InProcess:
+    """One job at a time, in this process (no start-up cost; a crash of a native library ends the batch)."""
+
+    slots = 1
+
+    def submit(self, job: Job) -> cf.Future:
+        f: cf.Future = cf.Future()
+        f.set_result(run_job(job))
+        return f
+
+    def close(self) -> None:
+        pass
+
+
+class Processes:
+    """A pool of `n` local worker processes (spawned: no state shared with this one). A worker that
+    dies (a segfault, the OOM killer) fails the jobs it held, and the pool is started again."""
+
+    def __init__(self, n: int) -> None:
+        self.slots = n
+        self._pool = self._start()
+
+    def _start(self) -> cf.ProcessPoolExecutor:
+        return cf.ProcessPoolExecutor(self.slots, mp_context=multiprocessing.get_context("spawn"))
+
+    def submit(self, job: Job) -> cf.Future:
+        try:
+            return self._pool.submit(run_job, job)
+        except BrokenProcessPool:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = self._start()
+            return self._pool.submit(run_job, job)
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+# ----------------------------------------------------------------------------------- driver
+
+
+@dataclass
+class Batch:
+    """The state of a batch, as written to OUTPUT/batch.json."""
+
+    pipeline: str
+    root: str
+    output: str
+    executor: str
+    outcomes: dict[str, Outcome] = field(default_factory=dict)
+    started: float = field(default_factory=time.time)
+    seconds: float = 0.0
+
+    def counts(self) -> dict[str, int]:
+        c = {"ok": 0, "cached": 0, "failed": 0, "pending": 0, "running": 0}
+        for o in self.outcomes.values():
+            c[o.status] = c.get(o.status, 0) + 1
+        return c
+
+    def to_json(self) -> dict:
+        return {"format": FORMAT, "pipeline": self.pipeline, "root": self.root, "output": self.output,
+                "executor": self.executor, "started": self.started, "seconds": round(self.seconds, 3),
+                "counts": self.counts(), "folders": [asdict(o) for o in self.outcomes.values()]}  # fmt: skip
+
+    def save(self) -> None:
+        from dtpipe.cache import write_atomic
+
+        path = Path(self.output) / STATE
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_atomic(path, json.dumps(self.to_json(), indent=1).encode())
+
+
+def run_batch(batch_jobs: Sequence[Job], executor: Executor, batch: Batch, *, retries: int = 0,
+              on_event: Callable[[str, Outcome, Batch], None] | None = None) -> Batch:  # fmt: skip
+    """Run every job not already up to date on `executor`, `executor.slots` at a time, retrying
+    failures (except bad input and configuration, exit code 2) up to `retries` times. `on_event(kind,
+    outcome, batch)` is called with kind 'cached', 'started', 'retry', 'ok' or 'failed'. Returns the
+    batch, also saved to OUTPUT/batch.json after every event."""
+    if retries < 0:
+        raise ConfigError(f"--retries must be >= 0, got {retries}")
+    t0 = time.perf_counter()
+
+    def event(kind: str, outcome: Outcome) -> None:
+        batch.seconds = time.perf_counter() - t0
+        batch.save()
+        if on_event:
+            on_event(kind, outcome, batch)
+
+    todo: list[Job] = []
+    for job in batch_jobs:
+        batch.outcomes[job.name] = Outcome(job.name)
+    for job in batch_jobs:
+        if up_to_date(job):
+            o = batch.outcomes[job.name]
+            o.status, o.summary = "cached", str(Path(job.output) / "summary.json")
+            event("cached", o)
+        else:
+            todo.append(job)
+    running: dict[cf.Future, tuple[Job, int]] = {}
+    queue = [(job, 1) for job in todo]
+    while queue or running:
+        while queue and len(running) < executor.slots:
+            job, attempt = queue.pop(0)
+            o = batch.outcomes[job.name]
+            o.status, o.attempts = "running", attempt
+            running[executor.submit(job)] = (job, attempt)
+            event("started", o)
+        done, _ = cf.wait(list(running), return_when=cf.FIRST_COMPLETED)
+        for f in done:
+            job, attempt = running.pop(f)
+            try:
+                got: Outcome = f.result()
+            except Exception as e:  # the worker died or the scheduler lost it
+                got = Outcome(job.name, "failed", error=f"worker lost: {type(e).__name__}: {e}", exit_code=1)
+            got = replace(got, attempts=attempt)
+            if got.status == "failed" and got.exit_code != 2 and attempt <= retries:
+                batch.outcomes[job.name] = replace(got, status="pending")
+                queue.append((job, attempt + 1))
+                event("retry", batch.outcomes[job.name])
+                continue
+            batch.outcomes[job.name] = got
+            event(got.status, got)
+    batch.seconds = time.perf_counter() - t0
+    batch.save()
+    return batch

@@ -1,0 +1,100 @@
+"""`dtpipe batch`: one pipeline run per scan folder, in parallel, with one shared cache."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from dtpipe.cli import CacheOpt, SetOpt, _console, _open_cache, app, guarded
+
+FAILED_EXIT = 3
+
+
+@app.command()
+@guarded
+def batch(
+    root: Annotated[Path, typer.Argument(help="The folder that holds the scan folders.", show_default=False)],
+    pipeline: Annotated[
+        Path,
+        typer.Option("--pipeline", "-p", help="The pipeline file every folder runs.", show_default=False),
+    ],
+    output: Annotated[
+        Path,
+        typer.Option(
+            "--output", "-o", help="Each folder's outputs go to OUTPUT/<folder>/.", show_default=False
+        ),
+    ],
+    pattern: Annotated[
+        str | None,
+        typer.Option(
+            "--pattern",
+            help="Glob of folders under ROOT, e.g. 'site_*' or '*/2026-*' (default: every folder holding scan files).",
+            show_default=False,
+        ),
+    ] = None,
+    jobs: Annotated[
+        int,
+        typer.Option(
+            "--jobs", "-j", min=1, help="Folders run at once (1: in this process; more: worker processes)."
+        ),
+    ] = 1,
+    retries: Annotated[
+        int, typer.Option("--retries", min=0, help="Times a failed folder is run again (not for bad input).")
+    ] = 1,
+    set_: SetOpt = [],  # noqa: B006 (typer needs a literal default)
+    cache: CacheOpt = None,
+) -> None:
+    """Reprocess every scan folder under ROOT with one pipeline: failures are isolated and retried,
+    folders already up to date are not run again, OUTPUT/batch.json says what became of each.
+
+    Exit codes: 0 every folder succeeded, 3 some failed (the rest finished), 2 a usage error.
+
+    [bold]Examples[/]
+
+      dtpipe batch archive/ --pipeline pipelines/workshop.yaml --output twins/ --jobs 2
+      dtpipe batch archive/ -p workshop.yaml -o twins/ --pattern 'hall_*/2026-*' --retries 2
+    """
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from dtpipe import batch as b
+    from dtpipe import config
+    from dtpipe.display import batch_table
+
+    con = _console()
+    probe = b.jobs(root, pipeline, output, Path("."), pattern=pattern, overrides=set_)
+    pipe = config.load(pipeline, overrides=set_, output=probe[0].output, inputs=probe[0].inputs or None)
+    store = _open_cache(cache, pipe.cache)
+    import shlex
+    import sys
+
+    command = shlex.join(["dtpipe", *sys.argv[1:]]) if sys.argv[1:2] == ["batch"] else "dtpipe batch"
+    todo = b.jobs(root, pipeline, output, store.root, pattern=pattern, overrides=set_, command=command)
+    executor = b.InProcess() if jobs == 1 else b.Processes(jobs)
+    kind = "in-process" if jobs == 1 else f"{jobs} processes"
+    state = b.Batch(str(pipeline.resolve()), str(root.resolve()), str(output.resolve()), kind)
+    con.print(f"[bold]{pipe.name}[/] · {len(todo)} folder(s) · {kind} · output {output} · cache {store.root}",
+              soft_wrap=True)  # fmt: skip
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=con, transient=True) as bar:
+        task = bar.add_task("folders", total=len(todo))
+
+        def on_event(kind: str, outcome: b.Outcome, st: b.Batch) -> None:
+            c = st.counts()
+            finished = c["ok"] + c["cached"] + c["failed"]
+            desc = f"ok {c['ok']} · cached {c['cached']} · failed {c['failed']} · running {c['running']}"
+            bar.update(task, completed=finished, description=desc)
+            if kind == "failed":
+                bar.console.print(f"[red]failed[/] {outcome.name}: {outcome.error}", soft_wrap=True)
+
+        try:
+            b.run_batch(todo, executor, state, retries=retries, on_event=on_event)
+        finally:
+            executor.close()
+    con.print(batch_table(state))
+    c = state.counts()
+    con.print(f"{c['ok']} ran, {c['cached']} up to date, {c['failed']} failed in {state.seconds:.1f} s; "
+              f"{Path(state.output) / b.STATE}", soft_wrap=True)  # fmt: skip
+    if c["failed"]:
+        raise typer.Exit(FAILED_EXIT)

@@ -1,0 +1,173 @@
+"""`dtpipe batch`: folders found, one corrupt scan isolated, retries, resume, batch.json."""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dtpipe import batch as b
+from dtpipe.errors import ConfigError
+
+PIPELINE = """name: light
+inputs: [scans/*]
+stages:
+  - type: ingest
+  - type: register
+  - type: downsample
+    ratio: 0.5
+  - type: export
+    name: cloud
+"""
+
+
+def make_archive(root: Path, n: int = 6, corrupt: int | None = 2) -> Path:
+    """`n` site folders of two small PLY scans each (plus a truth/ subfolder in the first); the
+    second scan of site `corrupt` is a PLY header without coordinates."""
+    from dtpipe.io import RawScan, write_scan
+
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        d = root / "archive" / f"site_{i}"
+        d.mkdir(parents=True)
+        for j in range(2):
+            write_scan(
+                d / f"s{j}.ply", RawScan(rng.uniform(0, 1, (1500, 3)), None, None, None, f"s{j}", None)
+            )
+    (root / "archive" / "site_0" / "truth").mkdir()
+    write_scan(
+        root / "archive/site_0/truth/mesh.ply",
+        RawScan(rng.uniform(0, 1, (20, 3)), None, None, None, "m", None),
+    )
+    if corrupt is not None:
+        (root / f"archive/site_{corrupt}/s1.ply").write_bytes(
+            b"ply\nformat ascii 1.0\nelement vertex 5\nend_header\n"
+        )
+    (root / "light.yaml").write_text(PIPELINE)
+    return root / "archive"
+
+
+def dtpipe(root: Path, *args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "DTPIPE_CACHE": str(root / "cache"), "COLUMNS": "200"}
+    return subprocess.run([sys.executable, "-m", "dtpipe", *args], capture_output=True, text=True, env=env,
+                          cwd=root, timeout=300)  # fmt: skip
+
+
+def test_folders_are_the_shallowest_ones_holding_scans(tmp_path):
+    archive = make_archive(tmp_path, n=3, corrupt=None)
+    names = [p.name for p in b.folders(archive)]
+    assert names == ["site_0", "site_1", "site_2"]  # site_0/truth belongs to site_0
+    assert [p.name for p in b.folders(archive, "site_[12]")] == ["site_1", "site_2"]
+    assert b.folders(archive, exclude=[archive / "site_1"]) == [archive / "site_0", archive / "site_2"]
+    with pytest.raises(ConfigError, match="no folder matches --pattern 'hall_\\*'"):
+        b.jobs(archive, tmp_path / "light.yaml", tmp_path / "out", tmp_path / "cache", pattern="hall_*")
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_a_corrupt_scan_fails_its_folder_only_and_a_rerun_retries_only_it(tmp_path, jobs):
+    archive = make_archive(tmp_path)
+    r = dtpipe(
+        tmp_path, "batch", str(archive), "--pipeline", "light.yaml", "--output", "out", "--jobs", str(jobs)
+    )
+    assert r.returncode == 3, r.stderr
+    assert "site_2/s1.ply" in r.stdout and "vertex element has no x, y, z" in r.stdout
+    doc = json.loads((tmp_path / "out" / "batch.json").read_text())
+    status = {f["name"]: f for f in doc["folders"]}
+    assert doc["counts"]["ok"] == 5 and doc["counts"]["failed"] == 1
+    assert status["site_2"]["status"] == "failed" and status["site_2"]["exit_code"] == 2
+    assert status["site_2"]["attempts"] == 1  # bad input is not retried: it fails the same way
+    assert "site_2/s1.ply" in status["site_2"]["error"]
+    for i in (0, 1, 3, 4, 5):
+        assert status[f"site_{i}"]["status"] == "ok" and status[f"site_{i}"]["stages_run"] == 4
+        assert json.loads((tmp_path / f"out/site_{i}/summary.json").read_text())["status"] == "ok"
+    before = {i: (tmp_path / f"out/site_{i}/summary.json").stat().st_mtime_ns for i in (0, 1, 3, 4, 5)}
+
+    # the second invocation runs nothing for the five and runs the failed one again
+    r = dtpipe(tmp_path, "batch", str(archive), "-p", "light.yaml", "-o", "out", "--jobs", str(jobs))
+    assert r.returncode == 3
+    doc = json.loads((tmp_path / "out" / "batch.json").read_text())
+    assert doc["counts"] == {"ok": 0, "cached": 5, "failed": 1, "pending": 0, "running": 0}
+    assert before == {i: (tmp_path / f"out/site_{i}/summary.json").stat().st_mtime_ns for i in before}
+
+    # fixed, it runs; the others still do not
+    from dtpipe.io import RawScan, write_scan
+
+    write_scan(archive / "site_2/s1.ply", RawScan(np.random.default_rng(1).uniform(0, 1, (1500, 3)), None, None,
+                                                   None, "s1", None))  # fmt: skip
+    r = dtpipe(tmp_path, "batch", str(archive), "-p", "light.yaml", "-o", "out", "--jobs", str(jobs))
+    assert r.returncode == 0, r.stdout + r.stderr
+    doc = json.loads((tmp_path / "out" / "batch.json").read_text())
+    assert doc["counts"]["ok"] == 1 and doc["counts"]["cached"] == 5
+
+
+def test_usage_errors_exit_2(tmp_path):
+    make_archive(tmp_path, n=1, corrupt=None)
+    r = dtpipe(tmp_path, "batch", "nowhere", "-p", "light.yaml", "-o", "out")
+    assert r.returncode == 2 and "not a folder" in r.stderr
+    r = dtpipe(tmp_path, "batch", "archive", "-p", "light.yaml", "-o", "out", "--set", "downsample.ratio=3")
+    assert r.returncode == 2 and "ratio" in r.stderr
+
+
+class Scripted:
+    """An executor whose jobs end as scripted: outcomes[name] is a list, one per attempt."""
+
+    slots = 2
+
+    def __init__(self, outcomes: dict[str, list[b.Outcome]]) -> None:
+        self.outcomes, self.submitted = outcomes, []
+
+    def submit(self, job: b.Job) -> cf.Future:
+        self.submitted.append(job.name)
+        f: cf.Future = cf.Future()
+        got = self.outcomes[job.name].pop(0)
+        if isinstance(got, BaseException):
+            f.set_exception(got)
+        else:
+            f.set_result(got)
+        return f
+
+    def close(self) -> None:
+        pass
+
+
+def test_failures_are_retried_up_to_retries_and_bad_input_is_not(tmp_path):
+    def job(name: str) -> b.Job:
+        return b.Job(
+            name, str(tmp_path / "p.yaml"), (), str(tmp_path / "out" / name), str(tmp_path / "cache")
+        )
+
+    flaky, broken, bad, lost = (
+        b.Outcome(n, "failed", error="boom", exit_code=1) for n in ("a", "b", "c", "d")
+    )
+    ex = Scripted({
+        "a": [flaky, b.Outcome("a", "ok", seconds=1.0)],  # fails once, then succeeds
+        "b": [broken, broken, broken],  # fails every time
+        "c": [replace_code(bad, 2)],  # bad input: never retried
+        "d": [BrokenProcessPool("worker died"), b.Outcome("d", "ok")],  # the worker died once
+    })  # fmt: skip
+    state = b.Batch("p.yaml", str(tmp_path), str(tmp_path / "out"), "scripted")
+    events = []
+    b.run_batch(
+        [job(n) for n in "abcd"], ex, state, retries=2, on_event=lambda k, o, _: events.append((k, o.name))
+    )
+    got = {n: (o.status, o.attempts) for n, o in state.outcomes.items()}
+    assert got == {"a": ("ok", 2), "b": ("failed", 3), "c": ("failed", 1), "d": ("ok", 2)}
+    assert sorted(ex.submitted) == ["a", "a", "b", "b", "b", "c", "d", "d"]
+    assert ("retry", "a") in events and ("retry", "c") not in events
+    doc = json.loads((tmp_path / "out" / "batch.json").read_text())
+    assert doc["counts"]["ok"] == 2 and doc["counts"]["failed"] == 2
+    with pytest.raises(ConfigError):
+        b.run_batch([], ex, state, retries=-1)
+
+
+def replace_code(o: b.Outcome, code: int) -> b.Outcome:
+    from dataclasses import replace
+
+    return replace(o, exit_code=code)
