@@ -2,7 +2,8 @@
 
 `folders(root)` finds the scan folders; `jobs(...)` turns each into a `Job` (its scans as the
 pipeline's inputs, OUTPUT/<folder> as its output, one cache for all); `run_batch` runs them on an
-`Executor`: in this process (`InProcess`), or a pool of local processes (`Processes`). Every run
+`Executor`: in this process (`InProcess`), a pool of local processes (`Processes`), or Dask
+distributed (`Dask`: an existing cluster, or a LocalCluster started for the batch). Every run
 uses the same cache, which is safe to share (entries appear by atomic rename under a per-key lock),
 so stage work that two folders share is done once.
 
@@ -24,9 +25,12 @@ from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
-from dtpipe.errors import ConfigError
+from dtpipe.errors import ConfigError, MissingDependency
+
+if TYPE_CHECKING:
+    from dtpipe.config import Pipeline
 
 STATE = "batch.json"
 FORMAT = 1
@@ -199,6 +203,62 @@ class Processes:
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+class Dask:
+    """Jobs on Dask distributed: the scheduler at `address` (``tcp://host:8786``), or a LocalCluster
+    of `n` single-threaded worker processes started for the batch when `address` is "local". Jobs
+    whose pipeline runs a stage on CUDA ask for one `GPU` resource, so they land only on workers
+    started with ``--resources GPU=1``. Every submission is a new task (``pure=False``): a retry
+    runs again instead of returning the failed result."""
+
+    def __init__(self, address: str, n: int = 1, *, gpu: bool = False) -> None:
+        try:
+            from distributed import Client, LocalCluster
+        except ImportError:
+            raise MissingDependency(
+                "--scheduler needs Dask distributed: pip install 'dtpipe[dask]' (or drop --scheduler)"
+            ) from None
+        self.cluster = None
+        if address == "local":
+            resources = None
+            if gpu:
+                import torch
+
+                if not torch.cuda.is_available():
+                    raise ConfigError("the pipeline runs a stage on CUDA but this machine has no GPU; "
+                                      "set the stage's device: cpu or use a --scheduler with GPU workers")  # fmt: skip
+                resources = {"GPU": 1}
+            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, resources=resources,
+                                        dashboard_address=None)  # fmt: skip
+            self.client = Client(self.cluster)
+        else:
+            try:
+                self.client = Client(address, timeout=10)
+            except OSError as e:
+                raise ConfigError(
+                    f"cannot reach the Dask scheduler at {address}: {e}; check --scheduler"
+                ) from None
+        workers = self.client.scheduler_info()["workers"].values()
+        if gpu and not any(w.get("resources", {}).get("GPU") for w in workers):
+            self.close()
+            raise ConfigError(f"the pipeline runs a stage on CUDA but no worker of {address} has a GPU resource; "
+                              "start GPU workers with --resources GPU=1")  # fmt: skip
+        self.slots = max(1, sum(w.get("nthreads", 1) for w in workers))
+        self._executor = self.client.get_executor(pure=False, resources={"GPU": 1} if gpu else None)
+
+    def submit(self, job: Job) -> cf.Future:
+        return self._executor.submit(run_job, job)
+
+    def close(self) -> None:
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+def needs_gpu(pipeline: Pipeline) -> bool:
+    """Whether a stage of the pipeline is set to run on a CUDA device (its `device` parameter)."""
+    return any(str(getattr(n.config, "device", "cpu")).startswith("cuda") for n in pipeline.nodes)
 
 
 # ----------------------------------------------------------------------------------- driver

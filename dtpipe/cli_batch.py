@@ -37,9 +37,20 @@ def batch(
     jobs: Annotated[
         int,
         typer.Option(
-            "--jobs", "-j", min=1, help="Folders run at once (1: in this process; more: worker processes)."
+            "--jobs",
+            "-j",
+            min=1,
+            help="Folders run at once: 1 in this process, more in worker processes (with --scheduler local: its workers).",
         ),
     ] = 1,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(
+            "--scheduler",
+            help="Run on Dask: a scheduler address (tcp://host:8786), or 'local' for a LocalCluster of --jobs workers.",
+            show_default=False,
+        ),
+    ] = None,
     retries: Annotated[
         int, typer.Option("--retries", min=0, help="Times a failed folder is run again (not for bad input).")
     ] = 1,
@@ -55,6 +66,7 @@ def batch(
 
       dtpipe batch archive/ --pipeline pipelines/workshop.yaml --output twins/ --jobs 2
       dtpipe batch archive/ -p workshop.yaml -o twins/ --pattern 'hall_*/2026-*' --retries 2
+      dtpipe batch archive/ -p workshop.yaml -o twins/ --scheduler tcp://scheduler:8786
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -71,8 +83,12 @@ def batch(
 
     command = shlex.join(["dtpipe", *sys.argv[1:]]) if sys.argv[1:2] == ["batch"] else "dtpipe batch"
     todo = b.jobs(root, pipeline, output, store.root, pattern=pattern, overrides=set_, command=command)
-    executor = b.InProcess() if jobs == 1 else b.Processes(jobs)
-    kind = "in-process" if jobs == 1 else f"{jobs} processes"
+    if scheduler:
+        executor: b.Executor = b.Dask(scheduler, jobs, gpu=b.needs_gpu(pipe))
+        kind = f"Dask {scheduler} ({executor.slots} worker threads)"
+    else:
+        executor = b.InProcess() if jobs == 1 else b.Processes(jobs)
+        kind = "in-process" if jobs == 1 else f"{jobs} processes"
     state = b.Batch(str(pipeline.resolve()), str(root.resolve()), str(output.resolve()), kind)
     con.print(f"[bold]{pipe.name}[/] · {len(todo)} folder(s) · {kind} · output {output} · cache {store.root}",
               soft_wrap=True)  # fmt: skip

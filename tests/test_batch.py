@@ -70,12 +70,18 @@ def test_folders_are_the_shallowest_ones_holding_scans(tmp_path):
         b.jobs(archive, tmp_path / "light.yaml", tmp_path / "out", tmp_path / "cache", pattern="hall_*")
 
 
-@pytest.mark.parametrize("jobs", [1, 2])
-def test_a_corrupt_scan_fails_its_folder_only_and_a_rerun_retries_only_it(tmp_path, jobs):
+EXECUTORS = {
+    "in-process": ["--jobs", "1"],
+    "processes": ["--jobs", "2"],
+    "dask": ["--scheduler", "local", "--jobs", "2"],
+}
+
+
+@pytest.mark.parametrize("executor", list(EXECUTORS))
+def test_a_corrupt_scan_fails_its_folder_only_and_a_rerun_retries_only_it(tmp_path, executor):
+    how = EXECUTORS[executor]
     archive = make_archive(tmp_path)
-    r = dtpipe(
-        tmp_path, "batch", str(archive), "--pipeline", "light.yaml", "--output", "out", "--jobs", str(jobs)
-    )
+    r = dtpipe(tmp_path, "batch", str(archive), "--pipeline", "light.yaml", "--output", "out", *how)
     assert r.returncode == 3, r.stderr
     assert "site_2/s1.ply" in r.stdout and "vertex element has no x, y, z" in r.stdout
     doc = json.loads((tmp_path / "out" / "batch.json").read_text())
@@ -90,7 +96,7 @@ def test_a_corrupt_scan_fails_its_folder_only_and_a_rerun_retries_only_it(tmp_pa
     before = {i: (tmp_path / f"out/site_{i}/summary.json").stat().st_mtime_ns for i in (0, 1, 3, 4, 5)}
 
     # the second invocation runs nothing for the five and runs the failed one again
-    r = dtpipe(tmp_path, "batch", str(archive), "-p", "light.yaml", "-o", "out", "--jobs", str(jobs))
+    r = dtpipe(tmp_path, "batch", str(archive), "-p", "light.yaml", "-o", "out", *how)
     assert r.returncode == 3
     doc = json.loads((tmp_path / "out" / "batch.json").read_text())
     assert doc["counts"] == {"ok": 0, "cached": 5, "failed": 1, "pending": 0, "running": 0}
@@ -101,7 +107,7 @@ def test_a_corrupt_scan_fails_its_folder_only_and_a_rerun_retries_only_it(tmp_pa
 
     write_scan(archive / "site_2/s1.ply", RawScan(np.random.default_rng(1).uniform(0, 1, (1500, 3)), None, None,
                                                    None, "s1", None))  # fmt: skip
-    r = dtpipe(tmp_path, "batch", str(archive), "-p", "light.yaml", "-o", "out", "--jobs", str(jobs))
+    r = dtpipe(tmp_path, "batch", str(archive), "-p", "light.yaml", "-o", "out", *how)
     assert r.returncode == 0, r.stdout + r.stderr
     doc = json.loads((tmp_path / "out" / "batch.json").read_text())
     assert doc["counts"]["ok"] == 1 and doc["counts"]["cached"] == 5
@@ -171,3 +177,15 @@ def replace_code(o: b.Outcome, code: int) -> b.Outcome:
     from dataclasses import replace
 
     return replace(o, exit_code=code)
+
+
+def test_a_pipeline_with_a_cuda_stage_asks_for_a_gpu(tmp_path):
+    from dtpipe import config
+
+    archive = make_archive(tmp_path, n=1, corrupt=None)
+    scans = [str(p) for p in b.scans_in(archive / "site_0")]
+    stages = "stages:\n  - type: ingest\n  - type: register\n  - type: segment\n  - type: complete\n"
+    (tmp_path / "cpu.yaml").write_text("name: c\ninputs: [x]\n" + stages)
+    (tmp_path / "gpu.yaml").write_text("name: g\ninputs: [x]\n" + stages + "    device: cuda\n")
+    assert not b.needs_gpu(config.load(tmp_path / "cpu.yaml", inputs=scans))
+    assert b.needs_gpu(config.load(tmp_path / "gpu.yaml", inputs=scans))
