@@ -12,7 +12,7 @@ configuration, which fail the same way every time), then recorded as failed with
 the batch goes on. A folder whose outputs are up to date (its last run succeeded and every stage
 is cached under the current configuration) is not run again: a re-run of a batch after a crash or
 a failure runs only what is left. OUTPUT/batch.json is rewritten (atomically) after every event,
-so it always says what finished.
+so it always says what finished; OUTPUT/batch.mcap holds the events as foxglove.Log messages.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ if TYPE_CHECKING:
     from dtpipe.config import Pipeline
 
 STATE = "batch.json"
+RECORD = "batch.mcap"  # a foxglove.Log message on /dtpipe/log per folder event
 FORMAT = 1
 
 
@@ -301,50 +302,69 @@ def run_batch(batch_jobs: Sequence[Job], executor: Executor, batch: Batch, *, re
     failures (except bad input and configuration, exit code 2) up to `retries` times. `on_event(kind,
     outcome, batch)` is called with kind 'cached', 'started', 'retry', 'ok' or 'failed'. Returns the
     batch, also saved to OUTPUT/batch.json after every event."""
+    import logging
+
+    from dtpipe.record import Recorder
+
     if retries < 0:
         raise ConfigError(f"--retries must be >= 0, got {retries}")
     t0 = time.perf_counter()
+    Path(batch.output).mkdir(parents=True, exist_ok=True)
+    record = Recorder(Path(batch.output) / RECORD)
+    record.open("batch", {"pipeline": batch.pipeline, "root": batch.root, "executor": batch.executor,
+                          "folders": json.dumps([j.name for j in batch_jobs])})  # fmt: skip
 
     def event(kind: str, outcome: Outcome) -> None:
         batch.seconds = time.perf_counter() - t0
         batch.save()
+        level = logging.ERROR if kind == "failed" else logging.WARNING if kind == "retry" else logging.INFO
+        text = f"{outcome.name}: {kind}" + (f" (attempt {outcome.attempts})" if outcome.attempts else "")
+        record.log(level, text + (f": {outcome.error}" if kind in ("failed", "retry") else ""), "batch")
         if on_event:
             on_event(kind, outcome, batch)
 
-    todo: list[Job] = []
-    for job in batch_jobs:
-        batch.outcomes[job.name] = Outcome(job.name)
-    for job in batch_jobs:
-        if up_to_date(job):
-            o = batch.outcomes[job.name]
-            o.status, o.summary = "cached", str(Path(job.output) / "summary.json")
-            event("cached", o)
-        else:
-            todo.append(job)
-    running: dict[cf.Future, tuple[Job, int]] = {}
-    queue = [(job, 1) for job in todo]
-    while queue or running:
-        while queue and len(running) < executor.slots:
-            job, attempt = queue.pop(0)
-            o = batch.outcomes[job.name]
-            o.status, o.attempts = "running", attempt
-            running[executor.submit(job)] = (job, attempt)
-            event("started", o)
-        done, _ = cf.wait(list(running), return_when=cf.FIRST_COMPLETED)
-        for f in done:
-            job, attempt = running.pop(f)
-            try:
-                got: Outcome = f.result()
-            except Exception as e:  # the worker died or the scheduler lost it
-                got = Outcome(job.name, "failed", error=f"worker lost: {type(e).__name__}: {e}", exit_code=1)
-            got = replace(got, attempts=attempt)
-            if got.status == "failed" and got.exit_code != 2 and attempt <= retries:
-                batch.outcomes[job.name] = replace(got, status="pending")
-                queue.append((job, attempt + 1))
-                event("retry", batch.outcomes[job.name])
-                continue
-            batch.outcomes[job.name] = got
-            event(got.status, got)
-    batch.seconds = time.perf_counter() - t0
-    batch.save()
+    try:
+        todo: list[Job] = []
+        for job in batch_jobs:
+            batch.outcomes[job.name] = Outcome(job.name)
+        for job in batch_jobs:
+            if up_to_date(job):
+                o = batch.outcomes[job.name]
+                o.status, o.summary = "cached", str(Path(job.output) / "summary.json")
+                event("cached", o)
+            else:
+                todo.append(job)
+        running: dict[cf.Future, tuple[Job, int]] = {}
+        queue = [(job, 1) for job in todo]
+        while queue or running:
+            while queue and len(running) < executor.slots:
+                job, attempt = queue.pop(0)
+                o = batch.outcomes[job.name]
+                o.status, o.attempts = "running", attempt
+                running[executor.submit(job)] = (job, attempt)
+                event("started", o)
+            done, _ = cf.wait(list(running), return_when=cf.FIRST_COMPLETED)
+            for f in done:
+                job, attempt = running.pop(f)
+                try:
+                    got: Outcome = f.result()
+                except Exception as e:  # the worker died or the scheduler lost it
+                    got = Outcome(
+                        job.name, "failed", error=f"worker lost: {type(e).__name__}: {e}", exit_code=1
+                    )
+                got = replace(got, attempts=attempt)
+                if got.status == "failed" and got.exit_code != 2 and attempt <= retries:
+                    batch.outcomes[job.name] = replace(got, status="pending")
+                    queue.append((job, attempt + 1))
+                    event("retry", batch.outcomes[job.name])
+                    continue
+                batch.outcomes[job.name] = got
+                event(got.status, got)
+        batch.seconds = time.perf_counter() - t0
+        batch.save()
+        c = batch.counts()
+        record.log(logging.ERROR if c["failed"] else logging.INFO,
+                   f"batch finished: {c['ok']} ran, {c['cached']} up to date, {c['failed']} failed", "batch")  # fmt: skip
+    finally:  # interrupted too: the events so far are in the record
+        record.close()
     return batch

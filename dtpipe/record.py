@@ -307,14 +307,28 @@ class Recorder:
     _channels: dict[str, int] = field(init=False, default_factory=dict)
     _stream: Any = field(init=False, default=None)
 
-    def start(self, *, run_id: str, pipeline: Any, plan: Any, config_hash: str) -> None:
-        import yaml
+    def open(self, name: str, meta: dict[str, str]) -> None:
+        """Start the file (a temporary one beside `path`) with one metadata record; `close` renames it
+        into place. For a record that holds only log events (`dtpipe batch`); runs use `start`."""
         from mcap.writer import CompressionType, Writer
 
         self._tmp = self.path.with_name(f".{self.path.name}.{uuid.uuid4().hex[:8]}.tmp")
         self._stream = open(self._tmp, "wb")
         self._writer = Writer(self._stream, compression=CompressionType.ZSTD, chunk_size=4 << 20)
         self._writer.start(profile="", library=f"dtpipe {__version__}")
+        self._writer.add_metadata(name, meta)
+
+    def close(self) -> None:
+        """Finish the file and move it into place (readers never see half of one)."""
+        self._writer.finish()
+        self._stream.flush()
+        os.fsync(self._stream.fileno())
+        self._stream.close()
+        os.replace(self._tmp, self.path)
+
+    def start(self, *, run_id: str, pipeline: Any, plan: Any, config_hash: str) -> None:
+        import yaml
+
         meta = {
             "run_id": run_id,
             "pipeline": pipeline.name,
@@ -325,7 +339,7 @@ class Recorder:
             "inputs": json.dumps([f.name for f in plan.scans.files]),
             "versions": json.dumps(_versions()),
         }
-        self._writer.add_metadata("dtpipe", meta)
+        self.open("dtpipe", meta)
         self.log(logging.INFO, f"run {run_id} of pipeline '{pipeline.name}' started", "dtpipe")
 
     def _write(self, topic: str, msg: Any, ns: int | None = None) -> None:
@@ -405,11 +419,7 @@ class Recorder:
                 "cached": json.dumps([r.tag for r in results if r.status == "cached"]),
             },
         )
-        self._writer.finish()
-        self._stream.flush()
-        os.fsync(self._stream.fileno())
-        self._stream.close()
-        os.replace(self._tmp, self.path)
+        self.close()
 
     def abort(self) -> None:
         """Drop a record that cannot be finished (the previous run.mcap, if any, stays)."""

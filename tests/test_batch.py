@@ -94,6 +94,13 @@ def test_a_corrupt_scan_fails_its_folder_only_and_a_rerun_retries_only_it(tmp_pa
         assert status[f"site_{i}"]["status"] == "ok" and status[f"site_{i}"]["stages_run"] == 4
         assert json.loads((tmp_path / f"out/site_{i}/summary.json").read_text())["status"] == "ok"
     before = {i: (tmp_path / f"out/site_{i}/summary.json").stat().st_mtime_ns for i in (0, 1, 3, 4, 5)}
+    # batch.mcap: a foxglove.Log per event (6 started, 6 ended) and one for the end of the batch
+    from mcap.reader import make_reader
+
+    with open(tmp_path / "out" / "batch.mcap", "rb") as f:
+        logs = [(s.name, m) for s, _, m in make_reader(f).iter_messages(topics=["/dtpipe/log"])]
+    assert len(logs) == 13 and {name for name, _ in logs} == {"foxglove.Log"}
+    assert sum(b"site_2: failed" in m.data for _, m in logs) == 1
 
     # the second invocation runs nothing for the five and runs the failed one again
     r = dtpipe(tmp_path, "batch", str(archive), "-p", "light.yaml", "-o", "out", *how)
