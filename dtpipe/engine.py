@@ -441,6 +441,11 @@ class _Run:
                         art = self.cache.load(entry)
                         step.entry, step.reason = entry, None
                         self.memory[step.tag] = art
+                        self.results[node.tag] = StageResult(
+                            node.tag, node.stage.type, "cached", step.key, None,
+                            counts=entry.status.get("counts") or art.counts(),
+                            computed=float(entry.status.get("seconds", 0.0)),
+                        )  # fmt: skip
                         lock.close()
                         return art
             _reset_peak_rss()

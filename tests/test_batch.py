@@ -196,3 +196,30 @@ def test_a_pipeline_with_a_cuda_stage_asks_for_a_gpu(tmp_path):
     (tmp_path / "gpu.yaml").write_text("name: g\ninputs: [x]\n" + stages + "    device: cuda\n")
     assert not b.needs_gpu(config.load(tmp_path / "cpu.yaml", inputs=scans))
     assert b.needs_gpu(config.load(tmp_path / "gpu.yaml", inputs=scans))
+
+
+def test_two_batches_at_once_on_one_cache_finish_with_identical_outputs(tmp_path):
+    """Two `dtpipe batch` processes on the same folders and cache, started together, each with two
+    workers: both succeed, every folder's exported cloud is the same bytes in both outputs, and
+    every cache entry re-hashes clean (writers of one entry serialise; readers see whole entries)."""
+    from dtpipe.cache import Cache
+
+    archive = make_archive(tmp_path, n=6, corrupt=None)
+    env = {**os.environ, "DTPIPE_CACHE": str(tmp_path / "cache")}
+    procs = [
+        subprocess.Popen([sys.executable, "-m", "dtpipe", "batch", str(archive), "-p", "light.yaml", "-o", out,
+                          "--jobs", "2"], cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        for out in ("one", "two")
+    ]  # fmt: skip
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err.decode()
+    for i in range(6):
+        a, b_ = (sorted((tmp_path / out / f"site_{i}").glob("cloud_*")) for out in ("one", "two"))
+        assert [f.name for f in a] == [f.name for f in b_] and a
+        assert all(x.read_bytes() == y.read_bytes() for x, y in zip(a, b_, strict=True))
+    store = Cache(tmp_path / "cache")
+    entries = store.entries()
+    assert entries and [e for e in entries if store.verify(e)] == []
+    # identical stage work was done once: one entry per (stage, key), six folders' worth
+    assert len({(e.stage, e.key) for e in entries}) == len(entries) == 6 * 4

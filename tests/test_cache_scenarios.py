@@ -322,3 +322,20 @@ def test_a_missing_weights_file_is_a_config_error(toy_pipeline):
         match=r"toy.yaml:13: stages\[5\] \(toy_weigh\): 'weights': no such file 'models/none.txt'",
     ):
         config.load(p)
+
+
+def test_a_stage_another_process_finished_while_this_run_waited_is_taken_from_the_cache(
+    toy_pipeline, tmp_path
+):
+    """Planned before another run finished the same work (two batch workers on one folder's
+    stages): each stage finds the entry under its lock, takes it, and reports it as cached."""
+    p = toy_pipeline(TOY_CHAIN)
+    pipe = config.load(p, output=tmp_path / "late")
+    store = Cache()
+    late = engine.plan(pipe, store)  # nothing cached yet: every stage would run
+    assert all(s.reason for s in late.steps)
+    first = run(p)  # the other process
+    r = engine.execute(late, store)
+    assert r.ran == [] and r.cached == ALL
+    assert [s["key"] for s in r.summary["stages"]] == [s["key"] for s in first.summary["stages"]]
+    np.testing.assert_array_equal(final_points(first), final_points(r))
