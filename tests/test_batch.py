@@ -223,3 +223,62 @@ def test_two_batches_at_once_on_one_cache_finish_with_identical_outputs(tmp_path
     assert entries and [e for e in entries if store.verify(e)] == []
     # identical stage work was done once: one entry per (stage, key), six folders' worth
     assert len({(e.stage, e.key) for e in entries}) == len(entries) == 6 * 4
+
+
+def _workers(pid: int) -> list[int]:
+    """The pool's worker processes among `pid`'s children (Linux /proc)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        try:
+            stat = (d / "stat").read_text()
+            cmd = (d / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == pid and b"spawn_main" in cmd:
+            out.append(int(d.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds worker processes in /proc")
+def test_killing_a_worker_mid_batch_loses_no_finished_folder(tmp_path):
+    import signal
+    import time
+
+    from dtpipe.io import RawScan, write_scan
+
+    archive = make_archive(tmp_path, n=8, corrupt=None)
+    rng = np.random.default_rng(3)
+    for d in sorted(archive.glob("site_*")):  # bigger scans: a folder takes long enough to be caught running
+        for j in range(2):
+            write_scan(
+                d / f"s{j}.ply", RawScan(rng.uniform(0, 1, (60_000, 3)), None, None, None, f"s{j}", None)
+            )
+    env = {**os.environ, "DTPIPE_CACHE": str(tmp_path / "cache")}
+    proc = subprocess.Popen([sys.executable, "-m", "dtpipe", "batch", str(archive), "-p", "light.yaml", "-o", "out",
+                             "--jobs", "2", "--retries", "1"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)  # fmt: skip
+    state = tmp_path / "out" / "batch.json"
+    finished: dict[str, int] = {}
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            doc = json.loads(state.read_text())
+        except (OSError, ValueError):
+            doc = {"folders": []}
+        ok = [f["name"] for f in doc["folders"] if f["status"] == "ok"]
+        running = [f["name"] for f in doc["folders"] if f["status"] == "running"]
+        workers = _workers(proc.pid)
+        if ok and running and workers:
+            finished = {n: (tmp_path / "out" / n / "summary.json").stat().st_mtime_ns for n in ok}
+            os.kill(workers[0], signal.SIGKILL)
+            break
+        time.sleep(0.02)
+    out, err = proc.communicate(timeout=300)
+    assert finished, "the batch ended before a worker could be killed mid-run"
+    assert proc.returncode == 0, out.decode() + err.decode()
+    doc = json.loads(state.read_text())
+    assert doc["counts"]["ok"] == 8
+    lost = [f for f in doc["folders"] if f["attempts"] > 1]
+    assert lost, "the killed worker's folder was run again"
+    for name, mtime in finished.items():  # what had finished was neither lost nor redone
+        assert (tmp_path / "out" / name / "summary.json").stat().st_mtime_ns == mtime
