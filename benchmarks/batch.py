@@ -1,6 +1,6 @@
 """Batch benchmarks, run by hand (`python benchmarks/batch.py`); not tests.
 
-24 small scan folders (`dtpipe synth scene`: two PCD stations at 0.5 degrees, three machines; the
+24 small scan folders (`dtpipe synth scene`: three PCD stations at 0.5 degrees, three machines; the
 pipeline ingests, registers, downsamples, denoises and exports the cloud), each way on an empty cache: `dtpipe batch --jobs 1` (in-process), `--jobs 2` (a process pool),
 `--scheduler local --jobs 2` (a Dask LocalCluster of two workers), and `dtpipe run` by hand in a
 shell loop, one process per folder. Prints wall seconds, speed-up over --jobs 1, and the overhead
@@ -27,6 +27,7 @@ inputs: [scans/*]
 stages:
   - type: ingest
   - type: register
+    on_failure: drop
   - type: downsample
     ratio: 0.5
   - type: denoise
@@ -38,10 +39,12 @@ stages:
 
 
 def make(root: Path, folders: int, resolution: float) -> Path:
-    """`folders` small workshops (`dtpipe synth scene`, 2 PCD stations with their poses, 3 machines)."""
+    """`folders` small workshops (`dtpipe synth scene`, 3 PCD stations with their poses, 3 machines)."""
     for i in range(folders):
+        if (root / "archive" / f"site_{i:02d}" / "truth.json").is_file():  # kept from an earlier --keep run
+            continue
         subprocess.run([sys.executable, "-m", "dtpipe", "synth", "scene", str(root / "archive" / f"site_{i:02d}"),
-                        "--seed", str(i), "--stations", "2", "--objects", "3", "--room", "8x6", "--resolution",
+                        "--seed", str(i), "--stations", "3", "--objects", "3", "--resolution",
                         str(resolution)], check=True, capture_output=True)  # fmt: skip
     (root / "bench.yaml").write_text(PIPELINE)
     return root / "archive"
@@ -82,7 +85,7 @@ def main() -> None:
     loop = time.perf_counter() - t
     rows.append(("shell loop of dtpipe run", loop, loop / a.folders - rows[0][3], rows[0][3]))
     base = rows[0][1]
-    print(f"{a.folders} folders x 2 stations at {a.resolution} degrees, {os.cpu_count()} cores\n")
+    print(f"{a.folders} folders x 3 stations at {a.resolution} degrees, {os.cpu_count()} cores\n")
     print("| how | wall s | speed-up vs --jobs 1 | run inside worker, s/folder | overhead s/folder |")
     print("|---|---:|---:|---:|---:|")
     for label, wall, over, inside in rows:

@@ -4,8 +4,8 @@
 pipeline's inputs, OUTPUT/<folder> as its output, one cache for all); `run_batch` runs them on an
 `Executor`: in this process (`InProcess`), a pool of local processes (`Processes`), or Dask
 distributed (`Dask`: an existing cluster, or a LocalCluster started for the batch). Every run
-uses the same cache, which is safe to share (entries appear by atomic rename under a per-key lock),
-so stage work that two folders share is done once.
+uses the same cache, which is safe to share (writers of an entry hold its key's lock, and an entry
+counts only once its marker is written, after its files), so work two folders share is done once.
 
 A folder whose run fails is retried up to `retries` times (not when the failure is bad input or
 configuration, which fail the same way every time), then recorded as failed with its error, and
@@ -52,7 +52,8 @@ class Job:
 
 @dataclass
 class Outcome:
-    """What became of a folder. status: 'ok', 'failed', 'cached' (up to date, not run) or 'pending'."""
+    """What became of a folder. status: 'ok', 'failed', 'cached' (up to date, not run), 'running'
+    or 'pending' (waiting for its first run or a retry)."""
 
     name: str
     status: str = "pending"
@@ -73,6 +74,9 @@ def run_job(job: Job) -> Outcome:
 
     t0 = time.perf_counter()
     summary = Path(job.output) / engine.SUMMARY
+    if not job.inputs:  # never fall back to the pipeline file's own inputs
+        return Outcome(job.name, "failed", 1, error=f"{job.name}: no scan files in this folder; check --pattern",
+                       exit_code=2)  # fmt: skip
     try:
         pipe = config.load(job.pipeline, overrides=job.overrides, output=job.output, inputs=job.inputs)
         result = engine.run(pipe, Cache(job.cache), command=job.command)
@@ -94,7 +98,7 @@ def up_to_date(job: Job) -> bool:
     from dtpipe.errors import DtpipeError
 
     previous = engine.previous_summary(Path(job.output))
-    if not previous or previous.get("status") != "ok":
+    if not job.inputs or not previous or previous.get("status") != "ok":
         return False
     try:
         pipe = config.load(job.pipeline, overrides=job.overrides, output=job.output, inputs=job.inputs)

@@ -120,6 +120,16 @@ def test_a_corrupt_scan_fails_its_folder_only_and_a_rerun_retries_only_it(tmp_pa
     assert doc["counts"]["ok"] == 1 and doc["counts"]["cached"] == 5
 
 
+def test_a_matched_folder_without_scans_fails_without_using_the_files_inputs(tmp_path):
+    make_archive(tmp_path, n=1, corrupt=None)
+    (tmp_path / "archive" / "site_9").mkdir()
+    r = dtpipe(tmp_path, "batch", "archive", "-p", "light.yaml", "-o", "out", "--pattern", "site_*")
+    assert r.returncode == 3
+    doc = json.loads((tmp_path / "out" / "batch.json").read_text())
+    bad = next(f for f in doc["folders"] if f["name"] == "site_9")
+    assert bad["status"] == "failed" and "no scan files" in bad["error"] and bad["exit_code"] == 2
+
+
 def test_usage_errors_exit_2(tmp_path):
     make_archive(tmp_path, n=1, corrupt=None)
     r = dtpipe(tmp_path, "batch", "nowhere", "-p", "light.yaml", "-o", "out")
