@@ -68,6 +68,9 @@ def batch(
       dtpipe batch archive/ -p workshop.yaml -o twins/ --pattern 'hall_*/2026-*' --retries 2
       dtpipe batch archive/ -p workshop.yaml -o twins/ --scheduler tcp://scheduler:8786
     """
+    import shlex
+    import sys
+
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from dtpipe import batch as b
@@ -76,11 +79,9 @@ def batch(
 
     con = _console()
     probe = b.jobs(root, pipeline, output, Path("."), pattern=pattern, overrides=set_)
-    pipe = config.load(pipeline, overrides=set_, output=probe[0].output, inputs=probe[0].inputs or None)
+    first = next((j for j in probe if j.inputs), probe[0])  # the pipeline checked once, on real scans
+    pipe = config.load(pipeline, overrides=set_, output=first.output, inputs=first.inputs or None)
     store = _open_cache(cache, pipe.cache)
-    import shlex
-    import sys
-
     command = shlex.join(["dtpipe", *sys.argv[1:]]) if sys.argv[1:2] == ["batch"] else "dtpipe batch"
     todo = b.jobs(root, pipeline, output, store.root, pattern=pattern, overrides=set_, command=command)
     if scheduler:
