@@ -137,17 +137,24 @@ def _short(text: str, n: int) -> str:
     return text if len(text) <= n else text[: n - 1] + "…"
 
 
-def batch_table(batch: Any) -> Table:
+def batch_table(batch: Any, max_rows: int = 50) -> Table:
     """One row per folder of a `dtpipe.batch.Batch`: status, attempts, seconds, stages run, error
-    (its first 60 characters: the whole message is in batch.json)."""
+    (its first 60 characters: the whole message is in batch.json). Beyond `max_rows` folders only
+    the ones that did not succeed are listed."""
     c = batch.counts()
+    rows = list(batch.outcomes.values())
+    if len(rows) > max_rows:
+        rows = [o for o in rows if o.status not in ("ok", "cached")]
+    hidden = len(batch.outcomes) - len(rows)
     t = Table(title=f"batch · {len(batch.outcomes)} folders · {batch.executor} · {batch.seconds:.1f} s · "
-              f"ok {c['ok']}, up to date {c['cached']}, failed {c['failed']}", title_justify="left")  # fmt: skip
+              f"ok {c['ok']}, up to date {c['cached']}, failed {c['failed']}", title_justify="left",
+              caption=f"{hidden} folders that succeeded are not listed (all are in batch.json)" if hidden else None,
+              caption_justify="left")  # fmt: skip
     for col, just in (("folder", "left"), ("status", "left"), ("attempts", "right"), ("seconds", "right"),
                       ("stages run", "right"), ("error", "left")):  # fmt: skip
         t.add_column(col, justify=just)  # type: ignore[arg-type]
-    for o in batch.outcomes.values():
-        style = {"ok": "green", "cached": "cyan", "failed": "bold red"}.get(o.status, "")
+    for o in rows:
+        style = {"ok": "green", "cached": "cyan", "failed": "bold red"}.get(o.status, "default")
         t.add_row(o.name, f"[{style}]{o.status}[/]", str(o.attempts or ""), f"{o.seconds:.1f}" if o.attempts else "",
                   str(o.stages_run) if o.status == "ok" else "", _short(o.error or "", 60))  # fmt: skip
     return t

@@ -292,3 +292,22 @@ def test_killing_a_worker_mid_batch_loses_no_finished_folder(tmp_path):
     assert lost, "the killed worker's folder was run again"
     for name, mtime in finished.items():  # what had finished was neither lost nor redone
         assert (tmp_path / "out" / name / "summary.json").stat().st_mtime_ns == mtime
+
+
+def test_the_end_table_of_a_large_batch_lists_what_did_not_succeed():
+    from rich.console import Console
+
+    from dtpipe.display import batch_table
+
+    state = b.Batch("p.yaml", "archive", "out", "2 processes")
+    for i in range(60):
+        state.outcomes[f"site_{i}"] = b.Outcome(f"site_{i}", "ok", 1, 2.0, 4)
+    state.outcomes["site_7"] = b.Outcome("site_7", "failed", 2, 1.0, error="station_2.e57: truncated file")
+    con = Console(width=120, record=True)
+    con.print(batch_table(state))
+    text = con.export_text()
+    assert "site_7" in text and "truncated file" in text and "site_8" not in text
+    assert "59 folders that succeeded are not listed" in text
+    con = Console(width=120, record=True)
+    con.print(batch_table(state, max_rows=100))
+    assert "site_8" in con.export_text()
