@@ -70,6 +70,7 @@ def batch(
     """
     import shlex
     import sys
+    from dataclasses import replace
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -78,12 +79,12 @@ def batch(
     from dtpipe.display import batch_table
 
     con = _console()
-    probe = b.jobs(root, pipeline, output, Path("."), pattern=pattern, overrides=set_)
-    first = next((j for j in probe if j.inputs), probe[0])  # the pipeline checked once, on real scans
-    pipe = config.load(pipeline, overrides=set_, output=first.output, inputs=first.inputs or None)
-    store = _open_cache(cache, pipe.cache)
     command = shlex.join(["dtpipe", *sys.argv[1:]]) if sys.argv[1:2] == ["batch"] else "dtpipe batch"
-    todo = b.jobs(root, pipeline, output, store.root, pattern=pattern, overrides=set_, command=command)
+    found = b.jobs(root, pipeline, output, Path("."), pattern=pattern, overrides=set_, command=command)
+    first = next((j for j in found if j.inputs), found[0])  # the pipeline checked once, on real scans
+    pipe = config.load(pipeline, overrides=set_, output=first.output, inputs=first.inputs or None)
+    store = _open_cache(cache, pipe.cache)  # the pipeline may name the cache: known only now
+    todo = [replace(j, cache=str(store.root)) for j in found]
     if scheduler:
         executor: b.Executor = b.Dask(scheduler, jobs, gpu=b.needs_gpu(pipe))
         kind = f"Dask {scheduler} ({executor.slots} worker threads)"

@@ -18,7 +18,7 @@ TEST_OBJECTS=${TEST_OBJECTS:-28}   # procedural test objects (x 4 views)
 CAD_VIEWS=${CAD_VIEWS:-24}         # views per CAD mesh
 PRETRAIN_STEPS=${PRETRAIN_STEPS:-1000}  # of 250..1500, the best CD-l1 on validation pairs (docs/model-card.md)
 FINETUNE_STEPS=${FINETUNE_STEPS:-800}
-LR=${LR:-5e-4}                     # pretraining, above the paper's 1e-4 for a CPU's few thousand steps (not compared at equal steps)
+LR=${LR:-5e-4}                     # pretraining, above the paper's 1e-4 for a CPU's 1,000 steps (not compared at equal steps)
 # CAD meshes held out for testing: one object of each class that has two or more.
 TEST_MESHES=${TEST_MESHES:-"kuka_kr6r900sixx ur10e ifra_conveyor aws_desk_c gz_cabinet"}
 INSTALL=${INSTALL:-dtpipe/completion/weights/fmpnet-small}

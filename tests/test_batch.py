@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 from concurrent.futures.process import BrokenProcessPool
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -172,7 +173,7 @@ def test_failures_are_retried_up_to_retries_and_bad_input_is_not(tmp_path):
     ex = Scripted({
         "a": [flaky, b.Outcome("a", "ok", seconds=1.0)],  # fails once, then succeeds
         "b": [broken, broken, broken],  # fails every time
-        "c": [replace_code(bad, 2)],  # bad input: never retried
+        "c": [replace(bad, exit_code=2)],  # bad input: never retried
         "d": [BrokenProcessPool("worker died"), b.Outcome("d", "ok")],  # the worker died once
     })  # fmt: skip
     state = b.Batch("p.yaml", str(tmp_path), str(tmp_path / "out"), "scripted")
@@ -188,12 +189,6 @@ def test_failures_are_retried_up_to_retries_and_bad_input_is_not(tmp_path):
     assert doc["counts"]["ok"] == 2 and doc["counts"]["failed"] == 2
     with pytest.raises(ConfigError):
         b.run_batch([], ex, state, retries=-1)
-
-
-def replace_code(o: b.Outcome, code: int) -> b.Outcome:
-    from dataclasses import replace
-
-    return replace(o, exit_code=code)
 
 
 def test_a_pipeline_with_a_cuda_stage_asks_for_a_gpu(tmp_path):
