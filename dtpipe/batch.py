@@ -250,10 +250,24 @@ class Dask:
             raise ConfigError(f"the pipeline runs a stage on CUDA but no worker of {address} has a GPU resource; "
                               "start GPU workers with --resources GPU=1")  # fmt: skip
         self.slots = max(1, sum(w.get("nthreads", 1) for w in workers))
-        self._executor = self.client.get_executor(pure=False, resources={"GPU": 1} if gpu else None)
+        self._resources = {"GPU": 1} if gpu else None
 
     def submit(self, job: Job) -> cf.Future:
-        return self._executor.submit(run_job, job)
+        """The outcome is fetched, then the task released at once: a result the client still held
+        would be computed again (the folder run twice) if the worker that holds it died."""
+        out: cf.Future = cf.Future()
+        task = self.client.submit(run_job, job, pure=False, resources=self._resources)
+
+        def settle(task) -> None:  # on a thread of the client's
+            try:
+                out.set_result(task.result())
+            except BaseException as e:  # the task was lost (KilledWorker) or cancelled
+                out.set_exception(e)
+            finally:
+                task.release()
+
+        task.add_done_callback(settle)
+        return out
 
     def close(self) -> None:
         self.client.close()

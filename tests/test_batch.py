@@ -245,7 +245,11 @@ def _workers(pid: int) -> list[int]:
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds worker processes in /proc")
-def test_killing_a_worker_mid_batch_loses_no_finished_folder(tmp_path):
+@pytest.mark.parametrize("executor", ["processes", "dask"])
+def test_killing_a_worker_mid_batch_loses_no_finished_folder(tmp_path, executor):
+    """SIGKILL one worker while folders are running. The pool fails the dead worker's folders and
+    dtpipe retries them; Dask's nanny restarts the worker and the scheduler reruns its task. Either
+    way the batch ends with every folder done, and what had finished is neither lost nor redone."""
     import signal
     import time
 
@@ -260,10 +264,11 @@ def test_killing_a_worker_mid_batch_loses_no_finished_folder(tmp_path):
             )
     env = {**os.environ, "DTPIPE_CACHE": str(tmp_path / "cache")}
     proc = subprocess.Popen([sys.executable, "-m", "dtpipe", "batch", str(archive), "-p", "light.yaml", "-o", "out",
-                             "--jobs", "2", "--retries", "1"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE)  # fmt: skip
+                             *EXECUTORS[executor], "--retries", "1"], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
     state = tmp_path / "out" / "batch.json"
     finished: dict[str, int] = {}
+    killed = 0
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
         try:
@@ -275,7 +280,8 @@ def test_killing_a_worker_mid_batch_loses_no_finished_folder(tmp_path):
         workers = _workers(proc.pid)
         if ok and running and workers:
             finished = {n: (tmp_path / "out" / n / "summary.json").stat().st_mtime_ns for n in ok}
-            os.kill(workers[0], signal.SIGKILL)
+            killed = workers[0]
+            os.kill(killed, signal.SIGKILL)
             break
         time.sleep(0.02)
     out, err = proc.communicate(timeout=300)
@@ -283,8 +289,9 @@ def test_killing_a_worker_mid_batch_loses_no_finished_folder(tmp_path):
     assert proc.returncode == 0, out.decode() + err.decode()
     doc = json.loads(state.read_text())
     assert doc["counts"]["ok"] == 8
-    lost = [f for f in doc["folders"] if f["attempts"] > 1]
-    assert lost, "the killed worker's folder was run again"
+    assert killed not in _workers(proc.pid)
+    if executor == "processes":  # Dask reruns the task itself, within one dtpipe attempt
+        assert [f for f in doc["folders"] if f["attempts"] > 1], "the killed worker's folder was run again"
     for name, mtime in finished.items():  # what had finished was neither lost nor redone
         assert (tmp_path / "out" / name / "summary.json").stat().st_mtime_ns == mtime
 
