@@ -313,3 +313,15 @@ def test_the_end_table_of_a_large_batch_lists_what_did_not_succeed():
     con = Console(width=120, record=True)
     con.print(batch_table(state, max_rows=100))
     assert "site_8" in con.export_text()
+
+
+def test_without_dask_the_scheduler_option_says_how_to_install_it(monkeypatch):
+    from dtpipe.errors import MissingDependency
+
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
+    with pytest.raises(MissingDependency, match=r"pip install 'dtpipe\[dask\]'") as err:
+        b.Dask("local", 2)
+    assert err.value.exit_code == 2
+    pool = b.Processes(1)  # the local executors need no Dask
+    assert pool.submit(b.Job("x", "p.yaml", (), "out/x", "cache")).result().error.endswith("check --pattern")
+    pool.close()
