@@ -9,10 +9,14 @@ counts only once its marker is written, after its files), so work two folders sh
 
 A folder whose run fails is retried up to `retries` times (not when the failure is bad input or
 configuration, which fail the same way every time), then recorded as failed with its error, and
-the batch goes on. A folder whose outputs are up to date (its last run succeeded and every stage
-is cached under the current configuration) is not run again: a re-run of a batch after a crash or
-a failure runs only what is left. OUTPUT/batch.json is rewritten (atomically) after every event,
-so it always says what finished; OUTPUT/batch.mcap holds the events as foxglove.Log messages.
+the batch goes on. A worker that dies breaks a process pool and every folder in flight with it; as
+the pool cannot say whose run killed it, those folders run again without spending a retry, up to
+LOST_LIMIT times each (Dask charges the dead worker's task alone, and reruns it itself).
+
+A folder whose outputs are up to date (its last run succeeded and every stage is cached under the
+current configuration) is not run again: a re-run of a batch after a crash or a failure runs only
+what is left. OUTPUT/batch.json is rewritten (atomically) after every event, so it always says
+what finished; OUTPUT/batch.mcap holds the events as foxglove.Log messages.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ if TYPE_CHECKING:
 STATE = "batch.json"
 RECORD = "batch.mcap"  # a foxglove.Log message on /dtpipe/log per folder event
 FORMAT = 1
+LOST_LIMIT = 3  # times a folder may be lost with a broken process pool before a loss spends a retry
 
 
 @dataclass(frozen=True)
@@ -63,6 +68,7 @@ class Outcome:
     error: str | None = None
     exit_code: int = 0
     summary: str | None = None
+    lost: int = 0  # times it was in flight when a pool worker died (run again without spending a retry)
 
 
 def run_job(job: Job) -> Outcome:
@@ -318,7 +324,7 @@ def run_batch(batch_jobs: Sequence[Job], executor: Executor, batch: Batch, *, re
               on_event: Callable[[str, Outcome, Batch], None] | None = None) -> Batch:  # fmt: skip
     """Run every job not already up to date on `executor`, `executor.slots` at a time, retrying
     failures (except bad input and configuration, exit code 2) up to `retries` times. `on_event(kind,
-    outcome, batch)` is called with kind 'cached', 'started', 'retry', 'ok' or 'failed'. Returns the
+    outcome, batch)` is called with kind 'cached', 'started', 'lost', 'retry', 'ok' or 'failed'. Returns the
     batch, also saved to OUTPUT/batch.json after every event."""
     import logging
 
@@ -335,9 +341,11 @@ def run_batch(batch_jobs: Sequence[Job], executor: Executor, batch: Batch, *, re
     def event(kind: str, outcome: Outcome) -> None:
         batch.seconds = time.perf_counter() - t0
         batch.save()
-        level = logging.ERROR if kind == "failed" else logging.WARNING if kind == "retry" else logging.INFO
+        level = {"failed": logging.ERROR, "retry": logging.WARNING, "lost": logging.WARNING}
         text = f"{outcome.name}: {kind}" + (f" (attempt {outcome.attempts})" if outcome.attempts else "")
-        record.log(level, text + (f": {outcome.error}" if kind in ("failed", "retry") else ""), "batch")
+        if kind in level:
+            text += f": {outcome.error}"
+        record.log(level.get(kind, logging.INFO), text, "batch")
         if on_event:
             on_event(kind, outcome, batch)
 
@@ -364,13 +372,20 @@ def run_batch(batch_jobs: Sequence[Job], executor: Executor, batch: Batch, *, re
             done, _ = cf.wait(list(running), return_when=cf.FIRST_COMPLETED)
             for f in done:
                 job, attempt = running.pop(f)
+                lost = batch.outcomes[job.name].lost
                 try:
                     got: Outcome = f.result()
                 except Exception as e:  # the worker died or the scheduler lost it
-                    got = Outcome(
-                        job.name, "failed", error=f"worker lost: {type(e).__name__}: {e}", exit_code=1
-                    )
-                got = replace(got, attempts=attempt)
+                    why = f"worker lost: {type(e).__name__}: {e}"
+                    if isinstance(e, BrokenProcessPool) and lost < LOST_LIMIT:
+                        o = batch.outcomes[job.name] = Outcome(
+                            job.name, "pending", attempt, error=why, lost=lost + 1
+                        )
+                        queue.append((job, attempt))
+                        event("lost", o)
+                        continue
+                    got = Outcome(job.name, "failed", error=why, exit_code=1)
+                got = replace(got, attempts=attempt, lost=lost)
                 if got.status == "failed" and got.exit_code != 2 and attempt <= retries:
                     batch.outcomes[job.name] = replace(got, status="pending")
                     queue.append((job, attempt + 1))

@@ -174,19 +174,23 @@ def test_failures_are_retried_up_to_retries_and_bad_input_is_not(tmp_path):
         "a": [flaky, b.Outcome("a", "ok", seconds=1.0)],  # fails once, then succeeds
         "b": [broken, broken, broken],  # fails every time
         "c": [replace(bad, exit_code=2)],  # bad input: never retried
-        "d": [BrokenProcessPool("worker died"), b.Outcome("d", "ok")],  # the worker died once
+        "d": [BrokenProcessPool("worker died"), b.Outcome("d", "ok")],  # lost with its pool once
+        "e": [BrokenProcessPool("worker died")] * 6,  # breaks the pool every time
     })  # fmt: skip
     state = b.Batch("p.yaml", str(tmp_path), str(tmp_path / "out"), "scripted")
     events = []
     b.run_batch(
-        [job(n) for n in "abcd"], ex, state, retries=2, on_event=lambda k, o, _: events.append((k, o.name))
+        [job(n) for n in "abcde"], ex, state, retries=2, on_event=lambda k, o, _: events.append((k, o.name))
     )
-    got = {n: (o.status, o.attempts) for n, o in state.outcomes.items()}
-    assert got == {"a": ("ok", 2), "b": ("failed", 3), "c": ("failed", 1), "d": ("ok", 2)}
-    assert sorted(ex.submitted) == ["a", "a", "b", "b", "b", "c", "d", "d"]
-    assert ("retry", "a") in events and ("retry", "c") not in events
+    got = {n: (o.status, o.attempts, o.lost) for n, o in state.outcomes.items()}
+    # a loss with a broken pool does not spend a retry, up to LOST_LIMIT (3) times; then each does
+    assert got == {"a": ("ok", 2, 0), "b": ("failed", 3, 0), "c": ("failed", 1, 0), "d": ("ok", 1, 1),
+                   "e": ("failed", 3, 3)}  # fmt: skip
+    assert sorted(ex.submitted) == ["a", "a", "b", "b", "b", "c", "d", "d"] + ["e"] * 6
+    assert ("retry", "a") in events and ("retry", "c") not in events and ("lost", "d") in events
+    assert "worker lost: BrokenProcessPool" in state.outcomes["e"].error
     doc = json.loads((tmp_path / "out" / "batch.json").read_text())
-    assert doc["counts"]["ok"] == 2 and doc["counts"]["failed"] == 2
+    assert doc["counts"]["ok"] == 2 and doc["counts"]["failed"] == 3
     with pytest.raises(ConfigError):
         b.run_batch([], ex, state, retries=-1)
 
@@ -290,8 +294,9 @@ def test_killing_a_worker_mid_batch_loses_no_finished_folder(tmp_path, executor)
     doc = json.loads(state.read_text())
     assert doc["counts"]["ok"] == 8
     assert killed not in _workers(proc.pid)
-    if executor == "processes":  # Dask reruns the task itself, within one dtpipe attempt
-        assert [f for f in doc["folders"] if f["attempts"] > 1], "the killed worker's folder was run again"
+    assert all(f["attempts"] == 1 for f in doc["folders"])  # a lost worker spends no retry
+    if executor == "processes":  # Dask reruns the task itself: dtpipe never hears of the loss
+        assert [f for f in doc["folders"] if f["lost"] == 1], "the killed worker's folders were run again"
     for name, mtime in finished.items():  # what had finished was neither lost nor redone
         assert (tmp_path / "out" / name / "summary.json").stat().st_mtime_ns == mtime
 
