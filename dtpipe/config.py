@@ -30,7 +30,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from dtpipe import registry
-from dtpipe.artifacts import ArtifactType, Collection, connection, type_name
+from dtpipe.artifacts import ArtifactType, Collection, Files, connection, type_name
 from dtpipe.errors import ConfigError
 from dtpipe.stage import Stage, StageConfig
 
@@ -492,15 +492,26 @@ def _wire(entries: list[Any], src: _Source) -> tuple[Node, ...]:
             given = by_tag[up].gives
             # Each input feeds the first free port that takes its type (so `inputs: [decimate, denoise]`
             # and `inputs: [denoise, decimate]` wire the same way).
+            # A stage runs once per item of a Collection only when that is its one input, and never
+            # when it writes files (each item's run would write the same names).
             free = [j for j in range(len(stage.takes)) if j not in ports]
             fits = [(j, connection(stage.takes[j].type, given)) for j in free]
+            sink = stage.gives is Files
             j, link = next(
-                ((j, lk) for j, lk in fits if lk is not None and not (lk == "map" and len(ups) > 1)),
+                (
+                    (j, lk)
+                    for j, lk in fits
+                    if lk is not None and not (lk == "map" and (len(ups) > 1 or sink))
+                ),
                 (None, None),
             )
             if j is None:
                 mapped = any(lk == "map" for _, lk in fits)
-                extra = " (a stage runs once per item only when it has a single input)" if mapped else ""
+                extra = ""
+                if mapped:
+                    extra = (" (a stage that writes files takes it whole, not once per item; merge the items first, "
+                             "e.g. with register)" if sink else " (a stage runs once per item only when it has a "
+                             "single input)")  # fmt: skip
                 takes = " or ".join(
                     f"port '{stage.takes[k].name}' takes {type_name(stage.takes[k].type)}" for k in free
                 )

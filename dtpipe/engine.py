@@ -518,13 +518,14 @@ class _Run:
             out = stage.run(inputs, node.config)
             _check_output(node, out, stage.gives)
             return out
-        items = inputs[0]
+        port = node.ports[node.links.index("map")]  # a mapped node has one input, on any port
+        items = inputs[port]
         assert isinstance(items, Collection)
         outs = []
         n = max(len(items), 1)
         for i, item in enumerate(items):
             with progress.scaled(i / n, 1 / n):
-                out = stage.run((item,), node.config)
+                out = stage.run(inputs[:port] + (item,) + inputs[port + 1 :], node.config)
             _check_output(node, out, stage.gives)
             if hasattr(out, "name") and out.name != item.name:  # type: ignore[attr-defined]
                 out = out.replace(name=item.name)  # type: ignore[attr-defined]

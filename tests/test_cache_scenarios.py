@@ -339,3 +339,14 @@ def test_a_stage_another_process_finished_while_this_run_waited_is_taken_from_th
     assert r.ran == [] and r.cached == ALL
     assert [s["key"] for s in r.summary["stages"]] == [s["key"] for s in first.summary["stages"]]
     np.testing.assert_array_equal(final_points(first), final_points(r))
+
+
+def test_a_stage_runs_once_per_item_on_its_second_port(toy_pipeline):
+    """toy_lift's cloud port is its second (the first, a mesh, is optional): each item of the
+    source's collection goes to that port, the first stays empty."""
+    r = run(toy_pipeline("- type: toy_source\n- type: toy_lift\n  dz: 2.5\n"))
+    store = Cache()
+    source, lift = (store.load(store.lookup(st["type"], st["key"])) for st in r.summary["stages"])
+    assert [c.name for c in lift] == [c.name for c in source] == ["scans/a.txt", "scans/b.txt"]
+    for before, after in zip(source, lift, strict=True):
+        np.testing.assert_allclose(after.points, before.points + [0, 0, 2.5])

@@ -150,6 +150,18 @@ def test_per_item_mapping_is_inferred(project):
     assert pipe.node("toy_sample").mapped
 
 
+def test_a_stage_that_writes_files_is_not_run_once_per_item(tmp_path):
+    (tmp_path / "p.yaml").write_text(
+        "name: x\ninputs: [a.ply]\nstages:\n  - type: ingest\n  - type: export\n"
+    )
+    (tmp_path / "a.ply").write_text("")
+    msg = error_of(tmp_path / "p.yaml")
+    assert msg.startswith(
+        f"{tmp_path / 'p.yaml'}:5: stages[1] (export): input 'ingest' gives Collection[PointCloud]"
+    )
+    assert "a stage that writes files takes it whole, not once per item; merge the items first" in msg
+
+
 def test_override_sets_a_param_and_errors_name_the_flag(project):
     p = project(GOOD)
     assert config.load(p, overrides=["toy_shift.offset=2"]).node("toy_shift").config.offset == 2.0

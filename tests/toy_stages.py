@@ -13,7 +13,7 @@ import time
 import numpy as np
 from pydantic import Field
 
-from dtpipe.artifacts import Collection, PointCloud, ScanFiles
+from dtpipe.artifacts import Collection, Mesh, PointCloud, ScanFiles
 from dtpipe.stage import AssetPath, In, StageConfig
 
 log = logging.getLogger("dtpipe.stages.toy")
@@ -131,4 +131,22 @@ class weigh:
         return cloud.replace(points=cloud.points * factor)
 
 
-STAGES = ("source", "merge", "shift", "sample", "slow", "weigh")
+class lift:
+    """Raise a cloud by `dz`, or onto a mesh's lowest vertex when one is given (its cloud port is
+    the second: given a Collection, the stage runs once per item with the item on that port)."""
+
+    VERSION = 1
+    TAKES = (In(Mesh, "floor", optional=True), In(PointCloud, "cloud"))
+    GIVES = PointCloud
+
+    class Config(StageConfig):
+        dz: float = Field(1.0, description="Added to z when no floor is given.")
+
+    @staticmethod
+    def run(inputs, config):
+        floor, cloud = inputs
+        dz = config.dz if floor is None else float(floor.vertices[:, 2].min() - cloud.points[:, 2].min())
+        return cloud.replace(points=cloud.points + [0.0, 0.0, dz])
+
+
+STAGES = ("source", "merge", "shift", "sample", "slow", "weigh", "lift")
