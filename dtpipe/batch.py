@@ -96,22 +96,49 @@ def run_job(job: Job) -> Outcome:
     return Outcome(job.name, "ok", 1, time.perf_counter() - t0, stages_run=ran, summary=str(summary))
 
 
-def up_to_date(job: Job) -> bool:
-    """Whether the folder's last run succeeded and nothing of it would run again now (same
-    configuration and scans, every stage in the cache)."""
+@dataclass(frozen=True)
+class Preview:
+    """What running a folder now would do (`dtpipe batch --dry-run`): `to_run` of `stages` stages,
+    `why` the first of them runs (or why the folder cannot run); up to date: nothing to do."""
+
+    name: str
+    scans: int
+    up_to_date: bool
+    to_run: int = 0
+    stages: int = 0
+    why: str | None = None
+
+
+def preview(job: Job) -> Preview:
+    """Plan the folder's run without running it. A folder is up to date when its last run succeeded
+    and nothing of it would run again now (same configuration and scans, every stage cached)."""
     from dtpipe import config, engine
     from dtpipe.cache import Cache
     from dtpipe.errors import DtpipeError
 
-    previous = engine.previous_summary(Path(job.output))
-    if not job.inputs or not previous or previous.get("status") != "ok":
-        return False
+    if not job.inputs:
+        return Preview(job.name, 0, False, why="no scan files in this folder")
     try:
         pipe = config.load(job.pipeline, overrides=job.overrides, output=job.output, inputs=job.inputs)
         plan = engine.plan(pipe, Cache(job.cache))
-    except DtpipeError:
-        return False
-    return not plan.to_run and previous.get("config_hash") == engine.config_hash(pipe)
+    except DtpipeError as e:
+        return Preview(job.name, len(job.inputs), False, why=str(e))
+    previous = engine.previous_summary(Path(job.output))
+    todo = plan.to_run
+    if todo:
+        why = f"{todo[0].tag}: {todo[0].reason}"
+    elif not previous or previous.get("status") != "ok":
+        why = "every stage cached; its outputs are written"
+    elif previous.get("config_hash") != engine.config_hash(pipe):
+        why = "every stage cached; the configuration changed, its outputs are rewritten"
+    else:
+        why = None
+    return Preview(job.name, len(job.inputs), why is None, len(todo), len(plan.steps), why)
+
+
+def up_to_date(job: Job) -> bool:
+    """Whether the folder's last run succeeded and nothing of it would run again now (`preview`)."""
+    return preview(job).up_to_date
 
 
 # ---------------------------------------------------------------------------------- folders
@@ -349,6 +376,7 @@ def run_batch(batch_jobs: Sequence[Job], executor: Executor, batch: Batch, *, re
         if on_event:
             on_event(kind, outcome, batch)
 
+    running: dict[cf.Future, tuple[Job, int]] = {}
     try:
         todo: list[Job] = []
         for job in batch_jobs:
@@ -360,14 +388,13 @@ def run_batch(batch_jobs: Sequence[Job], executor: Executor, batch: Batch, *, re
                 event("cached", o)
             else:
                 todo.append(job)
-        running: dict[cf.Future, tuple[Job, int]] = {}
         queue = [(job, 1) for job in todo]
         while queue or running:
             while queue and len(running) < executor.slots:
-                job, attempt = queue.pop(0)
+                job, attempt = queue[0]
+                running[executor.submit(job)] = queue.pop(0)
                 o = batch.outcomes[job.name]
                 o.status, o.attempts = "running", attempt
-                running[executor.submit(job)] = (job, attempt)
                 event("started", o)
             done, _ = cf.wait(list(running), return_when=cf.FIRST_COMPLETED)
             for f in done:
@@ -398,6 +425,15 @@ def run_batch(batch_jobs: Sequence[Job], executor: Executor, batch: Batch, *, re
         c = batch.counts()
         record.log(logging.ERROR if c["failed"] else logging.INFO,
                    f"batch finished: {c['ok']} ran, {c['cached']} up to date, {c['failed']} failed", "batch")  # fmt: skip
+    except KeyboardInterrupt:  # the folders in flight did not finish: batch.json must not say "running"
+        for job, _ in running.values():
+            o = batch.outcomes[job.name]
+            o.status, o.error = "pending", "interrupted"
+        batch.seconds = time.perf_counter() - t0
+        batch.save()
+        record.log(logging.WARNING, f"batch interrupted; {len(running)} folder(s) in flight run again next time",
+                   "batch")  # fmt: skip
+        raise
     finally:  # interrupted too: the events so far are in the record
         record.close()
     return batch

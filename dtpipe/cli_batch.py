@@ -56,6 +56,12 @@ def batch(
     ] = 1,
     set_: SetOpt = [],  # noqa: B006 (typer needs a literal default)
     cache: CacheOpt = None,
+    dry_run: Annotated[
+        bool,
+        typer.Option(
+            "--dry-run", "-n", help="Say per folder 'up to date' or what would run and why; run nothing."
+        ),
+    ] = False,
 ) -> None:
     """Reprocess every scan folder under ROOT with one pipeline: failures are isolated and retried,
     folders already up to date are not run again, OUTPUT/batch.json says what became of each.
@@ -67,6 +73,7 @@ def batch(
       dtpipe batch archive/ --pipeline pipelines/workshop.yaml --output twins/ --jobs 2
       dtpipe batch archive/ -p workshop.yaml -o twins/ --pattern 'hall_*/2026-*' --retries 2
       dtpipe batch archive/ -p workshop.yaml -o twins/ --scheduler tcp://scheduler:8786
+      dtpipe batch archive/ -p workshop.yaml -o twins/ --set mesh.depth=10 --dry-run
     """
     import shlex
     import sys
@@ -76,7 +83,7 @@ def batch(
 
     from dtpipe import batch as b
     from dtpipe import config
-    from dtpipe.display import batch_table
+    from dtpipe.display import batch_table, preview_table
 
     con = _console()
     command = shlex.join(["dtpipe", *sys.argv[1:]]) if sys.argv[1:2] == ["batch"] else "dtpipe batch"
@@ -85,6 +92,14 @@ def batch(
     pipe = config.load(pipeline, overrides=set_, output=first.output, inputs=first.inputs or None)
     store = _open_cache(cache, pipe.cache)  # the pipeline may name the cache: known only now
     todo = [replace(j, cache=str(store.root)) for j in found]
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    if dry_run:
+        with Progress(*columns, console=con, transient=True) as bar:
+            looks = [b.preview(j) for j in bar.track(todo, description="planning")]
+        con.print(preview_table(looks, pipe.name))
+        fresh = sum(p.up_to_date for p in looks)
+        con.print(f"{len(looks) - fresh} would run, {fresh} up to date; nothing was run", soft_wrap=True)
+        return
     if scheduler:
         executor: b.Executor = b.Dask(scheduler, jobs, gpu=b.needs_gpu(pipe))
         kind = f"Dask {scheduler} ({executor.slots} worker threads)"
@@ -94,7 +109,6 @@ def batch(
     state = b.Batch(str(pipeline.resolve()), str(root.resolve()), str(output.resolve()), kind)
     con.print(f"[bold]{pipe.name}[/] · {len(todo)} folder(s) · {kind} · output {output} · cache {store.root}",
               soft_wrap=True)  # fmt: skip
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     with Progress(*columns, console=con, transient=True) as bar:
         task = bar.add_task("folders", total=len(todo))
 

@@ -160,6 +160,27 @@ def batch_table(batch: Any, max_rows: int = 50) -> Table:
     return t
 
 
+def preview_table(looks: list[Any], name: str, max_rows: int = 50) -> Table:
+    """`dtpipe batch --dry-run`: per folder (a `dtpipe.batch.Preview`) its scans, the stages that
+    would run and why the first does. Beyond `max_rows` folders only those that would run are
+    listed, the first `max_rows` of them."""
+    rows = looks if len(looks) <= max_rows else [p for p in looks if not p.up_to_date]
+    hidden = len(looks) - len(rows[:max_rows])
+    t = Table(title=f"{name}: dry run of {len(looks)} folders", title_justify="left", show_edge=False,
+              caption=f"{hidden} more folders not listed" if hidden else None, caption_justify="left")  # fmt: skip
+    for col, just in (("folder", "left"), ("scans", "right"), ("plan", "left")):
+        t.add_column(col, justify=just)  # type: ignore[arg-type]
+    for p in rows[:max_rows]:
+        if p.up_to_date:
+            what = "[cyan]up to date[/]"
+        elif p.stages:
+            what = f"[yellow]runs {p.to_run} of {p.stages} stages: {p.why}[/]"
+        else:
+            what = f"[red]cannot run: {p.why}[/]"
+        t.add_row(p.name, str(p.scans), what)
+    return t
+
+
 def dry_run_table(plan: Plan) -> Table:
     t = Table(title=f"{plan.pipeline.name}: dry run", title_justify="left", show_edge=False)
     t.add_column("stage")

@@ -330,3 +330,58 @@ def test_without_dask_the_scheduler_option_says_how_to_install_it(monkeypatch):
     pool = b.Processes(1)  # the local executors need no Dask
     assert pool.submit(b.Job("x", "p.yaml", (), "out/x", "cache")).result().error.endswith("check --pattern")
     pool.close()
+
+
+def test_a_dry_run_says_per_folder_what_would_run_and_runs_nothing(tmp_path):
+    archive = make_archive(tmp_path, n=3, corrupt=None)
+    r = dtpipe(tmp_path, "batch", str(archive), "-p", "light.yaml", "-o", "out", "--dry-run")
+    assert r.returncode == 0, r.stderr
+    assert (
+        r.stdout.count("runs 4 of 4 stages: ingest: not in cache") == 3
+        and "3 would run, 0 up to date" in r.stdout
+    )
+    assert not (tmp_path / "out").exists()
+    assert dtpipe(tmp_path, "batch", str(archive), "-p", "light.yaml", "-o", "out").returncode == 0
+    state = (tmp_path / "out" / "batch.json").stat().st_mtime_ns
+    r = dtpipe(tmp_path, "batch", str(archive), "-p", "light.yaml", "-o", "out", "-n")
+    assert r.stdout.count("up to date") == 4 and "0 would run, 3 up to date" in r.stdout  # 3 rows + the line
+    r = dtpipe(
+        tmp_path,
+        "batch",
+        str(archive),
+        "-p",
+        "light.yaml",
+        "-o",
+        "out",
+        "-n",
+        "--set",
+        "downsample.ratio=0.4",
+    )
+    assert r.stdout.count("runs 2 of 4 stages: downsample: param ratio changed (0.5 -> 0.4)") == 3
+    assert (tmp_path / "out" / "batch.json").stat().st_mtime_ns == state  # nothing was written
+
+
+class Interrupted:
+    """Two slots: the first job never finishes, submitting the second is a Ctrl-C."""
+
+    slots = 2
+
+    def submit(self, job: b.Job) -> cf.Future:
+        if job.name == "b":
+            raise KeyboardInterrupt
+        return cf.Future()
+
+    def close(self) -> None:
+        pass
+
+
+def test_an_interrupted_batch_does_not_leave_folders_marked_running(tmp_path):
+    jobs = [b.Job(n, "p.yaml", ("x.ply",), str(tmp_path / "out" / n), str(tmp_path / "cache")) for n in "abc"]
+    state = b.Batch("p.yaml", str(tmp_path), str(tmp_path / "out"), "scripted")
+    with pytest.raises(KeyboardInterrupt):
+        b.run_batch(jobs, Interrupted(), state)
+    doc = json.loads((tmp_path / "out" / "batch.json").read_text())
+    assert {f["name"]: (f["status"], f["error"]) for f in doc["folders"]} == {
+        "a": ("pending", "interrupted"), "b": ("pending", None), "c": ("pending", None)
+    }  # fmt: skip
+    assert (tmp_path / "out" / "batch.mcap").is_file()  # the record was finished
