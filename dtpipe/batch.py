@@ -76,7 +76,7 @@ def run_job(job: Job) -> Outcome:
     outcome carries the one-line error and its exit code (2: bad input or configuration)."""
     from dtpipe import config, engine
     from dtpipe.cache import Cache
-    from dtpipe.errors import DtpipeError
+    from dtpipe.errors import DtpipeError, StageFailed
 
     t0 = time.perf_counter()
     summary = Path(job.output) / engine.SUMMARY
@@ -86,8 +86,9 @@ def run_job(job: Job) -> Outcome:
     try:
         pipe = config.load(job.pipeline, overrides=job.overrides, output=job.output, inputs=job.inputs)
         result = engine.run(pipe, Cache(job.cache), command=job.command)
-    except DtpipeError as e:
-        return Outcome(job.name, "failed", 1, time.perf_counter() - t0, error=str(e), exit_code=e.exit_code,
+    except DtpipeError as e:  # a failed stage as "tag: cause" (a rerun of the batch resumes it)
+        error = f"{e.tag}: {_cause(e.cause)}" if isinstance(e, StageFailed) else str(e)
+        return Outcome(job.name, "failed", 1, time.perf_counter() - t0, error=error, exit_code=e.exit_code,
                        summary=str(summary) if summary.is_file() else None)  # fmt: skip
     except Exception as e:  # a bug or a crash inside a stage's library: still one folder's failure
         return Outcome(job.name, "failed", 1, time.perf_counter() - t0, error=f"{type(e).__name__}: {e}",
@@ -134,6 +135,12 @@ def preview(job: Job) -> Preview:
     else:
         why = None
     return Preview(job.name, len(job.inputs), why is None, len(todo), len(plan.steps), why)
+
+
+def _cause(e: BaseException) -> str:
+    from dtpipe.errors import DtpipeError
+
+    return str(e) if isinstance(e, DtpipeError) else f"{type(e).__name__}: {e}"
 
 
 def up_to_date(job: Job) -> bool:
@@ -188,7 +195,15 @@ def jobs(root: Path, pipeline: Path, output: Path, cache: Path, *, pattern: str 
         name = d.relative_to(root).as_posix() if d != root else d.name
         scans = tuple(str(p) for p in scans_in(d))
         out.append(
-            Job(name, str(pipeline.resolve()), scans, str(output / name), str(cache), tuple(overrides))
+            Job(
+                name,
+                str(pipeline.resolve()),
+                scans,
+                str(output / name),
+                str(cache),
+                tuple(overrides),
+                command,
+            )
         )
     return out
 

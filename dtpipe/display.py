@@ -139,13 +139,14 @@ def _short(text: str, n: int) -> str:
 
 def batch_table(batch: Any, max_rows: int = 50) -> Table:
     """One row per folder of a `dtpipe.batch.Batch`: status, attempts, seconds, stages run, error
-    (its first 60 characters: the whole message is in batch.json). Beyond `max_rows` folders only
-    the ones that did not succeed are listed."""
+    (paths below the batch's root shortened, its first 100 characters: the whole message is in
+    batch.json). Beyond `max_rows` folders only the ones that did not succeed are listed."""
     c = batch.counts()
     rows = list(batch.outcomes.values())
     if len(rows) > max_rows:
         rows = [o for o in rows if o.status not in ("ok", "cached")]
     hidden = len(batch.outcomes) - len(rows)
+    root = batch.root.rstrip("/") + "/"
     t = Table(title=f"batch · {len(batch.outcomes)} folders · {batch.executor} · {batch.seconds:.1f} s · "
               f"ok {c['ok']}, up to date {c['cached']}, failed {c['failed']}", title_justify="left",
               caption=f"{hidden} folders that succeeded are not listed (all are in batch.json)" if hidden else None,
@@ -155,8 +156,9 @@ def batch_table(batch: Any, max_rows: int = 50) -> Table:
         t.add_column(col, justify=just)  # type: ignore[arg-type]
     for o in rows:
         style = {"ok": "green", "cached": "cyan", "failed": "bold red"}.get(o.status, "default")
-        t.add_row(o.name, f"[{style}]{o.status}[/]", str(o.attempts or ""), f"{o.seconds:.1f}" if o.attempts else "",
-                  str(o.stages_run) if o.status == "ok" else "", _short(o.error or "", 60))  # fmt: skip
+        label = "up to date" if o.status == "cached" else o.status
+        t.add_row(o.name, f"[{style}]{label}[/]", str(o.attempts or ""), f"{o.seconds:.1f}" if o.attempts else "",
+                  str(o.stages_run) if o.status == "ok" else "", _short((o.error or "").replace(root, ""), 100))  # fmt: skip
     return t
 
 

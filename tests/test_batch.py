@@ -84,7 +84,10 @@ def test_a_corrupt_scan_fails_its_folder_only_and_a_rerun_retries_only_it(tmp_pa
     archive = make_archive(tmp_path)
     r = dtpipe(tmp_path, "batch", str(archive), "--pipeline", "light.yaml", "--output", "out", *how)
     assert r.returncode == 3, r.stderr
-    assert "site_2/s1.ply" in r.stdout and "vertex element has no x, y, z" in r.stdout
+    assert f"failed site_2: ingest: {archive / 'site_2/s1.ply'}: vertex element has no x, y, z" in r.stdout
+    assert (
+        "│ ingest: site_2/s1.ply: vertex element has no x, y, z (no properties); re-export" in r.stdout
+    )  # the table
     doc = json.loads((tmp_path / "out" / "batch.json").read_text())
     status = {f["name"]: f for f in doc["folders"]}
     assert doc["counts"]["ok"] == 5 and doc["counts"]["failed"] == 1

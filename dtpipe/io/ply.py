@@ -41,7 +41,12 @@ def read_ply(path: Path) -> RawScan:
         )
     lower = {p[0].lower(): p[0] for p in props}
     if not {"x", "y", "z"} <= set(lower):
-        raise BadInput(src, f"vertex element has no x, y, z (properties: {', '.join(lower)})")
+        found = f"properties: {', '.join(lower)}" if lower else "no properties"
+        raise BadInput(
+            src,
+            f"vertex element has no x, y, z ({found})",
+            fix="re-export the scan with x, y, z vertex properties",
+        )
 
     if fmt == "ascii":
         v = _ascii_vertices(body, before, n, props, src)
