@@ -14,7 +14,11 @@ from dtpipe.cli_data import _bad, _progress, eval_app
 from dtpipe.completion import ABLATIONS
 
 DataArg = Annotated[
-    Path, typer.Argument(help="Folder of pairs with index.json (`dtpipe synth objects`).", show_default=False)
+    Path,
+    typer.Argument(
+        help="Folder of pairs with index.json (`dtpipe synth objects`), or of partial scans (`dtpipe objects`).",
+        show_default=False,
+    ),
 ]
 OutOpt = Annotated[
     Path, typer.Option("--out", "-o", help="Folder for the model, its training state and loss curves.")
@@ -279,3 +283,88 @@ def eval_completion(
         tmp = json_out.with_name(f".tmp-{json_out.name}")
         tmp.write_text(json.dumps(result, indent=1) + "\n")
         os.replace(tmp, json_out)
+
+
+def objects_command(
+    runs: Annotated[
+        list[Path],
+        typer.Argument(
+            help="OUTPUT folders of finished runs (`dtpipe run`), or of a `dtpipe batch` (its folders that succeeded).",
+            show_default=False,
+        ),
+    ],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Folder to write the partial scans and index.json into.")
+    ],
+    points: Annotated[
+        int, typer.Option("--points", min=16, help="Points per object (the model's n_points).")
+    ] = 2048,
+    min_points: Annotated[
+        int, typer.Option("--min-points", min=1, help="Leave out objects the scans caught with fewer points.")
+    ] = 200,
+    seed: SeedOpt = 0,
+    cache: Annotated[
+        Path | None,
+        typer.Option(
+            "--cache",
+            help="Cache the runs used (default: the one each run's summary.json names).",
+            show_default=False,
+        ),
+    ] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace the partial scans already in OUT.")] = False,
+) -> None:
+    """Collect the segmented objects of finished runs as partial scans, to fine-tune FMPNet on a
+    plant's own equipment (self-supervised: no complete shapes needed, paper 3.1 and 4.5).
+
+    Each object of each run's segment stage, resampled to --points in the frame the `complete`
+    stage gives the model, is written to OUT/<run>_<object>.npy and listed in OUT/index.json.
+
+    [bold]Example[/]
+
+      dtpipe batch archive/ -p pipelines/workshop.yaml -o twins/ --jobs 2
+      dtpipe objects twins --out plant-objects
+      dtpipe finetune plant-objects --from dtpipe/completion/weights/fmpnet-small --out models/plant
+    """
+    from rich.table import Table
+
+    from dtpipe.completion.data import objects_of_run, write_partials
+
+    if (out / "index.json").exists() and not force:
+        raise _bad(
+            "--out", str(out), "a folder without partial scans; it holds index.json already (pass --force)"
+        )
+    found: list[tuple[str, list]] = []
+    for label, run in _runs(runs):
+        if any(label == seen for seen, _ in found):
+            raise _bad("RUNS", str(run), f"runs of distinct names; '{label}' comes twice")
+        found.append((label, objects_of_run(run, cache)))
+    doc = write_partials(out, found, n_points=points, min_points=min_points, seed=seed)
+    con = _console()
+    t = Table(title=f"{len(doc['pairs'])} partial scans in {out}", title_justify="left", show_edge=False)
+    for col in ("run", "objects", "kept", "left out (< --min-points)"):
+        t.add_column(col, justify="left" if col == "run" else "right")
+    for label, clouds in found:
+        kept = sum(p["object"].startswith(f"{label}/") for p in doc["pairs"])
+        t.add_row(label, str(len(clouds)), str(kept), str(len(clouds) - kept))
+    con.print(t)
+    con.print(
+        f"Fine-tune with: dtpipe finetune {out} --from <pretrained model> --out <folder>", soft_wrap=True
+    )
+
+
+def _runs(paths: list[Path]):
+    """(label, run OUTPUT folder) for each path: a run's folder (it holds summary.json), or a batch's
+    output (it holds batch.json: each of its folders that succeeded, labelled by its name)."""
+    from dtpipe.batch import STATE
+    from dtpipe.engine import SUMMARY
+
+    for path in paths:
+        if (path / SUMMARY).is_file():
+            yield path.resolve().name, path
+        elif (path / STATE).is_file():
+            doc = json.loads((path / STATE).read_text())
+            for f in doc.get("folders", []):
+                if f.get("status") in ("ok", "cached"):
+                    yield f["name"], path / f["name"]
+        else:
+            raise _bad("RUNS", str(path), f"the OUTPUT folder of a run ({SUMMARY}) or of a batch ({STATE})")

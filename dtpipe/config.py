@@ -279,6 +279,13 @@ class _Source:
         self.file, self.lines, self.overrides = file, lines, overrides
         self.base = base or Path.cwd()
 
+    def base_of(self, path: tuple) -> Path:
+        """The folder a relative path at `path` is relative to: the current one for a --set value
+        (as for --input), the pipeline file's for one in the file."""
+        if any(tuple(path[: len(p)]) == p for p in self.overrides):
+            return Path.cwd()
+        return self.base
+
     def error(self, message: str, path: tuple, where: str | None, *, key: bool = False) -> ConfigError:
         for p, text in self.overrides.items():
             if tuple(path[: len(p)]) == p:
@@ -472,10 +479,11 @@ def _wire(entries: list[Any], src: _Source) -> tuple[Node, ...]:
         for name in stage.asset_fields:  # files named in stage parameters: relative to the pipeline file
             value = getattr(config, name)
             if value is not None:
-                resolved = (src.base / Path(value).expanduser()).resolve()
+                base = src.base_of(path + (name,))
+                resolved = (base / Path(value).expanduser()).resolve()
                 if not resolved.is_file():
                     raise src.error(
-                        f"'{name}': no such file '{value}' (looked in {src.base})", path + (name,), where
+                        f"'{name}': no such file '{value}' (looked in {base})", path + (name,), where
                     )
                 config = config.model_copy(update={name: resolved})
         ups = _inputs_of(entry, i, nodes, stage, src, where)

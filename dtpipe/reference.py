@@ -52,6 +52,8 @@ def markdown() -> str:
         "stages; default: the previous stage), and the parameters below. Unknown keys are errors.",
         "A stage that takes one item but is given a `Collection` runs once per item, when that is its only",
         "input and the stage does not write files (`export` takes a whole cloud: merge scans with `register`).",
+        "A file parameter (such as `complete.model`) is relative to the pipeline file, or to the current",
+        "folder when it is given with `--set`.",
         "",
         "## Top level",
         "",

@@ -20,7 +20,6 @@ object's own partial scan (test-time adaptation), with augmented copies as the b
 from __future__ import annotations
 
 import logging
-import math
 from pathlib import Path
 
 import numpy as np
@@ -158,26 +157,6 @@ def _hidden(points: np.ndarray, cloud: PointCloud, min_seen: int = 32, margin: f
     return hidden
 
 
-def _footprint_turn(points: np.ndarray) -> np.ndarray:
-    """Rotation (3, 3) about Z that aligns the minimum-area rectangle of the points' XY footprint
-    (n, 3) with the axes, by the smallest such turn (within +-45 degrees): a search over angles,
-    0.5 degrees apart, then 0.02 around the best."""
-    xy = points[:, :2]
-
-    def best(angles: np.ndarray) -> float:
-        c, s = np.cos(angles), np.sin(angles)
-        u = xy[:, :1] * c + xy[:, 1:] * s  # (n, angles): the footprint turned by -angle
-        v = -xy[:, :1] * s + xy[:, 1:] * c
-        area = np.ptp(u, 0) * np.ptp(v, 0)
-        return float(angles[np.argmin(area)])
-
-    coarse = best(np.radians(np.arange(-45.0, 45.0, 0.5)))
-    a = best(coarse + np.radians(np.arange(-0.5, 0.5, 0.02)))
-    a = (a + math.pi / 4) % (math.pi / 2) - math.pi / 4
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def _adapt(model, x, config: Config):
     import copy
 
@@ -202,7 +181,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     import torch
 
     from dtpipe.completion import checkpoint, ops
-    from dtpipe.completion.data import box_frame, denormalise, normalise
+    from dtpipe.completion.data import box_frame, denormalise, normalise, object_frame
 
     (cloud,) = inputs
     if cloud.meta.get("kind") == "structure":
@@ -223,10 +202,8 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     n = model.config.n_points
     rng = np.random.default_rng(config.seed)
     world = cloud.points.astype(np.float64) @ cloud.pose[:3, :3].T + cloud.pose[:3, 3]
-    pick = rng.choice(len(world), n, replace=len(world) < n)
-    centre = world[pick].mean(0)
-    turn = _footprint_turn(world[pick] - centre)  # on the resampled points: (n_points, 180) at most
-    x = torch.from_numpy(((world[pick] - centre) @ turn.T).astype(np.float32))[None].to(device)
+    inside, centre, turn = object_frame(world, n, rng)
+    x = torch.from_numpy(inside.astype(np.float32))[None].to(device)
     frame = box_frame(x)
     x = normalise(x, *frame)
     if config.adapt_steps:

@@ -313,6 +313,20 @@ def test_a_weights_file_counts_by_content_not_path(toy_pipeline, tmp_path):
     assert again.ran == [] and again.summary["stages"][-1]["key"] == first.summary["stages"][-1]["key"]
 
 
+def test_a_file_given_with_set_is_relative_to_the_current_folder(toy_pipeline, tmp_path, monkeypatch):
+    """In the pipeline file a path is relative to the file; on the command line (--set), as with
+    --input, to where the command runs."""
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "w.txt").write_text("2.0")
+    (tmp_path / "work").mkdir()
+    (tmp_path / "work" / "mine.txt").write_text("4.0")
+    p = toy_pipeline(TOY_CHAIN + "- type: toy_weigh\n  weights: models/w.txt\n")
+    monkeypatch.chdir(tmp_path / "work")
+    assert config.load(p).node("toy_weigh").config.weights == tmp_path / "models" / "w.txt"
+    got = config.load(p, overrides=["toy_weigh.weights=mine.txt"]).node("toy_weigh").config.weights
+    assert got == tmp_path / "work" / "mine.txt"
+
+
 def test_a_missing_weights_file_is_a_config_error(toy_pipeline):
     from dtpipe.errors import ConfigError
 

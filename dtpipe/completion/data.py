@@ -3,7 +3,9 @@ and augmentation.
 
 A data folder holds ``index.json`` (``{"format": 1, "n_points", "pairs": [{"partial", "complete",
 "class", "object", ...}]}``) and the ``.npy`` files it names, (n_points, 3) float32 in each
-object's frame. Every array is loaded once, into one tensor.
+object's frame. Every array is loaded once, into one tensor. A folder of real scans has no
+complete shapes (no pair names one: `dtpipe objects` writes such folders); it serves
+self-supervised training and fine-tuning, not supervised training or scoring.
 
 Normalisations (`normalise`):
 
@@ -46,14 +48,48 @@ def denormalise(points: torch.Tensor, centre: torch.Tensor, scale: torch.Tensor)
     return points * scale[:, None, None] + centre[:, None]
 
 
+def footprint_turn(points: np.ndarray) -> np.ndarray:
+    """Rotation (3, 3) about Z that aligns the minimum-area rectangle of the points' XY footprint
+    (n, 3) with the axes, by the smallest such turn (within +-45 degrees): a search over angles,
+    0.5 degrees apart, then 0.02 around the best."""
+    xy = points[:, :2]
+
+    def best(angles: np.ndarray) -> float:
+        c, s = np.cos(angles), np.sin(angles)
+        u = xy[:, :1] * c + xy[:, 1:] * s  # (n, angles): the footprint turned by -angle
+        v = -xy[:, :1] * s + xy[:, 1:] * c
+        area = np.ptp(u, 0) * np.ptp(v, 0)
+        return float(angles[np.argmin(area)])
+
+    coarse = best(np.radians(np.arange(-45.0, 45.0, 0.5)))
+    a = best(coarse + np.radians(np.arange(-0.5, 0.5, 0.02)))
+    a = (a + math.pi / 4) % (math.pi / 2) - math.pi / 4
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def object_frame(
+    world: np.ndarray, n: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """An object's points (m, 3), world frame, Z up, as the model takes them: `n` of them drawn
+    (with replacement when m < n), centred on their mean and turned about Z so the footprint's
+    minimum-area rectangle is axis-aligned. Returns (inside (n, 3), centre (3,), turn (3, 3)):
+    inside = (world[pick] - centre) @ turn.T. The `complete` stage and `dtpipe objects` share it."""
+    pick = rng.choice(len(world), n, replace=len(world) < n)
+    centre = world[pick].mean(0)
+    turn = footprint_turn(world[pick] - centre)  # on the resampled points: (n, 180) at most
+    return (world[pick] - centre) @ turn.T, centre, turn
+
+
 @dataclass(frozen=True, eq=False)
 class PairSet:
-    """Pairs of one data folder. partial, complete : (P, n, 3) float32 in the objects' frames;
-    classes, objects : (P,) names; positions : (P,) each pair's place in index.json; root : the folder."""
+    """Pairs of one data folder. partial, complete : (P, n, 3) float32 in the objects' frames
+    (complete None for partial scans only); classes, objects : (P,) names; positions : (P,) each
+    pair's place in index.json; root : the folder."""
 
     root: Path
     partial: torch.Tensor
-    complete: torch.Tensor
+    complete: torch.Tensor | None
     classes: tuple[str, ...]
     objects: tuple[str, ...]
     positions: tuple[int, ...]
@@ -76,17 +112,28 @@ class PairSet:
         pairs = [p for _, p in chosen]
         if not pairs:
             raise BadInput(str(index), "no pairs" + (f" of objects {sorted(objects)}" if objects else ""))
+        having = {bool(p.get("complete")) for p in pairs}
+        if len(having) > 1:
+            raise BadInput(str(index), "some pairs name a complete shape and some do not",
+                           fix="keep synthetic pairs and real partial scans in separate folders")  # fmt: skip
         parts, comps = [], []
         for p in pairs:
-            a, b = np.load(root / p["partial"]), np.load(root / p["complete"])
-            if a.ndim != 2 or a.shape[1] != 3 or b.shape != a.shape:
-                raise BadInput(str(root / p["partial"]), f"shapes {a.shape} and {b.shape}",
-                               expected="partial and complete both (n_points, 3)")  # fmt: skip
+            a = np.load(root / p["partial"])
+            b = np.load(root / p["complete"]) if p.get("complete") else None
+            if (
+                a.ndim != 2
+                or a.shape[1] != 3
+                or (b is not None and b.shape != a.shape)
+                or (parts and a.shape != parts[0].shape)
+            ):
+                raise BadInput(str(root / p["partial"]), f"shape {a.shape}" + (f" and {b.shape}" if b is not None else ""),
+                               expected=f"every partial and complete ({len(parts[0]) if parts else 'n_points'}, 3)")  # fmt: skip
             parts.append(a)
-            comps.append(b)
-        return cls(root, torch.from_numpy(np.stack(parts)).float(), torch.from_numpy(np.stack(comps)).float(),
-                   tuple(p["class"] for p in pairs), tuple(p["object"] for p in pairs),
-                   tuple(i for i, _ in chosen))  # fmt: skip
+            if b is not None:
+                comps.append(b)
+        complete = torch.from_numpy(np.stack(comps)).float() if comps else None
+        return cls(root, torch.from_numpy(np.stack(parts)).float(), complete, tuple(p["class"] for p in pairs),
+                   tuple(p["object"] for p in pairs), tuple(i for i, _ in chosen))  # fmt: skip
 
     def split(self, test_objects: set[str]) -> tuple[PairSet, PairSet]:
         """(pairs of the other objects, pairs of `test_objects`): a split by object."""
@@ -95,7 +142,8 @@ class PairSet:
 
     def _subset(self, mask: torch.Tensor) -> PairSet:
         idx = mask.nonzero()[:, 0].tolist()
-        return PairSet(self.root, self.partial[mask], self.complete[mask], tuple(self.classes[i] for i in idx),
+        complete = None if self.complete is None else self.complete[mask]
+        return PairSet(self.root, self.partial[mask], complete, tuple(self.classes[i] for i in idx),
                        tuple(self.objects[i] for i in idx), tuple(self.positions[i] for i in idx))  # fmt: skip
 
 
@@ -144,3 +192,68 @@ class Augment:
         if y is None:
             return normalise(x, *frame)
         return normalise(x, *frame), normalise(move(y), *frame)
+
+
+# ---------------------------------------------------------------- partial scans of real runs
+
+
+def objects_of_run(output: str | Path, cache_root: str | Path | None = None) -> list:
+    """The segmented objects of a finished `dtpipe run` (its OUTPUT folder): the last `segment`
+    stage's PointClouds of kind "object", read from the cache the run used (or `cache_root`)."""
+    from dtpipe.cache import Cache
+    from dtpipe.engine import SUMMARY, previous_summary
+
+    output = Path(output)
+    summary = previous_summary(output)
+    if summary is None:
+        raise BadInput(
+            str(output / SUMMARY), "no summary of a run", fix="give the OUTPUT folder of a `dtpipe run`"
+        )
+    if summary.get("status") != "ok":
+        raise BadInput(
+            str(output / SUMMARY), f"the run failed: {summary.get('error')}", fix="fix it and run it again"
+        )
+    segs = [st for st in summary.get("stages", []) if st.get("type") == "segment" and st.get("key")]
+    if not segs:
+        raise BadInput(str(output / SUMMARY), "the run has no segment stage",
+                       fix="run a pipeline that segments the scene, e.g. pipelines/workshop.yaml")  # fmt: skip
+    cache = Cache(cache_root or summary["cache"])
+    entry = cache.lookup("segment", segs[-1]["key"])
+    if entry is None:
+        raise BadInput(str(output / SUMMARY), f"its segment output is no longer in the cache {cache.root}",
+                       fix="run the pipeline again (or give --cache)")  # fmt: skip
+    return [c for c in cache.load(entry) if c.meta.get("kind") == "object"]
+
+
+def write_partials(dest: str | Path, runs: list[tuple[str, list]], *, n_points: int = 2048, min_points: int = 200,
+                   seed: int = 0) -> dict:  # fmt: skip
+    """Write the objects of `runs` ((label, PointClouds) each) as a data folder of partial scans
+    only: each object with at least `min_points` points, as `object_frame` puts it, (n_points, 3)
+    float32, in `dest`/<label>_<object>.npy; index.json last (atomically), so a folder is never read
+    half-written. Returns the index document, with the objects left out under "skipped"."""
+    from dtpipe.cache import write_atomic
+
+    dest = Path(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    (dest / "index.json").unlink(missing_ok=True)  # its files are about to be rewritten
+    rng = np.random.default_rng(seed)
+    pairs, skipped = [], []
+    for label, clouds in runs:
+        for c in clouds:
+            name = f"{label}/{c.name}"
+            if len(c) < min_points:
+                skipped.append({"object": name, "points": len(c)})
+                continue
+            world = c.points.astype(np.float64) @ c.pose[:3, :3].T + c.pose[:3, 3]
+            inside, _, _ = object_frame(world, n_points, rng)
+            file = f"{label.replace('/', '_')}_{c.name}.npy"
+            np.save(dest / file, inside.astype(np.float32))
+            pairs.append(
+                {"partial": file, "class": c.meta.get("class", "object"), "object": name, "points": len(c)}
+            )
+    doc = {"format": 1, "n_points": n_points, "source": "real scans", "pairs": pairs, "skipped": skipped}
+    if not pairs:
+        raise BadInput(str(dest), f"no object with at least {min_points} points in {len(runs)} run(s)",
+                       fix="lower --min-points or check the segment stage's output")  # fmt: skip
+    write_atomic(dest / "index.json", json.dumps(doc, indent=1).encode())
+    return doc

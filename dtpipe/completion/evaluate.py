@@ -28,6 +28,7 @@ import torch
 from dtpipe.completion import ops
 from dtpipe.completion.data import EVAL_CONVENTION, PairSet, box_frame, denormalise, normalise
 from dtpipe.completion.model import FMPNet
+from dtpipe.errors import BadInput
 
 SCALE = 1e4
 METRICS = ("cd_l2", "cd_l1", "ucd_l2")
@@ -65,6 +66,9 @@ def score(model: FMPNet | None, pairs: PairSet, batch: int = 8, save: Path | Non
           progress=None) -> dict:  # fmt: skip
     """The per-class table as a dict (the `--json` format); `model` None scores the identity only.
     `save` writes each prediction as save/<i>.npy, i its pair's position in index.json."""
+    if pairs.complete is None:
+        raise BadInput(str(pairs.root / "index.json"), "partial scans only: nothing to score against",
+                       fix="score on pairs with complete shapes (`dtpipe synth objects`)")  # fmt: skip
     per: dict[str, list[np.ndarray]] = {"model": [], "identity": [], "mirror": []}
     if save is not None:
         save.mkdir(parents=True, exist_ok=True)

@@ -223,6 +223,9 @@ def train(data: PairSet, out: str | Path, config: TrainConfig,
             f"{len(data)} pairs for a batch of {config.batch}",
             fix="make more pairs or lower --batch",
         )
+    if config.mode == "supervised" and data.complete is None:
+        raise BadInput(str(data.root / "index.json"), "partial scans only: supervised training needs complete shapes",
+                       fix="train self-supervised (the default), which learns from partial scans alone")  # fmt: skip
     torch.manual_seed(config.seed)
     g = torch.Generator().manual_seed(config.seed)
     if config.init:
