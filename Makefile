@@ -30,6 +30,7 @@ bench: setup
 	$(BIN)/python benchmarks/engine.py
 	$(BIN)/python benchmarks/synth.py
 	$(BIN)/python benchmarks/completion.py
+	$(BIN)/python benchmarks/batch.py
 
 # The completion model shipped in dtpipe/completion/weights/ (needs ../shared/data/meshes; < 2 h on 2 cores).
 weights: setup
