@@ -323,6 +323,20 @@ class Dask:
             self.cluster.close()
 
 
+def pinned(overrides: Sequence[str], pipeline: Pipeline) -> tuple[str, ...]:
+    """`overrides` with each file parameter (`complete.model=models/x`) made absolute, as `pipeline`
+    (loaded with them here) resolved it: a worker elsewhere runs in another folder."""
+    out = []
+    for text in overrides:
+        lhs, _, _ = text.partition("=")
+        tag, _, key = lhs.strip().partition(".")
+        node = next((n for n in pipeline.nodes if n.tag == tag), None)
+        if node is not None and key in node.stage.asset_fields and getattr(node.config, key) is not None:
+            text = f"{lhs}={getattr(node.config, key)}"
+        out.append(text)
+    return tuple(out)
+
+
 def needs_gpu(pipeline: Pipeline) -> bool:
     """Whether a stage of the pipeline is set to run on a CUDA device (its `device` parameter)."""
     return any(str(getattr(n.config, "device", "cpu")).startswith("cuda") for n in pipeline.nodes)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import json
 import os
+import shutil
 import subprocess
 import sys
 from concurrent.futures.process import BrokenProcessPool
@@ -208,6 +209,24 @@ def test_a_pipeline_with_a_cuda_stage_asks_for_a_gpu(tmp_path):
     (tmp_path / "gpu.yaml").write_text("name: g\ninputs: [x]\n" + stages + "    device: cuda\n")
     assert not b.needs_gpu(config.load(tmp_path / "cpu.yaml", inputs=scans))
     assert b.needs_gpu(config.load(tmp_path / "gpu.yaml", inputs=scans))
+
+
+def test_file_parameters_given_with_set_reach_workers_as_absolute_paths(tmp_path, monkeypatch):
+    from dtpipe import config
+
+    archive = make_archive(tmp_path, n=1, corrupt=None)
+    scans = [str(p) for p in b.scans_in(archive / "site_0")]
+    stages = "stages:\n  - type: ingest\n  - type: register\n  - type: segment\n  - type: complete\n"
+    (tmp_path / "c.yaml").write_text("name: c\ninputs: [x]\n" + stages)
+    (tmp_path / "models").mkdir()
+    shutil.copy(b.__file__, tmp_path / "models" / "m.safetensors")  # any file: only its path matters here
+    monkeypatch.chdir(tmp_path)
+    sets = ["complete.model=models/m.safetensors", "complete.seed=3"]
+    pipe = config.load(tmp_path / "c.yaml", overrides=sets, inputs=scans)
+    assert b.pinned(sets, pipe) == (
+        f"complete.model={tmp_path / 'models' / 'm.safetensors'}",
+        "complete.seed=3",
+    )
 
 
 def test_two_batches_at_once_on_one_cache_finish_with_identical_outputs(tmp_path):
