@@ -24,6 +24,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import json
 import multiprocessing
+import os
 import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures.process import BrokenProcessPool
@@ -53,6 +54,16 @@ class Job:
     cache: str
     overrides: tuple[str, ...] = ()
     command: str = "dtpipe batch"  # what to run again: the engine names it in a failed stage's message
+    cwd: str = field(default_factory=os.getcwd)  # where a file given with --set is relative to
+
+
+def load(job: Job) -> Pipeline:
+    """The folder's pipeline, as `dtpipe batch` was asked for it (in whichever folder this worker runs)."""
+    from dtpipe import config
+
+    return config.load(
+        job.pipeline, overrides=job.overrides, output=job.output, inputs=job.inputs, here=job.cwd
+    )
 
 
 @dataclass
@@ -74,7 +85,7 @@ class Outcome:
 def run_job(job: Job) -> Outcome:
     """Run one folder's pipeline (in whatever process this is). Never raises for a failed run: the
     outcome carries the one-line error and its exit code (2: bad input or configuration)."""
-    from dtpipe import config, engine
+    from dtpipe import engine
     from dtpipe.cache import Cache
     from dtpipe.errors import DtpipeError, StageFailed
 
@@ -84,10 +95,9 @@ def run_job(job: Job) -> Outcome:
         return Outcome(job.name, "failed", 1, error=f"{job.name}: no scan files in this folder; check --pattern",
                        exit_code=2)  # fmt: skip
     try:
-        pipe = config.load(job.pipeline, overrides=job.overrides, output=job.output, inputs=job.inputs)
-        result = engine.run(pipe, Cache(job.cache), command=job.command)
+        result = engine.run(load(job), Cache(job.cache), command=job.command)
     except DtpipeError as e:  # a failed stage as "tag: cause" (a rerun of the batch resumes it)
-        error = f"{e.tag}: {_cause(e.cause)}" if isinstance(e, StageFailed) else str(e)
+        error = f"{e.tag}: {e.reason}" if isinstance(e, StageFailed) else str(e)
         return Outcome(job.name, "failed", 1, time.perf_counter() - t0, error=error, exit_code=e.exit_code,
                        summary=str(summary) if summary.is_file() else None)  # fmt: skip
     except Exception as e:  # a bug or a crash inside a stage's library: still one folder's failure
@@ -113,14 +123,14 @@ class Preview:
 def preview(job: Job) -> Preview:
     """Plan the folder's run without running it. A folder is up to date when its last run succeeded
     and nothing of it would run again now (same configuration and scans, every stage cached)."""
-    from dtpipe import config, engine
+    from dtpipe import engine
     from dtpipe.cache import Cache
     from dtpipe.errors import DtpipeError
 
     if not job.inputs:
         return Preview(job.name, 0, False, why="no scan files in this folder")
     try:
-        pipe = config.load(job.pipeline, overrides=job.overrides, output=job.output, inputs=job.inputs)
+        pipe = load(job)
         plan = engine.plan(pipe, Cache(job.cache))
     except DtpipeError as e:
         return Preview(job.name, len(job.inputs), False, why=str(e))
@@ -135,12 +145,6 @@ def preview(job: Job) -> Preview:
     else:
         why = None
     return Preview(job.name, len(job.inputs), why is None, len(todo), len(plan.steps), why)
-
-
-def _cause(e: BaseException) -> str:
-    from dtpipe.errors import DtpipeError
-
-    return str(e) if isinstance(e, DtpipeError) else f"{type(e).__name__}: {e}"
 
 
 def up_to_date(job: Job) -> bool:
@@ -321,20 +325,6 @@ class Dask:
         self.client.close()
         if self.cluster is not None:
             self.cluster.close()
-
-
-def pinned(overrides: Sequence[str], pipeline: Pipeline) -> tuple[str, ...]:
-    """`overrides` with each file parameter (`complete.model=models/x`) made absolute, as `pipeline`
-    (loaded with them here) resolved it: a worker elsewhere runs in another folder."""
-    out = []
-    for text in overrides:
-        lhs, _, _ = text.partition("=")
-        tag, _, key = lhs.strip().partition(".")
-        node = next((n for n in pipeline.nodes if n.tag == tag), None)
-        if node is not None and key in node.stage.asset_fields and getattr(node.config, key) is not None:
-            text = f"{lhs}={getattr(node.config, key)}"
-        out.append(text)
-    return tuple(out)
 
 
 def needs_gpu(pipeline: Pipeline) -> bool:

@@ -91,7 +91,7 @@ def batch(
     first = next((j for j in found if j.inputs), found[0])  # the pipeline checked once, on real scans
     pipe = config.load(pipeline, overrides=set_, output=first.output, inputs=first.inputs or None)
     store = _open_cache(cache, pipe.cache)  # the pipeline may name the cache: known only now
-    todo = [replace(j, cache=str(store.root), overrides=b.pinned(set_, pipe)) for j in found]
+    todo = [replace(j, cache=str(store.root)) for j in found]
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     if dry_run:
         with Progress(*columns, console=con, transient=True) as bar:

@@ -273,17 +273,17 @@ def _message(err: Mapping[str, Any], valid_keys: Sequence[str]) -> str:
 class _Source:
     """Where a piece of configuration came from: the file (with lines) or a --set override."""
 
-    def __init__(
-        self, file: str, lines: _Lines | None, overrides: dict[tuple, str], base: Path | None = None
-    ) -> None:
+    def __init__(self, file: str, lines: _Lines | None, overrides: dict[tuple, str], base: Path | None = None,
+                 here: Path | None = None) -> None:  # fmt: skip
         self.file, self.lines, self.overrides = file, lines, overrides
         self.base = base or Path.cwd()
+        self.here = here or Path.cwd()  # where the command line's relative paths start
 
     def base_of(self, path: tuple) -> Path:
-        """The folder a relative path at `path` is relative to: the current one for a --set value
-        (as for --input), the pipeline file's for one in the file."""
+        """The folder a relative path at `path` is relative to: the command line's (`here`) for a
+        --set value (as for --input), the pipeline file's for one in the file."""
         if any(tuple(path[: len(p)]) == p for p in self.overrides):
-            return Path.cwd()
+            return self.here
         return self.base
 
     def error(self, message: str, path: tuple, where: str | None, *, key: bool = False) -> ConfigError:
@@ -339,14 +339,18 @@ def load(
     overrides: Sequence[str] = (),
     output: str | Path | None = None,
     inputs: Sequence[str | Path] | None = None,
+    here: str | Path | None = None,
 ) -> Pipeline:
     """Read, validate and wire the pipeline file at `path`.
 
-    overrides : `--set` strings, applied before validation.
-    output : replaces the file's `output` (relative to the current directory, as on the command line).
-    inputs : replaces the file's `inputs`: paths or globs relative to the current directory (`--input`,
-        and batch runs, which give each folder's scans this way).
+    overrides : `--set` strings, applied before validation; a file they name is relative to `here`.
+    output : replaces the file's `output` (relative to `here`, as on the command line).
+    inputs : replaces the file's `inputs`: paths or globs relative to `here` (`--input`, and batch
+        runs, which give each folder's scans this way).
+    here : the folder the command line was given in (default: the current one; a batch worker runs
+        elsewhere).
     """
+    here = Path(here) if here is not None else Path.cwd()
     path = Path(path)
     file = str(path)
     try:
@@ -363,7 +367,7 @@ def load(
         raise ConfigError("expected a mapping with keys name, inputs, stages, ...", file=file, line=1)
     if inputs is not None:
         data["inputs"] = [str(p) for p in inputs]
-    src = _Source(file, lines, _apply_overrides(data, overrides), path.resolve().parent)
+    src = _Source(file, lines, _apply_overrides(data, overrides), path.resolve().parent, here)
 
     try:
         top = PipelineFile.model_validate(data)
@@ -377,10 +381,10 @@ def load(
 
     base = path.resolve().parent
     if inputs is not None:
-        files, names = _resolve_inputs([str(p) for p in inputs], Path.cwd(), _Source("--input", None, {}))
+        files, names = _resolve_inputs([str(p) for p in inputs], here, _Source("--input", None, {}))
     else:
         files, names = _resolve_inputs(top.inputs, base, src)
-    out = Path(output).resolve() if output is not None else (base / top.output).resolve()
+    out = (here / output).resolve() if output is not None else (base / top.output).resolve()
     cache = (base / top.cache).resolve() if top.cache else None
     nodes = _wire(top.stages, src)
     return Pipeline(

@@ -89,9 +89,9 @@ class StageFailed(DtpipeError):
             resume,
         )
         self.exit_code = cause.exit_code if isinstance(cause, DtpipeError) else 1
-        what = str(cause) if isinstance(cause, DtpipeError) else f"{type(cause).__name__}: {cause}"
+        self.reason = str(cause) if isinstance(cause, DtpipeError) else f"{type(cause).__name__}: {cause}"
         src = ", ".join(inputs) if inputs else "the pipeline inputs"
-        super().__init__(f"stage '{tag}' ({stage_type}) failed on {src}: {what}. {resume}")
+        super().__init__(f"stage '{tag}' ({stage_type}) failed on {src}: {self.reason}. {resume}")
 
 
 class CacheError(DtpipeError):

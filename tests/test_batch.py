@@ -212,21 +212,18 @@ def test_a_pipeline_with_a_cuda_stage_asks_for_a_gpu(tmp_path):
 
 
 def test_file_parameters_given_with_set_reach_workers_as_absolute_paths(tmp_path, monkeypatch):
-    from dtpipe import config
-
+    """A file given with --set is relative to where `dtpipe batch` was run, wherever the job runs."""
     archive = make_archive(tmp_path, n=1, corrupt=None)
-    scans = [str(p) for p in b.scans_in(archive / "site_0")]
     stages = "stages:\n  - type: ingest\n  - type: register\n  - type: segment\n  - type: complete\n"
     (tmp_path / "c.yaml").write_text("name: c\ninputs: [x]\n" + stages)
     (tmp_path / "models").mkdir()
     shutil.copy(b.__file__, tmp_path / "models" / "m.safetensors")  # any file: only its path matters here
     monkeypatch.chdir(tmp_path)
     sets = ["complete.model=models/m.safetensors", "complete.seed=3"]
-    pipe = config.load(tmp_path / "c.yaml", overrides=sets, inputs=scans)
-    assert b.pinned(sets, pipe) == (
-        f"complete.model={tmp_path / 'models' / 'm.safetensors'}",
-        "complete.seed=3",
-    )
+    (job,) = b.jobs(archive, tmp_path / "c.yaml", tmp_path / "out", tmp_path / "cache", overrides=sets)
+    monkeypatch.chdir(archive)  # a worker elsewhere
+    node = b.load(job).node("complete")
+    assert node.config.model == tmp_path / "models" / "m.safetensors" and node.config.seed == 3
 
 
 def test_two_batches_at_once_on_one_cache_finish_with_identical_outputs(tmp_path):

@@ -120,14 +120,10 @@ class PairSet:
         for p in pairs:
             a = np.load(root / p["partial"])
             b = np.load(root / p["complete"]) if p.get("complete") else None
-            if (
-                a.ndim != 2
-                or a.shape[1] != 3
-                or (b is not None and b.shape != a.shape)
-                or (parts and a.shape != parts[0].shape)
-            ):
-                raise BadInput(str(root / p["partial"]), f"shape {a.shape}" + (f" and {b.shape}" if b is not None else ""),
-                               expected=f"every partial and complete ({len(parts[0]) if parts else 'n_points'}, 3)")  # fmt: skip
+            want = parts[0].shape if parts else (a.shape[0] if a.ndim else 0, 3)
+            if a.shape != want or (b is not None and b.shape != want):
+                found = f"shape {a.shape}" + (f" and {b.shape}" if b is not None else "")
+                raise BadInput(str(root / p["partial"]), found, expected=f"every partial and complete {want}")
             parts.append(a)
             if b is not None:
                 comps.append(b)
