@@ -38,12 +38,14 @@ def _progress(con, label: str):
                     transient=True)  # fmt: skip
 
 
-def _meshes(folder: Path | None, pick: int | None, seed: int):
+def _meshes(folder: Path | None, pick: int | None, seed: int, only: list[str] | None = None):
     from dtpipe.synth.library import load_meshes
 
     if folder is None:
+        if only:
+            raise _bad("--only", only[0], "a mesh name of --meshes, which is not given")
         return ()
-    meshes = load_meshes(folder)
+    meshes = load_meshes(folder, only or None)
     if pick is not None:
         import numpy as np
 
@@ -72,9 +74,18 @@ def synth_scene(
         int | None,
         typer.Option("--pick", help="Place this many meshes of --meshes, chosen by the seed (default: all)."),
     ] = None,
+    only: Annotated[
+        list[str] | None,
+        typer.Option("--only", help="Place this mesh of --meshes, by file name without suffix (repeatable).",
+                     show_default=False),  # fmt: skip
+    ] = None,
     room: Annotated[
         str, typer.Option("--room", help="Room interior 'XxY' in metres, or 'auto' to fit the equipment.")
     ] = "auto",
+    near_wall: Annotated[
+        int,
+        typer.Option("--near-wall", min=0, help="Stand this many objects square to a wall, 0.3-0.7 m from it."),
+    ] = 0,
     resolution: Annotated[
         float,
         typer.Option("--resolution", min=0.01, help="Angular step of the scanner, degrees (both axes)."),
@@ -115,6 +126,7 @@ def synth_scene(
 
       dtpipe synth scene site --seed 3 --stations 4
       dtpipe synth scene site --meshes ../shared/data/meshes --pick 4 --objects 2 --format e57
+      dtpipe synth scene site --objects 4 --kinds cabinet,machine_tool --near-wall 1
     """
     from dataclasses import replace
 
@@ -141,9 +153,12 @@ def synth_scene(
             "OUT", str(out), "a folder without a scene; it holds truth.json already (pass --force to replace)"
         )
     noise = Noise.ideal() if ideal else replace(Noise(), outlier_fraction=outliers)
+    chosen = _meshes(meshes, pick, seed, only)
+    if near_wall > objects + len(chosen):
+        raise _bad("--near-wall", str(near_wall), f"at most the {objects + len(chosen)} objects placed")
     spec = SceneSpec(
-        seed=seed, stations=stations, objects=objects, kinds=names, meshes=_meshes(meshes, pick, seed),
-        room=size, tls=TLS(h_res_deg=resolution, v_res_deg=resolution, max_range=max_range), noise=noise, format=fmt,
+        seed=seed, stations=stations, objects=objects, kinds=names, meshes=chosen, room=size, near_wall=near_wall,
+        tls=TLS(h_res_deg=resolution, v_res_deg=resolution, max_range=max_range), noise=noise, format=fmt,
         scanner=scanner, frames=frames,
     )  # fmt: skip
     con = _console()
@@ -274,26 +289,74 @@ def eval_run(
             show_default=False,
         ),
     ] = None,
+    compare: Annotated[
+        Path | None,
+        typer.Option(
+            "--compare",
+            help="Output folder of another run of the same scene, scored too and shown side by side.",
+            show_default=False,
+        ),
+    ] = None,
 ) -> None:
     """Score a run of a synthetic scene against its truth and write OUTPUT/eval.json.
 
     Registration error per station, outliers removed and surface kept by denoise, objects found by
-    segment, and per object the distances between its mesh and the true mesh (metres).
+    segment, per object the distances between its mesh and the true mesh, and coverage: the share
+    of each true surface within 2 and 5 cm of the twin's meshes, split into what some station saw
+    and what none did (hidden: completion's part), with the twin's accuracy (metres).
 
-    [bold]Example[/]
+    [bold]Examples[/]
 
       dtpipe eval run examples/out --truth examples/scans/truth.json
+      dtpipe eval run site/twin --truth site/truth.json --compare site/twin-without-complete
     """
-    from rich.table import Table
-
     from dtpipe.evaluate import evaluate
 
     result = evaluate(output, truth, cache)
+    other = evaluate(compare, truth, cache) if compare is not None else None
+    if other is not None:
+        result["compared_with"] = {"output": str(compare), "run": other.get("run"), "coverage": _summary(other)}
+        _write_eval(compare, other)
+    _write_eval(output, result)
+
+    con = _console()
+    _print_run(con, result)
+    if other is not None:
+        _print_compare(con, result, other, output, compare)
+    for note in result.get("skipped", []):
+        con.print(f"[yellow]skipped[/] {note}")
+    con.print(f"Wrote [bold]{output / 'eval.json'}[/]" + (f" and [bold]{compare / 'eval.json'}[/]" if compare else ""))
+
+
+def _write_eval(output: Path, result: dict) -> None:
     tmp = output / ".tmp-eval.json"
     tmp.write_text(json.dumps(result, indent=1) + "\n")
     os.replace(tmp, output / "eval.json")
 
-    con = _console()
+
+def _summary(result: dict) -> dict:
+    """The headline coverage figures of one eval.json (for a comparison)."""
+    cov = result.get("coverage")
+    if not cov:
+        return {}
+    eq, st = cov.get("equipment", {}), cov.get("structure", {})
+    return {"equipment": {k: eq.get(k) for k in ("seen", "hidden", "all", "mean_over_objects")},
+            "structure": {k: v.get("all") for k, v in st.items()},
+            "accuracy": {k: cov["accuracy"][k] for k in ("equipment", "structure", "all")},
+            "surfaces": {r["surface"]: {p: r[p] for p in ("seen", "hidden", "all")} for r in cov["surfaces"]}}  # fmt: skip
+
+
+def _pct(v) -> str:
+    return "-" if v is None else f"{v:.1%}"
+
+
+def _cm(v) -> str:
+    return "-" if v is None else f"{100 * v:.1f}"
+
+
+def _print_run(con, result: dict) -> None:
+    from rich.table import Table
+
     reg = result.get("registration")
     if reg:
         t = Table(title=f"registration (anchored on {reg['anchor']})", title_justify="left")
@@ -310,18 +373,68 @@ def eval_run(
     seg = result.get("segmentation")
     if seg:
         mesh_rows = {m["object"]: m for m in result.get("meshes", {}).get("objects", [])}
+        cov_rows = {r["surface"]: r for r in result.get("coverage", {}).get("surfaces", [])}
         t = Table(title=f"objects: {seg['found']} of {seg['placed']} found ({seg['segments']} segments)",
                   title_justify="left")  # fmt: skip
-        for col in ("object", "class", "points", "segment", "recall", "purity", "p95 m", "chamfer m"):
+        for col in ("object", "class", "segment", "recall", "seen", "seen 5cm", "hidden 5cm", "p95 cm"):
             t.add_column(col, justify="left" if col in ("object", "class", "segment") else "right")
         for r in seg["objects"]:
-            m = mesh_rows.get(r["object"], {})
-            t.add_row(r["object"], r["class"], f"{r['points']:,}", r["segment"] or "[red]not found[/]",
-                      _fmt(r["recall"], ".2f"), _fmt(r["purity"], ".2f"), _fmt(m.get("p95_mesh_to_truth")),
-                      _fmt(m.get("chamfer_l1")))  # fmt: skip
+            m, c = mesh_rows.get(r["object"], {}), cov_rows.get(r["object"], {})
+            t.add_row(r["object"], r["class"], r["segment"] or "[red]not found[/]", _fmt(r["recall"], ".2f"),
+                      _pct(c.get("seen_share")), _pct(c.get("seen", {}).get("5cm")),
+                      _pct(c.get("hidden", {}).get("5cm")), _cm(m.get("p95_mesh_to_truth")))  # fmt: skip
         con.print(t)
-        con.print("p95: 95th-percentile distance from the object's mesh to its true mesh; chamfer: mean of the two mean "
-                  "distances, mesh to truth and truth to mesh (occluded sides count until completion fills them)")  # fmt: skip
-    for note in result.get("skipped", []):
-        con.print(f"[yellow]skipped[/] {note}")
-    con.print(f"Wrote [bold]{output / 'eval.json'}[/]")
+    cov = result.get("coverage")
+    if cov:
+        t = Table(title="coverage: true surface within 2 / 5 cm of the twin", title_justify="left")
+        for col in ("surface", "area m²", "seen", "seen", "hidden", "all", "twin p95 cm"):
+            t.add_column(col, justify="left" if col == "surface" else "right")
+
+        def row(name: str, g: dict, acc: dict | None = None) -> None:
+            if not g:
+                return
+            two = [f"{_pct(g[p]['2cm'])} / {_pct(g[p]['5cm'])}" for p in ("seen", "hidden", "all")]
+            t.add_row(name, f"{g['area_m2']:.1f}", _pct(g["seen_share"]), *two, _cm((acc or {}).get("p95_m")))
+
+        row("equipment", cov["equipment"], cov["accuracy"]["equipment"])
+        for c, g in cov["classes"].items():
+            row(f"  {c}", g)
+        for role, g in cov["structure"].items():
+            row("structure" if role == "all" else f"  {role}", g,
+                cov["accuracy"]["structure"] if role == "all" else None)  # fmt: skip
+        con.print(t)
+        mean = cov["equipment"].get("mean_over_objects", {})
+        f = cov["f_score"]
+        con.print(f"mean over objects, within 5 cm: seen {_pct(mean.get('seen', {}).get('5cm'))}, hidden "
+                  f"{_pct(mean.get('hidden', {}).get('5cm'))}. F-score 2 / 5 cm: equipment {_pct(f['equipment']['2cm'])} / "
+                  f"{_pct(f['equipment']['5cm'])}, structure {_pct(f['structure']['2cm'])} / {_pct(f['structure']['5cm'])}")  # fmt: skip
+        con.print("seen: share of the surface some station could return; hidden: the rest (what completion must "
+                  "supply); twin p95: 95th-percentile distance from the twin's meshes to the true surface")  # fmt: skip
+
+
+def _print_compare(con, a: dict, b: dict, name_a: Path, name_b: Path) -> None:
+    from rich.table import Table
+
+    ca, cb = a.get("coverage"), b.get("coverage")
+    if not ca or not cb:
+        con.print("[yellow]compare[/]: one of the runs has no coverage (no exported meshes)")
+        return
+    t = Table(title=f"within 5 cm: A = {name_a}, B = {name_b}", title_justify="left")
+    for col in ("surface", "seen A", "seen B", "hidden A", "hidden B", "all A", "all B", "Δ all"):
+        t.add_column(col, justify="left" if col == "surface" else "right")
+
+    def row(name: str, ga: dict, gb: dict) -> None:
+        va, vb = ga.get("all", {}).get("5cm"), gb.get("all", {}).get("5cm")
+        delta = "-" if va is None or vb is None else f"{100 * (va - vb):+.1f}"
+        t.add_row(name, _pct(ga.get("seen", {}).get("5cm")), _pct(gb.get("seen", {}).get("5cm")),
+                  _pct(ga.get("hidden", {}).get("5cm")), _pct(gb.get("hidden", {}).get("5cm")), _pct(va), _pct(vb),
+                  delta)  # fmt: skip
+
+    rows_b = {r["surface"]: r for r in cb["surfaces"]}
+    for r in ca["surfaces"]:
+        row(r["surface"], r, rows_b.get(r["surface"], {}))
+    row("equipment", ca["equipment"], cb["equipment"])
+    row("structure", ca["structure"].get("all", {}), cb["structure"].get("all", {}))
+    con.print(t)
+
+

@@ -313,7 +313,22 @@ def evaluate(output: str | Path, truth_path: str | Path, cache: str | Path | Non
                 meshes = {m.name: m for m in art.items}
                 result["meshes"] = _meshes(meshes, result["segmentation"], truth, root, to_run)
                 result["meshes"]["stage"] = s["tag"]
+                result["coverage"] = _coverage(list(art.items), truth, root, to_run)
+                result["coverage"]["stage"] = s["tag"]
                 break
         else:
             result.setdefault("skipped", []).append("meshes: export writes no collection of meshes")
     return result
+
+
+def _coverage(meshes: list, truth: dict, root: Path, to_run: np.ndarray) -> dict:
+    """`coverage.score` of the run's meshes against the truth's surfaces split seen / hidden."""
+    from dtpipe.coverage import TwinMesh, score
+    from dtpipe.synth.visibility import true_surfaces
+
+    surfaces, truth_meshes = true_surfaces(truth, root)
+    to_truth = np.linalg.inv(to_run)
+    twin = [TwinMesh(m.name, m.meta.get("kind", "object"), m.meta.get("role"),
+                     _apply(to_truth, _apply(m.pose, m.vertices)), np.asarray(m.faces))
+            for m in meshes]  # fmt: skip
+    return score(surfaces, twin, truth_meshes)

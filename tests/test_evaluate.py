@@ -126,3 +126,41 @@ def test_evaluate_reports_no_registration_without_a_register_stage(site, tmp_pat
     assert r.returncode == 0, r.stderr
     ev = evaluate(root / "noreg", root / "scans" / "truth.json", root / "cache")
     assert "registration" not in ev and "register" in ev["skipped"][0]
+
+
+MESHED = PIPELINE + """\
+  - type: mesh
+    depth: 7
+    normal_radius: 0.2
+  - type: export
+    inputs: [mesh, denoise]
+    formats: [glb]
+"""
+
+
+def test_coverage_splits_seen_and_hidden_surface_and_compare_shows_two_runs(site):
+    root, truth = site
+    (root / "meshed.yaml").write_text(MESHED.replace("output: out", "output: meshed"))
+    r = dtpipe(root, "run", "meshed.yaml")
+    assert r.returncode == 0, r.stderr
+    r = dtpipe(root, "run", "meshed.yaml", "--output", "sparse", "--set", "downsample.ratio=0.2")
+    assert r.returncode == 0, r.stderr
+    r = dtpipe(root, "eval", "run", "meshed", "--truth", "scans/truth.json", "--compare", "sparse")
+    assert r.returncode == 0, r.stderr
+    assert "hidden" in r.stdout and "sparse" in r.stdout
+    ev = json.loads((root / "meshed" / "eval.json").read_text())
+    cov = ev["coverage"]
+    rows = {s["surface"]: s for s in cov["surfaces"]}
+    assert set(rows) >= {o["id"] for o in truth["objects"]} | {"floor"}
+    for o in truth["objects"]:  # two stations see most of a cabinet, and miss some of it
+        row = rows[o["id"]]
+        assert 0.3 < row["seen_share"] < 1.0
+        assert row["seen"]["5cm"] > 0.6 and row["seen"]["5cm"] > row["hidden"]["5cm"]
+        assert row["seen"]["2cm"] <= row["seen"]["5cm"]
+    eq = cov["equipment"]
+    assert eq["area_m2"] == pytest.approx(sum(rows[o["id"]]["area_m2"] for o in truth["objects"]))
+    assert cov["accuracy"]["equipment"]["p95_m"] < 0.05 and cov["f_score"]["equipment"]["5cm"] > 0.5
+    sparse = json.loads((root / "sparse" / "eval.json").read_text())
+    assert ev["compared_with"]["coverage"] == json.loads(json.dumps(ev["compared_with"]["coverage"]))
+    assert ev["compared_with"]["output"] == "sparse"
+    assert sparse["coverage"]["equipment"]["all"]["2cm"] < eq["all"]["2cm"]  # fewer points, coarser meshes

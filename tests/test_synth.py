@@ -114,6 +114,21 @@ def test_workshop_kinds_cycle_and_meshes_are_placed():
     np.testing.assert_allclose(ext, [1.0, 0.8, 1.5], atol=1e-9)
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_near_wall_objects_stand_square_to_a_wall_within_the_gap(seed):
+    sc = make_workshop(seed, n_objects=5, kinds=["cabinet", "machine_tool", "tank"], near_wall=2)
+    (x0, y0, _), (x1, y1, _) = sc.bounds
+    walls = {o.id for o in sc.structure if o.cls == "wall"}
+    gaps = {"wall_xmin": lambda v: v[:, 0].min() - x0, "wall_xmax": lambda v: x1 - v[:, 0].max(),
+            "wall_ymin": lambda v: v[:, 1].min() - y0, "wall_ymax": lambda v: y1 - v[:, 1].max()}  # fmt: skip
+    near = [o for o in sc.objects if min(gaps[w](o.vertices) for w in walls) <= 0.7 + 1e-6]
+    assert len(near) >= 2
+    for o in near:
+        assert (
+            min(gaps[w](o.vertices) for w in walls) >= 0.3 - 0.05
+        )  # 3 degrees of yaw move a corner a little
+
+
 def test_workshop_says_what_did_not_fit():
     with pytest.raises(ValueError, match="could not place object .* bigger size, fewer objects"):
         make_workshop(0, n_objects=30, size=(5.0, 4.0))

@@ -54,6 +54,7 @@ class SceneSpec:
     objects : number of procedural objects (kinds cycle through `kinds`, or are random when empty)
     meshes : CAD meshes placed after the procedural objects (`library.load_meshes`)
     room : (x, y) interior in metres, or None to size the room from the equipment's footprints
+    near_wall : this many objects stand square to a wall, 0.3-0.7 m from it (`scene.make_workshop`)
     scanner : "tls" (`stations` scans with `tls`) or "mobile" (`lidar` walked at `speed` m/s;
         `frames` revolutions, None for one loop of the path)
     """
@@ -65,6 +66,7 @@ class SceneSpec:
     meshes: tuple[MeshFile, ...] = ()
     room: tuple[float, float] | None = None
     margin: float = 0.6
+    near_wall: int = 0
     tls: TLS = TLS()
     noise: Noise = field(default_factory=Noise)
     format: str = "pcd"
@@ -84,6 +86,8 @@ class SceneSpec:
             raise ValueError(f"need stations >= 1 and objects >= 0, got {self.stations}, {self.objects}")
         if self.objects + len(self.meshes) == 0:
             raise ValueError("a scene needs at least one object: set objects > 0 or give meshes")
+        if not 0 <= self.near_wall <= self.objects + len(self.meshes):
+            raise ValueError(f"near_wall must be 0..{self.objects + len(self.meshes)} (the objects), got {self.near_wall}")
 
 
 def _room_for(spec: SceneSpec, scene_try: int) -> tuple[float, float]:
@@ -111,7 +115,8 @@ def make_scene(spec: SceneSpec, tries: int = 8) -> tuple[Scene, np.ndarray]:
         size = _room_for(spec, i)
         try:
             scene = make_workshop(spec.seed, n_objects=spec.objects, size=size, kinds=spec.kinds or None,
-                                  meshes=[m.part for m in spec.meshes], margin=spec.margin)  # fmt: skip
+                                  meshes=[m.part for m in spec.meshes], margin=spec.margin,
+                                  near_wall=spec.near_wall)  # fmt: skip
             if spec.scanner == "mobile":
                 return scene, np.zeros((0, 4, 4))
             return scene, stations_for(scene, spec.stations, spec.seed)
@@ -228,7 +233,7 @@ def write_scene(out: str | Path, spec: SceneSpec, progress: Callable[[int, int],
         "spec": {
             "seed": spec.seed, "stations": spec.stations, "objects": spec.objects, "kinds": list(spec.kinds),
             "meshes": [m.path.name for m in spec.meshes], "room": list(spec.room) if spec.room else "auto",
-            "margin": spec.margin, "format": spec.format, "scanner": spec.scanner, "frames": spec.frames,
+            "margin": spec.margin, "near_wall": spec.near_wall, "format": spec.format, "scanner": spec.scanner, "frames": spec.frames,
         },
         "room": {"bounds": scene.bounds.tolist(), "structure": structure},
         "scanner": scanner,

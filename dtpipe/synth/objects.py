@@ -195,21 +195,34 @@ def complete_cloud(
 
     See the module docstring. Raises ValueError naming `name` if (almost) nothing is visible.
     """
+    return outer_surface(part, n_points, rng, name, viewpoints)[0].astype(np.float32)
+
+
+def outer_surface(
+    part: Part, n_points: int, rng: np.random.Generator, name: str = "part", viewpoints: int = VIEWPOINTS
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """`complete_cloud`'s samples with what scoring needs besides: points (n_points, 3) float64,
+    their triangles' unit normals (n_points, 3) (orientation arbitrary) and the outer surface's
+    area in m^2 (the whole area times the share of samples kept)."""
     return _complete(_Target(name, part), n_points, rng, viewpoints)
 
 
-def _complete(target: _Target, n: int, rng: np.random.Generator, viewpoints: int = VIEWPOINTS) -> np.ndarray:
+def _complete(
+    target: _Target, n: int, rng: np.random.Generator, viewpoints: int = VIEWPOINTS
+) -> tuple[np.ndarray, np.ndarray, float]:
     vps = target.viewpoints(viewpoints)
-    kept, have, drawn, frac = [], 0, 0, 0.5
+    kept, normals, have, drawn, frac = [], [], 0, 0, 0.5
     for _ in range(40):
         m = min(int(math.ceil((n - have) / max(frac, 0.01) * 1.15)) + 64, 250_000)
         p, t = target.sample(rng, m)
         vis = target.outer(p, t, vps)
         kept.append(p[vis])
+        normals.append(target.normal[t[vis]])
         have, drawn = have + int(vis.sum()), drawn + m
         frac = max(have / drawn, 1e-4)
         if have >= n:
-            return np.concatenate(kept)[:n].astype(np.float32)
+            area = float(target.cum_area[-1]) / 2 * have / drawn
+            return np.concatenate(kept)[:n], np.concatenate(normals)[:n], area
     raise ValueError(f"object {target.name!r}: only {have} of {drawn} surface samples are visible from outside "
                      f"(from {viewpoints} viewpoints at z >= 0); is the mesh below the floor or enclosed?")  # fmt: skip
 
@@ -508,7 +521,7 @@ def object_pairs(
     folder.mkdir(parents=True, exist_ok=True)
     complete = _complete(
         target, n_points, np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index, 0)))
-    )
+    )[0].astype(np.float32)
     _save(folder / "complete.npy", complete)
     width = max(2, len(str(views - 1)))
     entries = []

@@ -104,6 +104,8 @@ def make_workshop(
     meshes: Sequence[Part] = (),
     margin: float = 0.6,
     tries: int = 400,
+    near_wall: int = 0,
+    wall_gap: tuple[float, float] = (0.3, 0.7),
 ) -> Scene:
     """A random workshop, deterministic in `seed`.
 
@@ -115,6 +117,9 @@ def make_workshop(
     margin : minimum free gap in metres between any two footprints and between a footprint and
         the walls, so a scanner can see between them
     tries : random (yaw, position) attempts per object before giving up
+    near_wall : this many objects, chosen by the seed, stand square to a wall (chosen by the seed
+        among the scene's walls) with a gap of `wall_gap` (min, max) metres between footprint and
+        wall, as cabinets and machines along a workshop's walls do; they are placed first
 
     Objects get a random yaw and position on the floor; their oriented xy footprints never come
     closer than `margin`. Raises ValueError naming the object that did not fit.
@@ -136,18 +141,32 @@ def make_workshop(
     parts = [KINDS[k](rng) for k in names] + [_normalised(m) for m in meshes]
     halves = [(p.vertices.max(0) - p.vertices.min(0))[:2] / 2 for p in parts]
 
+    if not 0 <= near_wall <= len(parts) or not 0 <= wall_gap[0] <= wall_gap[1]:
+        raise ValueError(f"need 0 <= near_wall <= {len(parts)} objects and 0 <= wall_gap[0] <= wall_gap[1]; "
+                         f"got {near_wall}, {wall_gap}")  # fmt: skip
+    walls = [o.id for o in structure if o.cls == "wall"]
+    against: dict[int, str] = {}
+    if near_wall:  # drawn only when asked, so scenes without it stay as they were
+        for i in rng.choice(len(parts), near_wall, replace=False):
+            against[int(i)] = walls[int(rng.integers(len(walls)))]
+    order = sorted(range(len(parts)), key=lambda j: (j not in against, -np.prod(halves[j])))  # biggest first
+
     placed: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # expanded footprints
     poses: dict[int, np.ndarray] = {}
-    for i in sorted(range(len(parts)), key=lambda j: -np.prod(halves[j])):  # biggest first
+    for i in order:
         h = halves[i] + margin / 2
         for _ in range(tries):
-            yaw = rng.uniform(0, 2 * np.pi)
+            if i in against:
+                yaw, c = _by_wall(rng, against[i], halves[i], sx, sy, margin, wall_gap)
+            else:
+                yaw = rng.uniform(0, 2 * np.pi)
             r = pose(yaw)[:2, :2]
             ext = np.abs(r) @ h  # world-axis half extents of the expanded footprint
             room = np.array([sx / 2, sy / 2]) - margin / 2 - ext  # centre may range over +-room
             if np.any(room < 0):
                 continue
-            c = rng.uniform(-room, room)
+            if i not in against:
+                c = rng.uniform(-room, room)
             if not any(_overlaps(c, r, h, *p) for p in placed):
                 placed.append((c, r, h))
                 poses[i] = pose(yaw, t=(c[0], c[1], 0.0))
@@ -168,6 +187,21 @@ def make_workshop(
                                    p.faces.copy(), poses[i], float(rng.uniform(0.2, 0.9))))  # fmt: skip
     bounds = np.array([[-sx / 2, -sy / 2, 0.0], [sx / 2, sy / 2, height]])
     return Scene(tuple(objects), structure, bounds)
+
+
+def _by_wall(rng, wall: str, half: np.ndarray, sx: float, sy: float, margin: float, gap: tuple[float, float]):
+    """A yaw (a right angle, +-3 degrees) and an xy centre that put a footprint of half extents
+    `half` (2,) `gap` metres (drawn) from the inner face of `wall` ("wall_xmin", ...)."""
+    yaw = rng.integers(4) * np.pi / 2 + np.radians(rng.uniform(-3, 3))
+    ext = np.abs(pose(yaw)[:2, :2]) @ half
+    axis = 0 if wall in ("wall_xmin", "wall_xmax") else 1
+    sign = -1.0 if wall.endswith("min") else 1.0
+    c = np.empty(2)
+    c[axis] = sign * ((sx, sy)[axis] / 2 - rng.uniform(*gap) - ext[axis])
+    other = 1 - axis
+    span = (sx, sy)[other] / 2 - margin / 2 - ext[other] - margin / 2
+    c[other] = rng.uniform(-max(span, 0.0), max(span, 0.0))
+    return yaw, c
 
 
 def _rect_distance(p: np.ndarray, c: np.ndarray, r: np.ndarray, h: np.ndarray) -> np.ndarray:

@@ -1,0 +1,126 @@
+"""How complete the shipped pipeline's twins are, measured by hand (`python benchmarks/twin.py`); not a test.
+
+Three synthetic workshops (`dtpipe synth scene`, seeds 1-3), each with three procedural machines,
+three CAD meshes of ../shared/data/meshes (together every mesh the shipped model holds out from
+training, and others) and one object 0.3-0.7 m from a wall, four TLS stations at 0.3 degrees in
+E57. Each is run through `pipelines/workshop.yaml` as shipped and without its `complete` stage,
+and scored by `dtpipe eval run --compare`: per object the share of its seen and its hidden
+surface within 5 cm of the twin, and over the scene the equipment surface within 5 cm, structure
+(floor and walls) within 5 cm, the twin's 95th-percentile distance to the truth and the objects
+found as their own segment.
+
+Options: --seeds 1 2 3, --meshes DIR, --keep DIR (keep the scenes and runs there), --json FILE.
+Prints Markdown tables (docs/completion.md, the issue's closing note).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+# Per seed: the CAD meshes placed. The shipped model holds out kuka_kr6r900sixx, ur10e,
+# ifra_conveyor, aws_desk_c and gz_cabinet (docs/model-card.md); every one of them is here.
+SCENES = {
+    1: ["kuka_kr6r900sixx", "aws_shelf_d", "gz_control_console"],
+    2: ["ur10e", "ifra_conveyor", "ariac_parts_bin"],
+    3: ["aws_desk_c", "gz_cabinet", "fanuc_m20ia"],
+}
+
+
+def dtpipe(*args: str, cwd: Path, env: dict) -> float:
+    t = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "dtpipe", *args], cwd=cwd, env=env, capture_output=True, text=True)
+    if r.returncode != 0:
+        sys.exit(f"dtpipe {' '.join(args)} failed ({r.returncode}):\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}")
+    return time.perf_counter() - t
+
+
+def without_complete(pipeline: Path, out: Path) -> Path:
+    """The pipeline with its `complete` stage taken out (the next stage reads what complete read)."""
+    doc = yaml.safe_load(pipeline.read_text())
+    stages = doc["stages"]
+    i = next(k for k, s in enumerate(stages) if s["type"] == "complete")
+    stages.pop(i)
+    doc["name"] = f"{doc['name']}-without-complete"
+    out.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return out
+
+
+def pct(v) -> str:
+    return "-" if v is None else f"{100 * v:.1f}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=sorted(SCENES))
+    ap.add_argument("--meshes", type=Path, default=REPO.parent / "shared" / "data" / "meshes")
+    ap.add_argument("--pipeline", type=Path, default=REPO / "pipelines" / "workshop.yaml")
+    ap.add_argument("--keep", type=Path, default=None)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    if not args.meshes.is_dir():
+        sys.exit(f"no CAD meshes at {args.meshes} (pass --meshes DIR)")
+    work = args.keep or Path(tempfile.mkdtemp(prefix="dtpipe-twin-"))
+    work.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "DTPIPE_CACHE": str(work / "cache")}
+    plain = without_complete(args.pipeline, work / "without-complete.yaml")
+    results = {}
+    for seed in args.seeds:
+        site = work / f"site_{seed}"
+        only = [a for m in SCENES.get(seed, SCENES[1]) for a in ("--only", m)]
+        if not (site / "truth.json").exists():
+            dtpipe("synth", "scene", str(site), "--seed", str(seed), "--stations", "4", "--objects", "3",
+                   "--meshes", str(args.meshes), *only, "--near-wall", "1", "--resolution", "0.3",
+                   "--format", "e57", cwd=work, env=env)  # fmt: skip
+        t = {}
+        for name, pipe in (("shipped", args.pipeline), ("without", plain)):
+            t[name] = dtpipe("run", str(pipe), "--input", str(site / "*.e57"), "--output", str(site / name),
+                             cwd=work, env=env)  # fmt: skip
+        dtpipe("eval", "run", str(site / "shipped"), "--truth", str(site / "truth.json"),
+               "--compare", str(site / "without"), cwd=work, env=env)  # fmt: skip
+        results[seed] = {
+            "seconds": t,
+            "shipped": json.loads((site / "shipped" / "eval.json").read_text()),
+            "without": json.loads((site / "without" / "eval.json").read_text()),
+        }
+        print(f"seed {seed}: {t['shipped']:.0f} s shipped, {t['without']:.0f} s without complete", file=sys.stderr)
+
+    print("| seed | object | class | seen share | seen 5 cm | hidden 5 cm | hidden 5 cm without complete | found |")
+    print("|---:|---|---|---:|---:|---:|---:|---|")
+    for seed, r in results.items():
+        a = {s["surface"]: s for s in r["shipped"]["coverage"]["surfaces"] if s["kind"] == "object"}
+        b = {s["surface"]: s for s in r["without"]["coverage"]["surfaces"]}
+        found = {o["object"]: o["found"] for o in r["shipped"]["segmentation"]["objects"]}
+        for k, s in a.items():
+            print(f"| {seed} | {k} | {s['class']} | {pct(s['seen_share'])} | {pct(s['seen']['5cm'])} | "
+                  f"{pct(s['hidden']['5cm'])} | {pct(b[k]['hidden']['5cm'])} | {'yes' if found.get(k) else '**no**'} |")  # fmt: skip
+    print()
+    print("| seed | equipment 5 cm | seen 5 cm | hidden 5 cm (mean over objects) | without complete | "
+          "floor 5 cm | walls 5 cm | twin p95 cm | found | s |")  # fmt: skip
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for seed, r in results.items():
+        c, w = r["shipped"]["coverage"], r["without"]["coverage"]
+        eq, st = c["equipment"], c["structure"]
+        seg = r["shipped"]["segmentation"]
+        print(f"| {seed} | {pct(eq['all']['5cm'])} | {pct(eq['seen']['5cm'])} | "
+              f"{pct(eq['mean_over_objects']['hidden']['5cm'])} | {pct(w['equipment']['mean_over_objects']['hidden']['5cm'])} | "
+              f"{pct(st.get('floor', {}).get('all', {}).get('5cm'))} | {pct(st.get('wall', {}).get('all', {}).get('5cm'))} | "
+              f"{100 * c['accuracy']['all']['p95_m']:.1f} | {seg['found']}/{seg['placed']} | {r['seconds']['shipped']:.0f} |")  # fmt: skip
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1) + "\n")
+    if args.keep is None:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
