@@ -13,8 +13,9 @@ stages:
   - type: downsample        # random sampling, as in the paper
     ratio: 0.7
     seed: 0
-  - type: denoise           # radius outlier removal, as in the paper
+  - type: denoise           # radius outlier removal, as in the paper; the radius grows with range
     radius: 0.12
+    radius_per_m: 0.03      # about 3x the point spacing of the 0.6 degree scans thinned to 70 %
     min_neighbors: 4
   - type: segment           # floor and walls (RANSAC), machines (DBSCAN)
     cluster_eps: 0.25

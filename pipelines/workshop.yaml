@@ -13,12 +13,13 @@ stages:
   - type: register           # file poses when every scan has one, else FPFH + RANSAC + ICP + pose graph
   - type: downsample         # random sampling, as in the paper
     ratio: 0.5
-  - type: denoise            # radius outlier removal, as in the paper
+  - type: denoise            # radius outlier removal, as in the paper; the radius grows with range
     radius: 0.05
+    radius_per_m: 0.015      # about 3x the point spacing of a 0.3 degree scan thinned by half
     min_neighbors: 6
-  - type: segment            # floor and walls by RANSAC, machines by DBSCAN
+  - type: segment            # floor and walls by RANSAC (to their full extent), machines by DBSCAN
   - type: complete           # FMPNet fills each machine's occluded sides; floor and walls pass through
-  - type: mesh               # runs once per machine and per structure plane
+  - type: mesh               # once per machine (Poisson) and per floor or wall (flat)
     depth: 8
   - type: decimate
     target_reduction: 0.8

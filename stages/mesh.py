@@ -7,6 +7,10 @@ points), otherwise made consistent over a `orient_neighbors`-nearest-neighbour g
 clouds). Poisson (Kazhdan and Hoppe 2013) at octree `depth` closes every surface, so two trims follow:
 vertices whose Poisson density is in the lowest `density_trim` quantile go (the "bubbles" spanning
 holes), then vertices farther than `max_distance` from every input point.
+
+A floor, wall or ceiling whose extent `segment` found (meta "extent", `fill_structure`) is meshed
+flat instead, to that extent (`_planes.plane_mesh`): its blind spots and shadows filled, its
+openings kept, meeting its neighbours along their junction.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig
 from dtpipe.stages import _o3d
 
-VERSION = 3
+VERSION = 4
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = Mesh
 
@@ -47,6 +51,10 @@ class Config(StageConfig):
         description="Drop vertices farther than this from the data, metres (default: 3 point spacings, at least 1.5 octree cells).",
     )
     min_points: int = Field(100, ge=4, description="Fail on clouds with fewer points than this.")
+    flat_structure: bool = Field(
+        True,
+        description="Mesh a floor, wall or ceiling whose extent segment found as a flat mesh to that extent (else by Poisson).",
+    )
     threads: int = Field(
         1,
         ge=-1,
@@ -69,9 +77,32 @@ def orient_to_sensors(
     return out
 
 
+def _flat(cloud: PointCloud) -> Mesh:
+    """The mesh of a structure plane whose extent `segment` found: flat, to that extent."""
+    from dtpipe.stages import _planes
+
+    ext = cloud.meta["extent"]
+    v, f = _planes.plane_mesh(ext)
+    if not len(f):
+        raise BadInput(cloud.name, "the structure plane's extent is empty", fix="set segment.fill_structure: false")
+    # the mesh is in the world frame (segment worked there); bring it into the cloud's
+    inv = np.linalg.inv(cloud.pose)
+    v = v @ inv[:3, :3].T + inv[:3, 3]
+    from dtpipe.stages.decimate import vertex_normals
+
+    meta = {k: x for k, x in cloud.meta.items() if k != "extent"}
+    meta["extent"] = {k: ext[k] for k in ("filled_m2", "observed_m2", "openings")}
+    log.info("%s: flat mesh of %d triangles over %.1f m2 (%.1f m2 observed)", cloud.name, len(f), ext["filled_m2"],
+             ext["observed_m2"])  # fmt: skip
+    return Mesh(vertices=v, faces=f, vertex_normals=vertex_normals(v, f), pose=cloud.pose, origin=cloud.origin,
+                name=cloud.name, meta=meta)  # fmt: skip
+
+
 def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
     (cloud,) = inputs
     o3d = _o3d.o3d()
+    if cloud.meta.get("kind") == "structure" and "extent" in cloud.meta and config.flat_structure:
+        return _flat(cloud)
     if len(cloud) < config.min_points:
         raise BadInput(
             cloud.name,

@@ -28,8 +28,9 @@ from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig
 from dtpipe.stages import _o3d
 from dtpipe.stages._grid import voxel_index
+from dtpipe.stages._planes import convex_hull
 
-VERSION = 2
+VERSION = 3
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = Collection[PointCloud]
 
@@ -75,6 +76,13 @@ class Config(StageConfig):
     keep_structure: bool = Field(
         True, description="Also output the structure planes (to mesh floor and walls)."
     )
+    fill_structure: bool = Field(
+        True,
+        description="Give each structure plane its full extent (blind spots and shadows filled, openings seen through kept) for mesh to build flat.",
+    )
+    structure_cell: float = Field(
+        0.05, gt=0, description="Cell of the raster a structure plane's extent is found on, metres."
+    )
     seed: int = Field(0, ge=0, description="Seed of the RANSAC plane search.")
 
 
@@ -90,7 +98,7 @@ def upright_box(points: np.ndarray, trim: float = 0.0) -> dict:
         with contextlib.suppress(RuntimeError):
             hull3 = _o3d.cloud(points).compute_convex_hull()[0]
             xy = np.asarray(hull3.vertices)[:, :2]
-    hull = _convex_hull(xy)
+    hull = convex_hull(xy)
     best = None
     edges = np.roll(hull, -1, axis=0) - hull
     for angle in (
@@ -118,27 +126,6 @@ def upright_box(points: np.ndarray, trim: float = 0.0) -> dict:
         "size": [float(size[0]), float(size[1]), z1 - z0],
         "yaw_deg": float((yaw + 90.0) % 180.0 - 90.0),
     }
-
-
-def _convex_hull(p: np.ndarray) -> np.ndarray:
-    """Convex hull vertices (h, 2), counter-clockwise, of points (n, 2) (Andrew's monotone chain)."""
-    p = np.unique(p, axis=0)
-    if len(p) < 3:
-        return p
-
-    def half(points: list) -> list:
-        out: list = []
-        for x, y in points:
-            while len(out) >= 2:
-                (ax, ay), (bx, by) = out[-2], out[-1]
-                if (bx - ax) * (y - ay) - (by - ay) * (x - ax) > 0:
-                    break
-                out.pop()
-            out.append((x, y))
-        return out[:-1]
-
-    pts = p.tolist()
-    return np.array(half(pts) + half(pts[::-1]))
 
 
 def _structure_role(
@@ -169,6 +156,40 @@ def _structure_role(
         span = np.ptp(pts @ horiz)
         return "wall" if span >= config.min_wall_span else None
     return None
+
+
+def _room_planes(structure: list, grid: np.ndarray, pts: np.ndarray, inverse: np.ndarray) -> list[np.ndarray]:
+    """Each structure plane refitted by least squares to all its points, its normal towards the room
+    (the side most of the scene's voxels are on)."""
+    from dtpipe.stages import _planes
+
+    out = []
+    for _, near, plane in structure:
+        side = grid @ plane[:3] + plane[3]
+        inward = plane[:3] if (side > 0).mean() >= 0.5 else -plane[:3]
+        out.append(_planes.fit(pts[np.flatnonzero(near[inverse])], inward))
+    return out
+
+
+def _extent(k: int, planes: list, structure: list, inliers: np.ndarray, grid: np.ndarray, first: np.ndarray,
+            cloud: PointCloud, config: Config) -> dict:  # fmt: skip
+    """`_planes.extent` of structure plane k: bounded by the others, holes seen through kept open."""
+    from dtpipe.stages import _planes
+
+    plane = planes[k]
+    out = (grid @ plane[:3] + plane[3]) < -2 * config.plane_distance
+    if len(cloud.sensors) and (cloud.sensor_index is not None or len(cloud.sensors) == 1):
+        index = np.zeros(len(cloud), int) if cloud.sensor_index is None else np.asarray(cloud.sensor_index)
+        origins = (cloud.sensors[:, :3, 3] @ cloud.pose[:3, :3].T) + cloud.pose[:3, 3]
+        beyond, sensors = grid[out], origins[index[first[out]]]
+    else:  # no scanner positions: every enclosed hole is filled
+        beyond, sensors = np.zeros((0, 3)), np.zeros((0, 3))
+    others = [q for j, q in enumerate(planes) if j != k]
+    touching = grid[np.any([near for j, (_, near, _) in enumerate(structure) if j != k], axis=0)] if others else None
+    ext = _planes.extent(inliers, plane, others, beyond, sensors, config.structure_cell, touching)
+    log.info("%s: observed %.1f m2, filled to %.1f m2 (%d opening(s) seen through kept)", structure[k][0],
+             ext["observed_m2"], ext["filled_m2"], ext["openings"])  # fmt: skip
+    return ext
 
 
 def _join_near(clusters: list[np.ndarray], pts: np.ndarray, gap: float) -> list[np.ndarray]:
@@ -249,11 +270,14 @@ def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
             cloud.select(members).replace(name=f"object_{i:02d}", meta={"kind": "object", "bbox": box})
         )
     in_structure = 0
-    for name, near, plane in structure:
+    planes = _room_planes(structure, grid, pts, inverse)
+    for k, (name, near, _) in enumerate(structure):
         members = np.flatnonzero(near[inverse])
         in_structure += len(members)
         if config.keep_structure:
-            meta = {"kind": "structure", "role": name.split("_")[0], "plane": plane.tolist()}
+            meta = {"kind": "structure", "role": name.split("_")[0], "plane": planes[k].tolist()}
+            if config.fill_structure:
+                meta["extent"] = _extent(k, planes, structure, pts[members], grid, first, cloud, config)
             items.append(cloud.select(members).replace(name=name, meta=meta))
     dropped = len(pts) - in_structure - sum(len(c) for c in kept)
     log.info(
