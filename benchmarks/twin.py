@@ -39,7 +39,9 @@ SCENES = {
 
 def dtpipe(*args: str, cwd: Path, env: dict) -> float:
     t = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "dtpipe", *args], cwd=cwd, env=env, capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "dtpipe", *args], cwd=cwd, env=env, capture_output=True, text=True
+    )
     if r.returncode != 0:
         sys.exit(f"dtpipe {' '.join(args)} failed ({r.returncode}):\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}")
     return time.perf_counter() - t
@@ -93,9 +95,14 @@ def main() -> None:
             "shipped": json.loads((site / "shipped" / "eval.json").read_text()),
             "without": json.loads((site / "without" / "eval.json").read_text()),
         }
-        print(f"seed {seed}: {t['shipped']:.0f} s shipped, {t['without']:.0f} s without complete", file=sys.stderr)
+        print(
+            f"seed {seed}: {t['shipped']:.0f} s shipped, {t['without']:.0f} s without complete",
+            file=sys.stderr,
+        )
 
-    print("| seed | object | class | seen share | seen 5 cm | hidden 5 cm | hidden 5 cm without complete | found |")
+    print(
+        "| seed | object | class | seen share | seen 5 cm | hidden 5 cm | hidden 5 cm without complete | found |"
+    )
     print("|---:|---|---|---:|---:|---:|---:|---|")
     for seed, r in results.items():
         a = {s["surface"]: s for s in r["shipped"]["coverage"]["surfaces"] if s["kind"] == "object"}
@@ -105,17 +112,23 @@ def main() -> None:
             print(f"| {seed} | {k} | {s['class']} | {pct(s['seen_share'])} | {pct(s['seen']['5cm'])} | "
                   f"{pct(s['hidden']['5cm'])} | {pct(b[k]['hidden']['5cm'])} | {'yes' if found.get(k) else '**no**'} |")  # fmt: skip
     print()
-    print("| seed | equipment 5 cm | seen 5 cm | hidden 5 cm (mean over objects) | without complete | "
-          "floor 5 cm | walls 5 cm | twin p95 cm | found | s |")  # fmt: skip
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| seed | equipment 5 cm | seen 5 cm | hidden 5 cm, mean over objects | floor 5 cm | walls 5 cm | "
+          "equipment p95 cm | found | complete s |")  # fmt: skip
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for seed, r in results.items():
         c, w = r["shipped"]["coverage"], r["without"]["coverage"]
         eq, st = c["equipment"], c["structure"]
         seg = r["shipped"]["segmentation"]
-        print(f"| {seed} | {pct(eq['all']['5cm'])} | {pct(eq['seen']['5cm'])} | "
-              f"{pct(eq['mean_over_objects']['hidden']['5cm'])} | {pct(w['equipment']['mean_over_objects']['hidden']['5cm'])} | "
+        summary = json.loads((work / f"site_{seed}" / "shipped" / "summary.json").read_text())
+        took = next(
+            s["compute_seconds"] for s in summary["stages"] if s["type"] == "complete"
+        )  # cached: when it ran
+        print(f"| {seed} | {pct(eq['all']['5cm'])} ({pct(w['equipment']['all']['5cm'])}) | {pct(eq['seen']['5cm'])} | "
+              f"{pct(eq['mean_over_objects']['hidden']['5cm'])} ({pct(w['equipment']['mean_over_objects']['hidden']['5cm'])}) | "
               f"{pct(st.get('floor', {}).get('all', {}).get('5cm'))} | {pct(st.get('wall', {}).get('all', {}).get('5cm'))} | "
-              f"{100 * c['accuracy']['all']['p95_m']:.1f} | {seg['found']}/{seg['placed']} | {r['seconds']['shipped']:.0f} |")  # fmt: skip
+              f"{100 * c['accuracy']['equipment']['p95_m']:.1f} ({100 * w['accuracy']['equipment']['p95_m']:.1f}) | "
+              f"{seg['found']}/{seg['placed']} | {took:.1f} |")  # fmt: skip
+    print("\n(in brackets: the same pipeline without `complete`)")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1) + "\n")
     if args.keep is None:

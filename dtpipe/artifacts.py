@@ -251,15 +251,18 @@ class Mesh(Artifact):
 @dataclass(frozen=True, eq=False)
 class Collection(Artifact, Generic[T]):
     """An ordered list of same-kind artefacts with unique names: the scans of a site, the objects of a
-    segmented scene. A stage that takes one item runs once per item when given a collection."""
+    segmented scene. A stage that takes one item runs once per item when given a collection.
+    meta : JSON about the whole (e.g. what segmentation dropped, and why)."""
 
     kind: ClassVar[str] = "Collection"
 
     items: tuple[T, ...]
     item_kind: str
+    meta: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "items", tuple(self.items))
+        object.__setattr__(self, "meta", _json_meta(self.meta, "Collection"))
         if self.item_kind not in KINDS or self.item_kind == "Collection":
             raise ValueError(
                 f"Collection.item_kind: expected one of {sorted(set(KINDS) - {'Collection'})}, got {self.item_kind!r}"
@@ -273,8 +276,8 @@ class Collection(Artifact, Generic[T]):
             raise ValueError(f"Collection: item names must be unique, got duplicates {dup}")
 
     @classmethod
-    def of(cls, items: Sequence[T], item_type: type[T]) -> Collection[T]:
-        return cls(items=tuple(items), item_kind=item_type.kind)
+    def of(cls, items: Sequence[T], item_type: type[T], meta: Mapping[str, Any] | None = None) -> Collection[T]:
+        return cls(items=tuple(items), item_kind=item_type.kind, meta=dict(meta or {}))
 
     def __len__(self) -> int:
         return len(self.items)
@@ -293,7 +296,8 @@ class Collection(Artifact, Generic[T]):
             b, m = item.dump()
             blobs.update({f"{i}/{k}": v for k, v in b.items()})
             metas.append(m)
-        return blobs, {"item_kind": self.item_kind, "items": metas}
+        out = {"item_kind": self.item_kind, "items": metas}
+        return blobs, (out | {"meta": dict(self.meta)}) if self.meta else out
 
     @classmethod
     def load(cls, blobs: Mapping[str, Blob], meta: Mapping[str, Any]) -> Collection:
@@ -303,7 +307,7 @@ class Collection(Artifact, Generic[T]):
             i, _, name = k.partition("/")
             per_item[int(i)][name] = v
         items = tuple(item_cls.load(b, m) for b, m in zip(per_item, meta["items"], strict=True))
-        return cls(items=items, item_kind=meta["item_kind"])
+        return cls(items=items, item_kind=meta["item_kind"], meta=meta.get("meta", {}))
 
     def counts(self) -> dict[str, int]:
         total: dict[str, int] = {"items": len(self.items)}

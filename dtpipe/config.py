@@ -30,7 +30,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from dtpipe import registry
-from dtpipe.artifacts import ArtifactType, Collection, Files, connection, type_name
+from dtpipe.artifacts import ArtifactType, Collection, Files, connection, is_collection, type_name
 from dtpipe.errors import ConfigError
 from dtpipe.stage import Stage, StageConfig
 
@@ -491,7 +491,6 @@ def _wire(entries: list[Any], src: _Source) -> tuple[Node, ...]:
                     )
                 config = config.model_copy(update={name: resolved})
         ups = _inputs_of(entry, i, nodes, stage, src, where)
-        links, ports = [], []
         for up in ups:
             if up not in by_tag:
                 later = [e.get("tag", e.get("type")) for e in entries[i:] if isinstance(e, dict)]
@@ -501,20 +500,20 @@ def _wire(entries: list[Any], src: _Source) -> tuple[Node, ...]:
                 else:
                     why, hint = "is not a tag of an earlier stage", did_you_mean(up, by_tag) or earlier
                 raise src.error(f"input '{up}' {why}{hint}", path + ("inputs",), where)
+        # Each input feeds the first free port that takes its type, collections first (so `inputs:
+        # [decimate, denoise]` and `inputs: [denoise, decimate]` wire the same way, and a collection
+        # mapped over is the stage's main input). A stage runs once per item of at most one
+        # Collection input, and never when it writes files (each item's run would write the same names).
+        links: list = [None] * len(ups)
+        ports: list = [None] * len(ups)
+        sink = stage.gives is Files
+        for k in sorted(range(len(ups)), key=lambda k: not is_collection(by_tag[ups[k]].gives)):
+            up = ups[k]
             given = by_tag[up].gives
-            # Each input feeds the first free port that takes its type (so `inputs: [decimate, denoise]`
-            # and `inputs: [denoise, decimate]` wire the same way).
-            # A stage runs once per item of a Collection only when that is its one input, and never
-            # when it writes files (each item's run would write the same names).
             free = [j for j in range(len(stage.takes)) if j not in ports]
             fits = [(j, connection(stage.takes[j].type, given)) for j in free]
-            sink = stage.gives is Files
             j, link = next(
-                (
-                    (j, lk)
-                    for j, lk in fits
-                    if lk is not None and not (lk == "map" and (len(ups) > 1 or sink))
-                ),
+                ((j, lk) for j, lk in fits if lk is not None and not (lk == "map" and ("map" in links or sink))),
                 (None, None),
             )
             if j is None:
@@ -522,16 +521,15 @@ def _wire(entries: list[Any], src: _Source) -> tuple[Node, ...]:
                 extra = ""
                 if mapped:
                     extra = (" (a stage that writes files takes it whole, not once per item; merge the items first, "
-                             "e.g. with register)" if sink else " (a stage runs once per item only when it has a "
-                             "single input)")  # fmt: skip
+                             "e.g. with register)" if sink else " (a stage runs once per item of one input only)")  # fmt: skip
                 takes = " or ".join(
-                    f"port '{stage.takes[k].name}' takes {type_name(stage.takes[k].type)}" for k in free
+                    f"port '{stage.takes[m].name}' takes {type_name(stage.takes[m].type)}" for m in free
                 )
                 raise src.error(
                     f"input '{up}' gives {type_name(given)}, but {takes}{extra}", path + ("inputs",), where
                 )
-            links.append(link)
-            ports.append(j)
+            links[k] = link
+            ports[k] = j
         for j, port in enumerate(stage.takes):
             if not stage.is_source and not port.optional and j not in ports:
                 raise src.error(

@@ -518,7 +518,7 @@ class _Run:
             out = stage.run(inputs, node.config)
             _check_output(node, out, stage.gives)
             return out
-        port = node.ports[node.links.index("map")]  # a mapped node has one input, on any port
+        port = node.ports[node.links.index("map")]  # the one input mapped over, on any port; the others whole
         items = inputs[port]
         assert isinstance(items, Collection)
         outs = []

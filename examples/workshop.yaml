@@ -20,7 +20,8 @@ stages:
   - type: segment           # floor and walls (RANSAC), machines (DBSCAN)
     cluster_eps: 0.25
     min_object_points: 100
-  - type: complete          # FMPNet (the shipped model) fills each machine's occluded sides
+  - type: complete          # FMPNet (the shipped model) or a shape prior fills each machine's unseen sides
+    inputs: [segment, denoise]   # each object, and the whole cloud: what occludes it
   - type: mesh              # once per machine and per floor or wall
     depth: 8
     normal_radius: 0.15

@@ -18,7 +18,8 @@ stages:
     radius_per_m: 0.015      # about 3x the point spacing of a 0.3 degree scan thinned by half
     min_neighbors: 6
   - type: segment            # floor and walls by RANSAC (to their full extent), machines by DBSCAN
-  - type: complete           # FMPNet fills each machine's occluded sides; floor and walls pass through
+  - type: complete           # each machine's unseen sides: FMPNet or a shape prior, as its own scan vouches
+    inputs: [segment, denoise]   # each object, and the whole cloud: what occludes it
   - type: mesh               # once per machine (Poisson) and per floor or wall (flat)
     depth: 8
   - type: decimate

@@ -1,39 +1,66 @@
-"""Complete each segmented object with FMPNet: fill what the scanners could not see.
+"""Complete each segmented object: fill what the scanners could not see, with whichever completion
+the object's own scan vouches for.
 
 Runs once per object of a segmented collection (items whose meta `kind` is "structure", floor and
-walls, pass through unchanged). The object's points are resampled to the model's input size
-(seeded), turned about Z so that the minimum-area rectangle of their footprint is axis-aligned
-(the model learns on axis-aligned objects, `data.Augment`), normalised to their bounding box,
-completed, and mapped back; observed points are all
-kept, and the predicted points farther than `fill_distance` from every observed point are added
-(so completion only fills what is missing), unless `free_space` finds that a scanner which saw the
-object would have seen them too (`_hidden`). Added points copy the intensity and colour of their
-nearest observed point, and are counted in meta["completion"]. The output carries oriented normals
-for the mesh stage: observed points' face the scanner that saw them, added points' face away from
-the object's bounding-box centre (no scanner saw them). The model's weights file enters
-the cache key by its SHA-256.
+walls, pass through unchanged), with the whole cleaned cloud on the optional `scene` port. The
+candidates (`candidates`) each infer the object's whole surface from its observed points:
 
-`adapt_steps` > 0 first fine-tunes a copy of the model for that many self-supervised steps on the
-object's own partial scan (test-time adaptation), with augmented copies as the batch.
+- `fmpnet`: the FMPNet model (`model`, the shipped one by default), `passes` times on seeded
+  resamplings of the object turned by successive right angles (the model learns on axis-aligned
+  objects, so each pass first aligns the footprint's minimum-area rectangle with the axes,
+  `data.object_frame`); what at least a third of the other passes agree on is kept, moved to the
+  mean of its neighbours and thinned to the observed point spacing (`_consensus`);
+- `fmpnet_adapted`: the same after `adapt_steps` self-supervised steps on the object's own scan
+  (test-time adaptation; slow on a CPU);
+- `box`, `cylinder`, `mirror`: the shape priors of `_priors` (upright box, vertical cylinder,
+  reflections across the footprint's mid-planes).
+
+The **self-check** (`select: auto`) picks among them from the scan alone. It hides `trials`
+patches of the observed points (the top first, as scanners miss a machine's top; `_patches`), lets
+each candidate complete what is left, and scores *recall* (the share of what hiding took away
+that comes back within `tolerance`) and *precision* (of what the candidate adds around the patch
+where the whole scan saw, the share on the scan). *Plausibility* is the share of the candidate's
+completion of the whole scan that no scanner saw through. The score is the F1 of recall and
+precision x plausibility; the best candidate passing `min_score`, `min_precision` and
+`min_plausible` completes the object, else it is left as scanned ("none"; the cloud goes on
+unchanged, so its mesh is the one without completion). The choice and every score are in
+meta["completion"] (and so in the USD's customData).
+
+The winner's points farther than `fill_distance` from every observed point are added (so
+completion only fills what is missing), unless `free_space` finds that a scanner which saw the
+object would have seen them (`_Views`: in front of the nearest return around its ray, of the
+whole scene when the stage has it, so other objects occlude too; a surface the ray would meet
+above `GRAZING` degrees is not ruled out, as it returns nothing). Added points copy the intensity
+and colour of their nearest observed point. The output carries oriented normals for the mesh
+stage: observed points' face the scanner that saw them, added points' face away from the object's
+bounding-box centre. The model's weights file enters the cache key by its SHA-256.
 """
 
 from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from dtpipe.artifacts import PointCloud
 from dtpipe.errors import BadInput
 from dtpipe.stage import AssetPath, In, StageConfig
 
-VERSION = 3
-TAKES = (In(PointCloud, "cloud"),)
+VERSION = 4
+TAKES = (
+    In(PointCloud, "cloud"),
+    In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
+)
 GIVES = PointCloud
 
 log = logging.getLogger(__name__)
+WINDOW = 0.3  # m: the depth maps reach at least this far beyond an object's box
+GRAZING = 75.0  # degrees: a predicted surface met more steeply than this may return nothing
+PRIOR = 20  # self-check: points of precision 1 every candidate starts with
+Candidate = Literal["fmpnet", "fmpnet_adapted", "box", "cylinder", "mirror"]
 
 
 def _shipped() -> Path:
@@ -48,6 +75,47 @@ class Config(StageConfig):
         json_schema_extra={"shown_default": "shipped"},
         description="FMPNet weights (.safetensors, with its .json beside it); default: the model shipped with dtpipe.",
     )
+    candidates: list[Candidate] = Field(
+        ["fmpnet", "box", "cylinder", "mirror"],
+        min_length=1,
+        description="Completions the self-check weighs for each object; where none passes, the scan stays as it is.",
+    )
+    select: Literal["auto", "none", "fmpnet", "fmpnet_adapted", "box", "cylinder", "mirror"] = Field(
+        "auto",
+        description="auto: the candidate that best restores hidden patches of the object's own scan; or always this one.",
+    )
+    trials: int = Field(
+        3, ge=1, le=8, description="Self-check: patches hidden per object (the top first)."
+    )
+    min_score: float = Field(
+        0.3,
+        ge=0,
+        le=1,
+        description="Self-check: the lowest score that completes; below it the scan is left as it is.",
+    )
+    min_precision: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="Self-check: the least precision times plausibility (the share of its completion no scanner saw through) that completes.",
+    )
+    min_plausible: float = Field(
+        0.7,
+        ge=0,
+        le=1,
+        description="Self-check: the least share of a candidate's completion that no scanner saw through.",
+    )
+    tolerance: float | None = Field(
+        None,
+        gt=0,
+        description="Self-check: a point is restored within this distance, metres (default: a point spacing, at least 1.5 cm).",
+    )
+    passes: int = Field(
+        8,
+        ge=1,
+        le=16,
+        description="FMPNet passes per object, resampled and turned by right angles; what a third of the others agree on is kept.",
+    )
     fill_distance: float | None = Field(
         None,
         gt=0,
@@ -61,11 +129,22 @@ class Config(StageConfig):
         64, ge=1, description="Objects with fewer observed points are passed through uncompleted."
     )
     adapt_steps: int = Field(
-        0, ge=0, description="Test-time adaptation: self-supervised steps on the object's own scan first."
+        10, ge=1, description="fmpnet_adapted: self-supervised steps on the object's own scan first."
     )
-    adapt_lr: float = Field(1e-5, gt=0, description="Learning rate of test-time adaptation.")
+    adapt_lr: float = Field(1e-5, gt=0, description="fmpnet_adapted: learning rate of test-time adaptation.")
     device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1, ...")
-    seed: int = Field(0, description="Seed of resampling and test-time adaptation.")
+    seed: int = Field(0, description="Seed of resampling, the self-check's patches and test-time adaptation.")
+
+    @model_validator(mode="after")
+    def _adaptation_is_used(self) -> Config:
+        asked = {"adapt_steps", "adapt_lr"} & self.model_fields_set
+        used = (
+            "fmpnet_adapted" in self.candidates if self.select == "auto" else self.select == "fmpnet_adapted"
+        )
+        if asked and not used:
+            raise ValueError(f"{', '.join(sorted(asked))} only apply to the fmpnet_adapted candidate: "
+                             "add it to candidates (or select it)")  # fmt: skip
+        return self
 
 
 def _spacing(points: np.ndarray, samples: int = 2048) -> float:
@@ -79,6 +158,54 @@ def _spacing(points: np.ndarray, samples: int = 2048) -> float:
     pick = np.random.default_rng(0).choice(len(points), min(samples, len(points)), replace=False)
     _, d2 = ops.knn(p[:, np.sort(pick)], p, 2)
     return float(np.median(np.sqrt(d2[0, :, 1].numpy())))
+
+
+def _nearest(query: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index into `points` (m, 3) of each query's (n, 3) nearest point, and the distance."""
+    import open3d as o3d
+
+    if not len(query):
+        return np.zeros(0, np.int64), np.zeros(0)
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points.astype(np.float32)))
+    nns.knn_index()
+    idx, d2 = nns.knn_search(o3d.core.Tensor(query.astype(np.float32)), 1)
+    return idx.numpy()[:, 0].astype(np.int64), np.sqrt(d2.numpy()[:, 0].astype(np.float64))
+
+
+def _thin(points: np.ndarray, spacing: float) -> np.ndarray:
+    """One point per cube of side `spacing` (the first), so predictions reach the scan's density."""
+    if not len(points):
+        return points
+    from dtpipe.stages._grid import voxel_index
+
+    first, _ = voxel_index(points, spacing)
+    return points[np.sort(first)]
+
+
+def _consensus(passes: list[np.ndarray], radius: float, spacing: float) -> np.ndarray:
+    """What several predictions (k of (m, 3) each) agree on: each point with neighbours of at least a
+    third of the other passes within `radius`, moved to the centroid of those neighbours (the
+    passes scatter independently about the surface, so their mean lies closer to it), thinned to
+    `spacing`."""
+    import open3d as o3d
+
+    union = np.concatenate(passes)
+    if len(passes) < 2:
+        return _thin(union, spacing)
+    which = np.concatenate([np.full(len(p), k) for k, p in enumerate(passes)])
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(union.astype(np.float32)))
+    nns.hybrid_index(radius)
+    idx, _, counts = nns.hybrid_search(o3d.core.Tensor(union.astype(np.float32)), radius, 8 * len(passes))
+    idx, counts = idx.numpy(), counts.numpy()
+    valid = np.arange(idx.shape[1])[None] < counts[:, None]
+    safe = np.where(valid, idx, 0)
+    votes = np.zeros((len(union), len(passes)), bool)
+    rows = np.broadcast_to(np.arange(len(union))[:, None], safe.shape)
+    votes[rows[valid], which[safe[valid]]] = True
+    agree = votes.sum(1) - 1 >= (len(passes) - 1) / 3
+    w = valid[..., None]
+    mean = (union[safe] * w).sum(1) / np.maximum(counts, 1)[:, None]
+    return _thin(mean[agree], spacing)
 
 
 def _normals(points: np.ndarray, cloud: PointCloud, observed: int, spacing: float) -> np.ndarray:
@@ -103,25 +230,71 @@ def _normals(points: np.ndarray, cloud: PointCloud, observed: int, spacing: floa
     return n.astype(np.float32)
 
 
-def _hidden(points: np.ndarray, cloud: PointCloud, min_seen: int = 32, margin: float = 0.0) -> np.ndarray:
-    """Which of `points` (m, 3), in the cloud's frame, no scanner that saw the object could have
-    seen -> bool (m,). Per sensor with at least `min_seen` of the cloud's points: its points make a
-    depth map over (azimuth, elevation) cells of twice their median angular spacing; a point is
-    seen if its cell and the eight around it are empty (the rays there passed the object) or it is
-    nearer than their nearest point by more than `margin`. Sensors that saw none of the object say
-    nothing (out of range, or occluded by something else). Without sensors every point counts as
-    hidden. Occluders other than the object itself are not in the cloud, so a point they hide from
-    a sensor that saw the object counts as seen."""
-    import torch
+class _Views:
+    """What each scanner that saw an object saw around it: per sensor with at least `min_seen` of
+    the object's points, a depth map over (azimuth, elevation) cells of twice their median angular
+    spacing, holding the nearest return of `scene` (the whole cleaned cloud when the stage has it,
+    else the object alone) in each cell of a window around the object. All in the object cloud's
+    frame."""
 
-    from dtpipe.completion import ops
+    def __init__(self, cloud: PointCloud, scene: PointCloud | None, min_seen: int = 32) -> None:
+        import torch
 
-    hidden = np.ones(len(points), bool)
-    if not len(cloud.sensors) or (cloud.sensor_index is None and len(cloud.sensors) > 1):
-        return hidden
-    index = np.zeros(len(cloud), int) if cloud.sensor_index is None else np.asarray(cloud.sensor_index)
-    rng = np.random.default_rng(0)
+        from dtpipe.completion import ops
 
+        self.maps: list[tuple] = []
+        self.whole = scene is not None
+        if not len(cloud.sensors) or (cloud.sensor_index is None and len(cloud.sensors) > 1):
+            return
+        index = np.zeros(len(cloud), int) if cloud.sensor_index is None else np.asarray(cloud.sensor_index)
+        if scene is not None:
+            to_obj = np.linalg.inv(cloud.pose) @ scene.pose
+            scene_pts = scene.points.astype(np.float64) @ to_obj[:3, :3].T + to_obj[:3, 3]
+            scene_index = (
+                np.zeros(len(scene), int) if scene.sensor_index is None else np.asarray(scene.sensor_index)
+            )
+        rng = np.random.default_rng(0)
+        lo_xyz, hi = cloud.points.min(0).astype(np.float64), cloud.points.max(0).astype(np.float64)
+        for s in range(len(cloud.sensors)):
+            seen = cloud.points[index == s].astype(np.float64)
+            if len(seen) < min_seen:
+                continue
+            origin = cloud.sensors[s, :3, 3]
+            middle = seen.mean(0) - origin
+            towards = float(np.arctan2(middle[1], middle[0]))
+            ang, r = self.polar(seen, origin, towards)
+            sub = ang[rng.choice(len(ang), min(len(ang), 1024), replace=False)]
+            _, d2 = ops.knn(torch.from_numpy(np.pad(sub, ((0, 0), (0, 1))).astype(np.float32))[None],
+                            torch.from_numpy(np.pad(ang, ((0, 0), (0, 1))).astype(np.float32))[None], 2)  # fmt: skip
+            cell = 2 * max(float(np.median(np.sqrt(d2[0, :, 1].numpy()))), 1e-6)
+            ij = np.floor(ang / cell).astype(np.int64)
+            # the window: the object's box grown by a quarter of its size (at least WINDOW metres), where
+            # completions may stand
+            grow = np.maximum(0.25 * (hi - lo_xyz), WINDOW)
+            corners = (
+                np.array(np.meshgrid(*zip(lo_xyz - grow, hi + grow, strict=True), indexing="ij"))
+                .reshape(3, -1)
+                .T
+            )
+            box_ij = np.floor(self.polar(corners, origin, towards)[0] / cell).astype(np.int64)
+            lo = np.minimum(ij.min(0), box_ij.min(0)) - 2
+            shape = np.maximum(ij.max(0), box_ij.max(0)) - lo + 3
+            if scene is not None:  # the whole scene's returns in the window: other objects occlude too
+                mine = scene_pts[scene_index == s]
+                ang, r = self.polar(mine, origin, towards)
+                ij = np.floor(ang / cell).astype(np.int64)
+                inside = np.all((ij >= lo) & (ij < lo + shape), axis=1)
+                ij, r = ij[inside], r[inside]
+            depth = np.full(shape, np.inf)
+            np.minimum.at(depth, (ij[:, 0] - lo[0], ij[:, 1] - lo[1]), r)
+            # a point's depth: the nearest return of its cell and the 8 around it (random thinning
+            # leaves single cells empty; nine of them hold about 8 points)
+            pad = np.pad(depth, 1, constant_values=np.inf)
+            near = np.min([pad[1 + a : 1 + a + shape[0], 1 + b : 1 + b + shape[1]]
+                           for a in (-1, 0, 1) for b in (-1, 0, 1)], axis=0)  # fmt: skip
+            self.maps.append((origin, towards, cell, lo, near))
+
+    @staticmethod
     def polar(xyz: np.ndarray, origin: np.ndarray, towards: float) -> tuple[np.ndarray, np.ndarray]:
         """(azimuth from `towards` x cos(elevation), elevation) (n, 2) and range (n,) from `origin`."""
         v = xyz.astype(np.float64) - origin
@@ -130,31 +303,36 @@ def _hidden(points: np.ndarray, cloud: PointCloud, min_seen: int = 32, margin: f
         az = (np.arctan2(v[:, 1], v[:, 0]) - towards + np.pi) % (2 * np.pi) - np.pi
         return np.stack([az * np.cos(el), el], 1), r
 
-    for s in range(len(cloud.sensors)):
-        seen = cloud.points[index == s]
-        if len(seen) < min_seen:
-            continue
-        origin = cloud.sensors[s, :3, 3]
-        middle = seen.mean(0) - origin
-        towards = float(np.arctan2(middle[1], middle[0]))
-        ang, r = polar(seen, origin, towards)
-        sub = ang[rng.choice(len(ang), min(len(ang), 1024), replace=False)]
-        _, d2 = ops.knn(torch.from_numpy(np.pad(sub, ((0, 0), (0, 1))).astype(np.float32))[None],
-                        torch.from_numpy(np.pad(ang, ((0, 0), (0, 1))).astype(np.float32))[None], 2)  # fmt: skip
-        cell = 2 * max(float(np.median(np.sqrt(d2[0, :, 1].numpy()))), 1e-6)
-        keys, inverse = np.unique(np.floor(ang / cell).astype(np.int64), axis=0, return_inverse=True)
-        nearest = np.full(len(keys), np.inf)
-        np.minimum.at(nearest, inverse.ravel(), r)
-        lookup = {k: i for i, k in enumerate(map(tuple, keys.tolist()))}
-        p_ang, p_r = polar(points, origin, towards)
-        cells = np.floor(p_ang / cell).astype(np.int64).tolist()
-        # a point's depth: the nearest return of its cell and the 8 around it (random thinning leaves
-        # single cells empty; nine of them hold about 8 points)
-        depth = np.array([min((nearest[lookup[k]] for k in ((a + i, b + j) for i in (-1, 0, 1) for j in (-1, 0, 1))
-                               if k in lookup), default=np.inf) for a, b in cells])  # fmt: skip
-        # seen: in an empty cell (depth inf, the rays there passed the object), or in front of its surface
-        hidden &= np.isfinite(depth) & (p_r >= depth - margin)
-    return hidden
+    def hidden(
+        self, points: np.ndarray, margin: float = 0.0, normals: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Which of `points` (m, 3) no scanner that saw the object could have seen -> bool (m,).
+
+        A point is seen when, for some scanner, the nearest return around its ray lies farther
+        than it by more than `margin` (the ray passed where it is), and, where its surface normal
+        (m, 3) is given, the ray meets it below `GRAZING` degrees of incidence (steeper surfaces
+        return nothing, so no return says nothing). A ray with no return around it at all is
+        unknown with the whole scene (indoors nearly every ray returns: none means the surface
+        it met was too steep or dark), and seen with the object alone (the ray passed it).
+        Sensors that saw none of the object say nothing; without sensors every point is hidden."""
+        hidden = np.ones(len(points), bool)
+        cut = np.cos(np.radians(GRAZING))
+        for origin, towards, cell, lo, near in self.maps:
+            if not len(points):
+                break
+            ang, r = self.polar(points, origin, towards)
+            ij = np.floor(ang / cell).astype(np.int64) - lo
+            inside = np.all((ij >= 0) & (ij < near.shape), axis=1)
+            d = np.full(len(points), np.inf)
+            d[inside] = near[ij[inside, 0], ij[inside, 1]]
+            seen = r < d - margin if self.whole else ~(np.isfinite(d) & (r >= d - margin))
+            if self.whole:
+                seen &= np.isfinite(d)
+            if normals is not None:
+                ray = (points - origin) / np.maximum(r, 1e-9)[:, None]
+                seen &= np.abs(np.einsum("ij,ij->i", ray, normals)) > cut
+            hidden &= ~seen
+        return hidden
 
 
 def _adapt(model, x, config: Config):
@@ -177,13 +355,156 @@ def _adapt(model, x, config: Config):
     return model.eval()
 
 
+class _Completer:
+    """The candidates for one object: each maps observed world points (n, 3) to surface points."""
+
+    def __init__(self, config: Config, spacing: float) -> None:
+        self.config, self.spacing = config, spacing
+        self._models: dict[str, object] = {}
+        self.doc: dict | None = None
+
+    def _model(self, name: str, world: np.ndarray):
+        import torch
+
+        from dtpipe.completion import checkpoint
+
+        if "fmpnet" not in self._models:
+            try:
+                device = torch.device(self.config.device)
+                self._models["fmpnet"], self.doc = checkpoint.load(self.config.model, device)
+            except RuntimeError as err:
+                raise BadInput(
+                    self.config.device, f"device unavailable: {err}", fix="set device: cpu"
+                ) from None
+        if name == "fmpnet_adapted" and name not in self._models:  # adapted once, on the whole scan
+            from dtpipe.completion.data import box_frame, normalise, object_frame
+
+            model = self._models["fmpnet"]
+            inside, _, _ = object_frame(world, model.config.n_points, np.random.default_rng(self.config.seed))
+            x = torch.from_numpy(inside.astype(np.float32))[None].to(torch.device(self.config.device))
+            self._models[name] = _adapt(model, normalise(x, *box_frame(x)), self.config)
+        return self._models[name]
+
+    def fmpnet(self, world: np.ndarray, name: str = "fmpnet") -> np.ndarray:
+        import torch
+
+        from dtpipe.completion.data import box_frame, denormalise, normalise, object_frame
+
+        model = self._model(name, world)
+        device = torch.device(self.config.device)
+        rng = np.random.default_rng(self.config.seed)
+        out = []
+        for k in range(self.config.passes):
+            inside, centre, turn = object_frame(world, model.config.n_points, rng)
+            c, s = np.cos(k * np.pi / 2), np.sin(k * np.pi / 2)
+            quarter = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            x = torch.from_numpy((inside @ quarter.T).astype(np.float32))[None].to(device)
+            frame = box_frame(x)
+            with torch.no_grad():
+                y = denormalise(model(normalise(x, *frame)), *frame)[0].cpu().double().numpy()
+            out.append((y @ quarter) @ turn + centre)
+        return _consensus(out, max(3 * self.spacing, 0.03), self.spacing)
+
+    def __call__(self, name: str, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Candidate `name`'s surface points (m, 3) for observed points `world` (n, 3), and their unit
+        normals (m, 3) (estimated where the candidate does not know them)."""
+        from dtpipe.stages import _priors
+
+        if name == "none":
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        if name.startswith("fmpnet"):
+            points, normals = self.fmpnet(world, name), None
+        else:
+            points, normals = _priors.PRIORS[name](world, self.spacing)
+        if normals is None and len(points):
+            from dtpipe.stages import _o3d
+
+            pc = _o3d.cloud(points)
+            pc.estimate_normals(_o3d.o3d().geometry.KDTreeSearchParamKNN(16))
+            normals = np.asarray(pc.normals)
+        return points, np.asarray(normals, np.float64).reshape(-1, 3)
+
+
+def _patches(world: np.ndarray, trials: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Masks (n,) bool of patches of the observed points to hide, as a neighbour's shadow or a
+    scanner's blind top would: balls a quarter of the footprint's longest side across, the first
+    about the middle of the top, the others about seeded observed points. A patch with over 40 % of
+    the points (it would leave too little to complete from) or under 16 is skipped."""
+    from dtpipe.stages._priors import footprint
+
+    c, _, h, _, z1 = footprint(world)
+    radius = max(0.5 * float(h.max()), 0.05)
+    top = int(np.argmin(np.linalg.norm(world - [c[0], c[1], z1], axis=1)))
+    centres = [top] + rng.choice(len(world), 4 * trials, replace=len(world) < 4 * trials).tolist()
+    out = []
+    for k in centres:
+        mask = np.linalg.norm(world - world[k], axis=1) < radius
+        if 16 <= mask.sum() <= 0.4 * len(world):
+            out.append(mask)
+        if len(out) == trials:
+            break
+    return out
+
+
+def _f1(p: float, r: float) -> float:
+    return 0.0 if p + r == 0 else 2 * p * r / (p + r)
+
+
+def _fill(name: str, world: np.ndarray, cloud: PointCloud, views: _Views, complete: _Completer, limit: float,
+          free_space: bool) -> dict:  # fmt: skip
+    """Candidate `name` on the whole scan: its points `pred` (m, 3) world, `normals` (m, 3), the
+    nearest observed point `idx` (m,) of each, `far` (m,): farther than `limit` from every observed
+    point, `new` (m,): far and not seen by any scanner (or far only, without `free_space`), and
+    `plausible`: the share of its far points that no scanner contradicts."""
+    pred, normals = complete(name, world)
+    idx, dist = _nearest(pred, world)
+    inv = np.linalg.inv(cloud.pose)
+    far = dist > limit
+    hidden = views.hidden(pred @ inv[:3, :3].T + inv[:3, 3], limit, normals @ inv[:3, :3].T)
+    new = far & hidden if free_space else far
+    plausible = float((far & hidden).sum() / far.sum()) if far.any() else 1.0
+    return {"pred": pred, "normals": normals, "idx": idx, "far": far, "new": new, "plausible": plausible}
+
+
+def _self_check(world: np.ndarray, cloud: PointCloud, views: _Views, complete: _Completer, names: list[str],
+                config: Config, spacing: float, limit: float, plausible: dict[str, float]) -> dict[str, dict]:  # fmt: skip
+    """Per candidate: mean recall and precision over the hidden patches, the share of its
+    whole completion no scanner contradicts (`plausible`), and the score: the F1 of the recall and
+    the precision times the plausibility."""
+    tol = config.tolerance or max(spacing, 0.015)
+    reach = max(3 * tol, 0.1)  # an added point this near the hidden patch is judged by it
+    inv = np.linalg.inv(cloud.pose)
+    scores: dict[str, list] = {n: [] for n in names}
+    for held in _patches(world, config.trials, np.random.default_rng(config.seed)):
+        kept, lost = world[~held], world[held]
+        lost = lost[_nearest(lost, kept)[1] > tol]  # what hiding the patch took away
+        if len(kept) < config.min_points or len(lost) < 8:
+            continue
+        for name in names:
+            pred, normals = complete(name, kept)
+            far = _nearest(pred, kept)[1] > limit
+            add, normals = pred[far], normals[far]
+            recall = float((_nearest(lost, add)[1] <= tol).mean()) if len(add) else 0.0
+            # what it adds about the patch, where the whole scan saw, must lie on the scan
+            close = _nearest(add, lost)[1] <= reach
+            near, normals = add[close], normals[close]
+            local = near @ inv[:3, :3].T + inv[:3, 3]
+            checkable = near[~views.hidden(local, limit, normals @ inv[:3, :3].T)] if len(near) else near
+            on = int((_nearest(checkable, world)[1] <= tol).sum()) if len(checkable) else 0
+            precision = (on + PRIOR) / (len(checkable) + PRIOR)  # a few checkable points say little
+            scores[name].append((recall, precision))
+    out = {}
+    for name, rows in scores.items():
+        r = float(np.mean([x[0] for x in rows])) if rows else 0.0
+        p = float(np.mean([x[1] for x in rows])) if rows else 1.0
+        q = plausible.get(name, 1.0)
+        out[name] = {"recall": round(r, 4), "precision": round(p, 4), "plausible": round(q, 4),
+                     "score": round(_f1(p * q, r), 4), "trials": len(rows)}  # fmt: skip
+    return out
+
+
 def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
-    import torch
-
-    from dtpipe.completion import checkpoint, ops
-    from dtpipe.completion.data import box_frame, denormalise, normalise, object_frame
-
-    (cloud,) = inputs
+    cloud, scene = inputs
     if cloud.meta.get("kind") == "structure":
         return cloud
     if len(cloud) < config.min_points:
@@ -194,44 +515,46 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
             config.min_points,
         )
         return cloud
-    try:
-        device = torch.device(config.device)
-        model, doc = checkpoint.load(config.model, device)
-    except RuntimeError as err:
-        raise BadInput(config.device, f"device unavailable: {err}", fix="set device: cpu") from None
-    n = model.config.n_points
-    rng = np.random.default_rng(config.seed)
     world = cloud.points.astype(np.float64) @ cloud.pose[:3, :3].T + cloud.pose[:3, 3]
-    inside, centre, turn = object_frame(world, n, rng)
-    x = torch.from_numpy(inside.astype(np.float32))[None].to(device)
-    frame = box_frame(x)
-    x = normalise(x, *frame)
-    if config.adapt_steps:
-        model = _adapt(model, x, config)
-    with torch.no_grad():
-        aligned = denormalise(model(x), *frame)[0].cpu().double().numpy()
-    pred = torch.from_numpy((aligned @ turn + centre).astype(np.float32))
-
-    obs = torch.from_numpy(world.astype(np.float32))[None]
-    idx, d2 = ops.knn(pred[None], obs, 1)
-    limit = config.fill_distance or 3 * _spacing(world)
+    spacing = _spacing(world)
+    limit = config.fill_distance or 3 * spacing
+    complete = _Completer(config, spacing)
+    views = _Views(cloud, scene)
+    names = list(dict.fromkeys(config.candidates))
+    scores: dict[str, dict] = {}
+    fills = {}
+    if config.select == "auto":
+        fills = {n: _fill(n, world, cloud, views, complete, limit, config.free_space) for n in names}
+        scores = _self_check(world, cloud, views, complete, names, config, spacing, limit,
+                             {n: f["plausible"] for n, f in fills.items()})  # fmt: skip
+        fit = [n for n in names if scores[n]["precision"] * scores[n]["plausible"] >= config.min_precision
+               and scores[n]["plausible"] >= config.min_plausible and scores[n]["score"] >= config.min_score]  # fmt: skip
+        chosen = max(fit, key=lambda n: scores[n]["score"]) if fit else "none"
+    else:
+        chosen = config.select
+    fill = fills.get(chosen) or _fill(chosen, world, cloud, views, complete, limit, config.free_space)
+    far, new = fill["far"], fill["new"]
+    nearest = fill["idx"][new]
     inv = np.linalg.inv(cloud.pose)
-    local = pred.numpy().astype(np.float64) @ inv[:3, :3].T + inv[:3, 3]
-    far = (d2[0, :, 0].sqrt() > limit).numpy()
-    new = far & _hidden(local, cloud, margin=limit) if config.free_space else far
-    nearest = idx[0, :, 0].numpy()[new]
-    local = local[new]
+    local = fill["pred"][new] @ inv[:3, :3].T + inv[:3, 3]
 
     def extend(arr):
         return None if arr is None else np.concatenate([arr, arr[nearest]])
 
+    meta = {**cloud.meta, "completion": {
+        "method": chosen, "scores": scores, "added": int(new.sum()), "observed": len(cloud), "fill_distance": limit,
+        "seen_dropped": int((far & ~new).sum()), "spacing": spacing,
+        "model": complete.doc["weights_sha256"] if complete.doc else None,
+    }}  # fmt: skip
+    log.info("%s: %s (self-check %s); %d observed points, %d added, %d dropped as seen", cloud.name, chosen,
+             ", ".join(f"{k} {v['score']:.2f}" for k, v in scores.items()) or "not run", len(cloud), int(new.sum()),
+             int((far & ~new).sum()))  # fmt: skip
+    if (
+        not new.any()
+    ):  # nothing to add: the scan goes on as it came, so the mesh is the one without completion
+        return cloud.replace(meta=meta)
     points = np.concatenate([cloud.points, local.astype(np.float32)])
     normals = _normals(points, cloud, len(cloud), limit)
-    meta = {**cloud.meta, "completion": {"added": int(new.sum()), "observed": len(cloud), "fill_distance": limit,
-                                          "seen_dropped": int((far & ~new).sum()), "model": doc["weights_sha256"],
-                                          "adapt_steps": config.adapt_steps}}  # fmt: skip
-    log.info("%s: %d observed points, %d predicted points added, %d dropped as seen", cloud.name, len(cloud),
-             int(new.sum()), int((far & ~new).sum()))  # fmt: skip
     return PointCloud(
         points=points,
         colors=extend(cloud.colors),

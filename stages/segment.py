@@ -8,7 +8,8 @@ before included, so a big flat machine side fails it and stays with the equipmen
 `cluster_min_points`), and clusters that come within `merge_gap` of each other in plan view are
 joined (a machine's head above its body, the arcs of a tank seen from different stations, split
 where grazing angles gave no returns); clusters smaller than `min_object_points` (dust, mixed pixels, stray returns) are
-dropped. Planes are searched and clusters built on a `voxel` grid, so both stay fast on millions of
+dropped, unless they span `min_object_size` (a small machine far from the scanners). Every dropped
+cluster is logged with its size, place and reason, and listed in the collection's meta["dropped"]. Planes are searched and clusters built on a `voxel` grid, so both stay fast on millions of
 points. The output is one cloud per object, largest first (`object_01`, ...), each with its upright
 bounding box in `meta`, then one cloud per structure plane (`floor`, `wall_1`, ...) with its plane
 equation; later stages run once per item.
@@ -31,6 +32,7 @@ from dtpipe.stages._grid import voxel_index
 from dtpipe.stages._planes import convex_hull
 
 VERSION = 3
+MAX_LISTED = 50  # dropped clusters listed in the collection's meta, largest first
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = Collection[PointCloud]
 
@@ -67,6 +69,11 @@ class Config(StageConfig):
         0.4, ge=0, description="Join clusters that come closer than this in plan view, metres (null: never)."
     )
     min_object_points: int = Field(200, ge=1, description="Drop clusters with fewer points than this.")
+    min_object_size: float | None = Field(
+        0.3,
+        gt=0,
+        description="Keep a cluster with fewer points when it spans at least this far (a small machine far from the scanners), metres; it still needs a tenth of min_object_points (null: points only).",
+    )
     box_trim: float = Field(
         0.01,
         ge=0,
@@ -156,6 +163,18 @@ def _structure_role(
         span = np.ptp(pts @ horiz)
         return "wall" if span >= config.min_wall_span else None
     return None
+
+
+def _dropped(points: np.ndarray, count: int, config: Config) -> dict:
+    """What segmentation says of a cluster it did not keep: its size, where it is, and why."""
+    size = float(np.ptp(points, axis=0).max()) if len(points) else 0.0
+    why = f"{count} points, fewer than min_object_points ({config.min_object_points})"
+    if config.min_object_size:
+        why += (f", and {size:.2f} m across, under min_object_size ({config.min_object_size} m)" if size < config.min_object_size
+                else f"; {size:.2f} m across, but fewer than a tenth of min_object_points")  # fmt: skip
+    lo, hi = points.min(0), points.max(0)
+    return {"points": count, "size_m": round(size, 3), "centre": [round(float(v), 3) for v in (lo + hi) / 2],
+            "reason": why}  # fmt: skip
 
 
 def _room_planes(structure: list, grid: np.ndarray, pts: np.ndarray, inverse: np.ndarray) -> list[np.ndarray]:
@@ -250,7 +269,9 @@ def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
     )
     voxel_clusters = [idx[labels == k] for k in range(labels.max() + 1)] if len(labels) else []
     # Clusters too small to be an object even joined with others take no part in joining.
-    big = [c for c in voxel_clusters if weight[c].sum() >= config.min_object_points / 4]
+    floor_points = config.min_object_points / 10 if config.min_object_size else config.min_object_points / 4
+    big = [c for c in voxel_clusters if weight[c].sum() >= floor_points]
+    dropped = [_dropped(grid[c], int(weight[c].sum()), config) for c in voxel_clusters if weight[c].sum() < floor_points]
     if config.merge_gap is not None and len(big) > 1:
         big = _join_near(big, grid, config.merge_gap)
     # Back from voxels to every point: a point belongs where its voxel does.
@@ -262,7 +283,14 @@ def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
     order = np.argsort(point_owner.astype(np.int16 if len(big) < 2**15 - 1 else np.int64), kind="stable")
     edges = np.searchsorted(point_owner[order], np.arange(len(big) + 1))
     clusters = [order[edges[k] : edges[k + 1]] for k in range(len(big))]
-    kept = sorted((c for c in clusters if len(c) >= config.min_object_points), key=lambda c: (-len(c), c[0]))
+    def keeps(c: np.ndarray) -> bool:
+        if len(c) >= config.min_object_points:
+            return True
+        return bool(config.min_object_size and len(c) >= config.min_object_points / 10
+                    and np.ptp(pts[c], axis=0).max() >= config.min_object_size)  # fmt: skip
+
+    kept = sorted((c for c in clusters if keeps(c)), key=lambda c: (-len(c), c[0]))
+    dropped += [_dropped(pts[c], len(c), config) for c in clusters if not keeps(c)]
     items = []
     for i, members in enumerate(kept, 1):
         box = upright_box(pts[members], config.box_trim)
@@ -279,15 +307,22 @@ def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
             if config.fill_structure:
                 meta["extent"] = _extent(k, planes, structure, pts[members], grid, first, cloud, config)
             items.append(cloud.select(members).replace(name=name, meta=meta))
-    dropped = len(pts) - in_structure - sum(len(c) for c in kept)
+    noise = len(pts) - in_structure - sum(len(c) for c in kept) - sum(d["points"] for d in dropped)
+    dropped.sort(key=lambda d: -d["points"])
     log.info(
-        "%s: %d structure plane(s) (%s), %d object(s); %d points of noise and small clusters dropped",
-        cloud.name, len(structure), ", ".join(n for n, _, _ in structure) or "none", len(kept), dropped,
+        "%s: %d structure plane(s) (%s), %d object(s); %d cluster(s) dropped (%d points), %d points of noise",
+        cloud.name, len(structure), ", ".join(n for n, _, _ in structure) or "none", len(kept), len(dropped),
+        sum(d["points"] for d in dropped), noise,
     )  # fmt: skip
+    for d in dropped[:MAX_LISTED]:
+        if d["points"] >= 2 * config.cluster_min_points:
+            log.info("%s: dropped a cluster of %d points, %.2f m across, at %s: %s", cloud.name, d["points"],
+                     d["size_m"], ", ".join(f"{v:.2f}" for v in d["centre"]), d["reason"])  # fmt: skip
     if not kept:
         log.warning(
             "%s: no equipment found; check cluster_eps (%.3f m) against the point spacing",
             cloud.name,
             config.cluster_eps,
         )
-    return Collection.of(items, PointCloud)
+    meta = {"dropped": dropped[:MAX_LISTED], "dropped_clusters": len(dropped), "noise_points": int(noise)}
+    return Collection.of(items, PointCloud, meta)

@@ -1,4 +1,5 @@
-"""The `complete` stage on one object, and its model in the cache key."""
+"""The `complete` stage on one object: FMPNet and the shape priors, the self-check that picks
+among them, free space, and the model in the cache key."""
 
 from __future__ import annotations
 
@@ -37,9 +38,9 @@ def model_file(tmp_path):
     return checkpoint.save(tmp_path / "m", FMPNet(TINY))
 
 
-def run(cloud: PointCloud, **params) -> PointCloud:
+def run(cloud: PointCloud, scene: PointCloud | None = None, **params) -> PointCloud:
     stage = registry.get("complete")
-    return stage.run((cloud,), stage.config.model_validate(params))
+    return stage.run((cloud, scene), stage.config.model_validate(params))
 
 
 def test_completion_keeps_every_observed_point_and_adds_only_far_predictions(model_file):
@@ -48,8 +49,9 @@ def test_completion_keeps_every_observed_point_and_adds_only_far_predictions(mod
     cloud = PointCloud(pts, intensity=np.linspace(0, 1, len(pts), dtype=np.float32),
                        sensor_index=np.zeros(len(pts), np.uint16), sensors=sensors, sensor_names=("st",),
                        name="object_01", meta={"kind": "object"})  # fmt: skip
-    out = run(cloud, model=model_file, fill_distance=0.05)
+    out = run(cloud, model=model_file, fill_distance=0.05, select="fmpnet")
     info = out.meta["completion"]
+    assert info["method"] == "fmpnet" and info["scores"] == {}  # chosen, not checked
     assert info["observed"] == len(pts) and info["added"] == len(out) - len(pts) > 0
     np.testing.assert_array_equal(out.points[: len(pts)], pts)
     added = torch.tensor(np.array(out.points[len(pts) :]))[None]
@@ -65,11 +67,15 @@ def test_completion_keeps_every_observed_point_and_adds_only_far_predictions(mod
 def test_free_space_keeps_only_what_the_scanner_could_not_have_seen():
     """A scanner 1.6 m above the origin saw two faces and the top of a box: a point behind them is
     hidden; a point in front of them, or beside the box where the scanner's rays passed it, was seen."""
-    from dtpipe.stages.complete import _hidden
+    from dtpipe.stages.complete import _Views
 
     pts = half_box(4000)
     cloud = PointCloud(pts, sensor_index=np.zeros(len(pts), np.uint16), sensors=HEAD[None],
                        sensor_names=("st",), name="object_01", meta={"kind": "object"})  # fmt: skip
+
+    def _hidden(probes, c, margin=0.0):
+        return _Views(c, None).hidden(probes, margin)
+
     probes = np.array([
         [3.4, 2.2, 0.4],  # inside the box, behind the near faces: hidden
         [3.5, 2.0, 0.3],  # on the far face: hidden
@@ -86,7 +92,9 @@ def test_with_free_space_every_added_point_lies_behind_the_scanned_surface(model
     pts = half_box(4000)
     cloud = PointCloud(pts, sensor_index=np.zeros(len(pts), np.uint16), sensors=HEAD[None],
                        sensor_names=("st",), name="object_01", meta={"kind": "object"})  # fmt: skip
-    free, full = (run(cloud, model=model_file, fill_distance=0.05, free_space=f) for f in (True, False))
+    free, full = (
+        run(cloud, model=model_file, fill_distance=0.05, free_space=f, select="fmpnet") for f in (True, False)
+    )
     info = free.meta["completion"]
     assert info["added"] + info["seen_dropped"] == full.meta["completion"]["added"]
     assert info["seen_dropped"] > 0
@@ -104,11 +112,23 @@ def test_structure_and_tiny_objects_pass_through(model_file):
 
 def test_test_time_adaptation_changes_the_prediction_not_the_observed_points(model_file):
     cloud = PointCloud(half_box(), name="object_03", meta={"kind": "object"})
-    plain = run(cloud, model=model_file, fill_distance=0.02)
-    adapted = run(cloud, model=model_file, fill_distance=0.02, adapt_steps=2, adapt_lr=1e-3)
+    plain = run(cloud, model=model_file, fill_distance=0.02, select="fmpnet")
+    adapted = run(
+        cloud, model=model_file, fill_distance=0.02, select="fmpnet_adapted", adapt_steps=2, adapt_lr=1e-3
+    )
     np.testing.assert_array_equal(adapted.points[: len(cloud)], cloud.points)
-    assert adapted.meta["completion"]["adapt_steps"] == 2
+    assert adapted.meta["completion"]["method"] == "fmpnet_adapted"
     assert len(plain) != len(adapted) or not np.allclose(plain.points, adapted.points)
+
+
+def test_adaptation_settings_without_the_adapted_candidate_are_refused():
+    from dtpipe.config import validated
+    from dtpipe.errors import ConfigError
+
+    stage = registry.get("complete")
+    with pytest.raises(ConfigError, match="fmpnet_adapted"):
+        validated(stage.config, {"adapt_steps": 5})
+    validated(stage.config, {"adapt_steps": 5, "candidates": ["fmpnet", "fmpnet_adapted"]})
 
 
 def test_the_weights_file_is_in_the_cache_key_by_content(tmp_path, model_file):
@@ -140,10 +160,88 @@ def test_completion_turns_with_the_object(model_file):
     rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
     centre = np.array([3.0, 2.0, 0.0])
     turned = ((pts - centre) @ rz.T + centre).astype(np.float32)
-    outs = [run(PointCloud(p, name="object_01", meta={"kind": "object"}), model=model_file, fill_distance=0.05)
-            for p in (pts.astype(np.float32), turned)]  # fmt: skip
+    outs = [run(PointCloud(p, name="object_01", meta={"kind": "object"}), model=model_file, fill_distance=0.05,
+                select="fmpnet") for p in (pts.astype(np.float32), turned)]  # fmt: skip
     added = [o.points[len(pts) :].astype(np.float64) for o in outs]
     back = (added[1] - centre) @ rz + centre  # the turned object's additions, turned back
     assert len(added[0]) > 0 and abs(len(added[0]) - len(added[1])) <= 0.02 * len(added[0])
     a_, b_ = (torch.from_numpy(v.astype(np.float32))[None] for v in (added[0], back))
-    assert float(ops.chamfer(a_, b_, "l1")) < 1e-3
+    # the same up to the thinning, whose world-anchored grid keeps other representatives (spacing ~2 cm)
+    assert float(ops.chamfer(a_, b_, "l1")) < 3e-3
+
+
+def scanned(parts: list[tuple], station=(0.0, 0.0, 1.6), res: float = 0.4, only: int | None = None):
+    """A scan from `station` of boxes [(size, centre)] on a floor before a wall: the object cloud
+    (every box's points, or box `only`'s), the scene cloud (all of it) and the scan."""
+    from dtpipe.synth.scanner import TLS, Noise, scan
+    from dtpipe.synth.scene import Scene, SceneObject
+    from dtpipe.synth.shapes import box
+
+    objs = tuple(
+        SceneObject(f"b{i}", "cabinet", *box(size, centre), np.eye(4))
+        for i, (size, centre) in enumerate(parts)
+    )
+    floor = SceneObject("floor", "floor", *box((40, 40, 0.2), (0, 0, -0.1)), np.eye(4))
+    wall = SceneObject("wall", "wall", *box((0.2, 40, 6), (12, 0, 3)), np.eye(4))
+    pose = np.eye(4)
+    pose[:3, 3] = station
+    s = scan(Scene(objs, (floor, wall), np.array([[-20, -20, 0], [20, 20, 6]])), pose,
+             tls=TLS(h_res_deg=res, v_res_deg=res), noise=Noise.ideal(), seed=0)  # fmt: skip
+    world = s.points @ pose[:3, :3].T + pose[:3, 3]
+
+    def cloud(mask, name):
+        return PointCloud(world[mask].astype(np.float32), sensor_index=np.zeros(int(mask.sum()), np.uint16),
+                          sensors=pose[None], sensor_names=("st",), name=name, meta={"kind": "object"})  # fmt: skip
+
+    mine = s.object_index >= 0 if only is None else s.object_index == only
+    return cloud(mine, "object_01"), cloud(np.ones(len(world), bool), "scene"), s
+
+
+def test_the_self_check_completes_a_box_with_a_prior_and_records_every_score(model_file):
+    # a 1.2 x 0.8 x 1.0 m cabinet 3 m away: its front, one side and its top are seen
+    obj, scene, _ = scanned([((1.2, 0.8, 1.0), (3.0, 1.0, 0.5))])
+    out = run(obj, scene, model=model_file)
+    info = out.meta["completion"]
+    assert set(info["scores"]) == {"fmpnet", "box", "cylinder", "mirror"}
+    for s in info["scores"].values():
+        assert {"recall", "precision", "plausible", "score", "trials"} <= set(s) and s["trials"] >= 1
+    assert info["method"] in ("box", "mirror")
+    assert info["scores"]["box"]["score"] > info["scores"]["cylinder"]["score"]
+    added = out.points[len(obj) :].astype(np.float64)
+    assert len(added) > 0.3 * len(obj)
+    # on the true box, on its hidden back and far side: within 3 cm of one of its faces (the scan's
+    # last points stop short of the far edges by up to a point spacing, 2 cm here), most within 1 cm
+    off = np.abs((np.abs(added - [3.0, 1.0, 0.5]) - [0.6, 0.4, 0.5]).max(1))
+    assert off.max() < 0.03 and np.median(off) < 0.01
+    assert (added[:, 0] > 3.55).mean() > 0.2  # the back
+
+
+def test_a_shape_no_candidate_explains_is_left_as_scanned(model_file):
+    # a thin T: a post and a bar far apart, seen from one side; a box or a cylinder round it
+    # would stand where the scanner saw through
+    obj, scene, _ = scanned([((0.05, 0.05, 1.6), (3.0, 0.0, 0.8)), ((0.05, 1.6, 0.05), (3.0, 0.0, 1.6))])
+    out = run(obj, scene, model=model_file, candidates=["box", "cylinder"])
+    assert out.meta["completion"]["method"] == "none" and len(out) == len(obj)
+    scores = out.meta["completion"]["scores"]
+    assert scores["box"]["plausible"] < 0.7  # most of the box stands where the scanner saw the wall
+    assert scores["cylinder"]["score"] == 0  # the points lie on no arc: no cylinder at all
+
+
+def test_the_whole_scene_occludes_and_a_grazing_surface_is_not_seen_through():
+    from dtpipe.stages.complete import _Views
+
+    # an occluder between the scanner and a box: the box's middle is in its shadow
+    obj, scene, s = scanned([((0.8, 0.8, 1.0), (4.0, 0.0, 0.5)), ((0.3, 0.3, 2.0), (2.0, 0.0, 1.0))], only=0)
+    probe = np.array([[3.55, 0.0, 0.5]])  # just in front of the box's face, in the occluder's shadow
+    alone, whole = _Views(obj, None), _Views(obj, scene)
+    assert not alone.hidden(probe, 0.02)[0]  # the box alone: no return of it there, so rays seem to pass
+    assert whole.hidden(probe, 0.02)[0]  # with the occluder in the scene: behind it, hidden
+    free = np.array([[3.4, 0.6, 0.5]])  # beside both, where the scanner's rays reached the wall
+    assert not whole.hidden(free, 0.02)[0]
+    # the same point on a surface the ray would meet at 85 degrees could not have returned
+    ray = free[0] - [0, 0, 1.6]
+    ray /= np.linalg.norm(ray)
+    along = np.cross(ray, [0, 0, 1.0])
+    normal = np.cross(along, ray)
+    normal = (np.cos(np.radians(85)) * ray + np.sin(np.radians(85)) * normal / np.linalg.norm(normal))[None]
+    assert whole.hidden(free, 0.02, normal)[0]

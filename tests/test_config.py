@@ -257,3 +257,27 @@ def test_inputs_wire_to_ports_by_type_in_any_order(tmp_path):
         match="input 'ingest' gives Collection\\[PointCloud\\], but port 'meshes' takes Collection\\[Mesh\\]",
     ):
         config.load(p)
+
+
+WHOLE_AND_ITEMS = """\
+name: shop
+inputs: [scans/*.txt]
+stages:
+  - type: ingest
+  - type: register
+  - type: segment
+  - type: complete
+    inputs: {inputs}
+"""
+
+
+def test_a_stage_runs_once_per_item_of_one_input_and_takes_the_other_whole(project):
+    for inputs in ("[segment, register]", "[register, segment]"):  # the order does not matter
+        node = config.load(project(WHOLE_AND_ITEMS.format(inputs=inputs))).nodes[-1]
+        ports = dict(zip(node.inputs, zip(node.ports, node.links, strict=True), strict=True))
+        assert ports == {
+            "segment": (0, "map"),
+            "register": (1, "direct"),
+        }  # objects on 'cloud', the cloud whole
+    err = error_of(project(WHOLE_AND_ITEMS.format(inputs="[segment, ingest]")))
+    assert "stages[3] (complete)" in err and "once per item of one input only" in err

@@ -135,23 +135,46 @@ def test_example_twin_is_within_its_bounds_of_the_truth(runs):
     assert all(m["mean_truth_to_mesh"] > m["mean_mesh_to_truth"] for m in meshes)
 
 
-def test_completion_brings_the_meshes_closer_to_the_unseen_sides(runs, tmp_path):
-    """The same run without `complete` (its upstream stages come from the cache): completion fills
-    occluded sides, so the true surface is nearer the meshes. Measured on 2026-12-15: the mean
-    distance from the true surface to each mesh falls from 4.5 to 3.9 cm over the five objects."""
+def test_completion_covers_more_hidden_surface_and_never_less(runs, tmp_path):
+    """The same run without `complete` (its upstream stages come from the cache), both scored by
+    coverage. Measured on 2026-12-17 (2-core CPU): the self-check mirrors cabinet_00 (its hidden
+    surface within 5 cm 30.7 -> 44.4 %, seen 92.0 -> 99.9 %) and leaves the other four as
+    scanned, whose meshes are then the same as without completion; hidden surface over the
+    objects 30.5 -> 33.2 %; floor and walls 100 % both ways; the twin's equipment p95 3.1 cm."""
+    import yaml
+
     *_, out, ev = runs
     root = out.parent
     env = {"DTPIPE_CACHE": str(root / "cache"), "PATH": "/usr/bin:/bin", "HOME": str(root)}
     plain = root / "without-complete.yaml"
-    text = (root / "workshop.yaml").read_text().replace("output: out", "output: without-complete")
-    plain.write_text("\n".join(line for line in text.splitlines() if "type: complete" not in line) + "\n")
+    doc = yaml.safe_load((root / "workshop.yaml").read_text())
+    doc["output"] = "without-complete"
+    doc["stages"] = [s for s in doc["stages"] if s["type"] != "complete"]  # mesh then reads segment
+    plain.write_text(yaml.safe_dump(doc, sort_keys=False))
     dtpipe("run", str(plain), env=env)
     dtpipe(
         "eval", "run", str(root / "without-complete"), "--truth", str(root / "scans" / "truth.json"), env=env
     )
-    before = json.loads((root / "without-complete" / "eval.json").read_text())["meshes"]["objects"]
+    before = json.loads((root / "without-complete" / "eval.json").read_text())["coverage"]
+    after = ev["coverage"]
+    rows = {r["surface"]: r for r in before["surfaces"]}
+    for r in after["surfaces"]:
+        if r["kind"] == "object":  # completion never takes away: an abstaining object is unchanged
+            assert r["hidden"]["5cm"] >= rows[r["surface"]]["hidden"]["5cm"] - 0.005, r["surface"]
+            assert r["seen"]["5cm"] >= rows[r["surface"]]["seen"]["5cm"] - 0.02, r["surface"]
+    gain = (
+        after["equipment"]["mean_over_objects"]["hidden"]["5cm"]
+        - before["equipment"]["mean_over_objects"]["hidden"]["5cm"]
+    )
+    assert gain > 0.01  # at least one object completed, and it shows
+    assert after["structure"]["all"]["all"]["5cm"] >= 0.98  # floor and walls to their full extent
+    assert after["accuracy"]["equipment"]["p95_m"] < 0.05  # measured 3.1 cm
+    methods = {c["method"] for c in _completions(root)}
+    assert methods <= {"none", "fmpnet", "box", "cylinder", "mirror"} and methods - {"none"}
 
-    def completeness(rows):
-        return float(np.mean([m["mean_truth_to_mesh"] for m in rows]))
 
-    assert completeness(ev["meshes"]["objects"]) < 0.95 * completeness(before)
+def _completions(root: Path) -> list[dict]:
+    from dtpipe.evaluate import _Run
+
+    run = _Run(root / "out", root / "cache")
+    return [it.meta["completion"] for it in run.load(run.stage("complete")).items if "completion" in it.meta]

@@ -139,3 +139,32 @@ def test_parts_that_stack_or_nearly_touch_join_and_apart_objects_do_not():
     parts = [np.arange(0, 500), np.arange(500, 700), np.arange(700, 900), np.arange(900, 1400)]
     joined = sorted(_join_near(parts, pts, gap=0.4), key=len)
     assert [len(j) for j in joined] == [500, 900]
+
+
+def test_a_small_far_machine_stays_and_every_dropped_cluster_is_listed_with_its_reason():
+    from dtpipe.artifacts import Collection
+
+    rng = np.random.default_rng(5)
+    floor = np.c_[rng.uniform(-5, 5, (60_000, 2)), np.zeros(60_000)]
+    machine = rng.uniform([0, 0, 0], [1, 1, 1], (3000, 3))
+    small = rng.uniform([3, 3, 0], [3.4, 3.3, 0.35], (60, 3))  # a 0.4 m box far away: 60 points
+    dust = rng.uniform([-3, 2, 0.5], [-2.85, 2.05, 0.55], (30, 3))  # 15 cm of stray returns
+    cloud = PointCloud(points=np.concatenate([floor, machine, small, dust]))
+    out = segment(cloud, min_plane_points=500, min_object_points=200, cluster_min_points=2)
+    objects = [c for c in out.items if c.meta["kind"] == "object"]
+    assert len(objects) == 2  # the machine, and the small box: under 200 points but 0.4 m across
+    assert 40 <= min(len(c) for c in objects) <= 60  # its points within 3 cm of the floor are floor
+    listed = out.meta["dropped"]
+    assert out.meta["dropped_clusters"] == len(listed) >= 1
+    dust_row = next(d for d in listed if abs(d["centre"][0] + 2.925) < 0.1)
+    assert dust_row["points"] == 30 and dust_row["size_m"] < 0.2
+    assert (
+        "fewer than min_object_points (200)" in dust_row["reason"] and "min_object_size" in dust_row["reason"]
+    )
+    strict = segment(
+        cloud, min_plane_points=500, min_object_points=200, cluster_min_points=2, min_object_size=None
+    )
+    assert sum(c.meta["kind"] == "object" for c in strict.items) == 1
+    # the list travels with the collection through the cache
+    blobs, meta = out.dump()
+    assert Collection.load(blobs, meta).meta == out.meta
