@@ -20,7 +20,10 @@ still be cached. What is measured, each where the run has the stage:
   object's outer surface (`synth.objects.complete_cloud`: what some viewpoint outside it could
   see, so hidden interior faces and the face it stands on do not count) to the mesh
   (completeness: occluded sides raise it until completion fills them); `chamfer_l1` is the mean
-  of the two means. Metres.
+  of the two means. Metres;
+- coverage (every mesh of that collection, equipment and structure): the true surface split
+  into what some station saw and what none did (`synth.visibility`), and the share of each
+  within 2 and 5 cm of the twin, with the twin's accuracy and F-score (`dtpipe.coverage`).
 
 Point labels come from the scene's per-point label files: the registered cloud is the scans
 concatenated in order, and every later cloud's points are exact copies of some of its points, so
