@@ -312,8 +312,14 @@ def eval_run(
     """
     from dtpipe.evaluate import evaluate
 
-    result = evaluate(output, truth, cache)
-    other = evaluate(compare, truth, cache) if compare is not None else None
+    surfaces = None
+    if compare is not None:  # one scene, two runs: sample and split its true surface once
+        from dtpipe.synth.dataset import read_truth
+        from dtpipe.synth.visibility import true_surfaces
+
+        surfaces = true_surfaces(read_truth(truth), truth.parent)
+    result = evaluate(output, truth, cache, surfaces)
+    other = evaluate(compare, truth, cache, surfaces) if compare is not None else None
     if other is not None:
         result["compared_with"] = {"output": str(compare), "run": other.get("run"), "coverage": _summary(other)}
         _write_eval(compare, other)

@@ -45,19 +45,6 @@ class TwinMesh:
     faces: np.ndarray
 
 
-def _area(v: np.ndarray, f: np.ndarray) -> float:
-    t = v[f]
-    return float(np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum() / 2)
-
-
-def _distance(points: np.ndarray, rc) -> np.ndarray:
-    import open3d as o3d
-
-    if not len(points):
-        return np.zeros(0)
-    return rc.compute_distance(o3d.core.Tensor(np.asarray(points, np.float32))).numpy().astype(np.float64)
-
-
 def _within(d: np.ndarray, w: np.ndarray | None = None) -> dict[str, float | None]:
     if not len(d):
         return {label(t): None for t in THRESHOLDS}
@@ -117,12 +104,12 @@ def score(surfaces: Sequence, twin: Sequence[TwinMesh], truth_meshes: Sequence[t
     """Coverage and accuracy of `twin` against the true `surfaces` (`visibility.Surface`) and
     meshes (vertices (v, 3), faces (f, 3)), all in the truth's world frame; see the module docstring."""
     from dtpipe.evaluate import sample_surface
-    from dtpipe.synth.visibility import raycaster
+    from dtpipe.synth.visibility import distance, mesh_area, raycaster
 
     to_twin = raycaster([(m.vertices, m.faces) for m in twin])
     rows, dists, seens = [], [], []
     for s in surfaces:
-        d = _distance(s.points, to_twin) if twin else np.full(len(s.points), np.inf)
+        d = distance(s.points, to_twin) if twin else np.full(len(s.points), np.inf)
         rows.append({"surface": s.id, "class": s.cls, "kind": s.kind, "area_m2": s.area, **_parts(d, s.seen)})
         dists.append(d)
         seens.append(s.seen)
@@ -147,11 +134,11 @@ def score(surfaces: Sequence, twin: Sequence[TwinMesh], truth_meshes: Sequence[t
     acc_w: dict[str, list] = {"object": [], "structure": []}
     meshes = []
     for k, m in enumerate(twin):
-        area = _area(m.vertices, m.faces) if len(m.faces) else 0.0
+        area = mesh_area(m.vertices, m.faces) if len(m.faces) else 0.0
         if area <= 0:
             continue
         n = int(np.clip(round(area * TWIN_DENSITY), *TWIN_SAMPLES))
-        d = _distance(sample_surface(m.vertices, m.faces, n, seed=seed + k), to_truth)
+        d = distance(sample_surface(m.vertices, m.faces, n, seed=seed + k), to_truth)
         w = np.full(n, area / n)
         kind = m.kind if m.kind in acc_d else "object"
         acc_d[kind].append(d)

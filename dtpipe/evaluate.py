@@ -77,12 +77,9 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 
 
 def distance_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n,) unsigned distance from each point to the nearest triangle, metres."""
-    import open3d as o3d
+    from dtpipe.synth.visibility import distance, raycaster
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(faces, np.uint32)))  # fmt: skip
-    return scene.compute_distance(o3d.core.Tensor(np.asarray(points, np.float32))).numpy().astype(np.float64)
+    return distance(points, raycaster([(vertices, faces)]))
 
 
 class _Run:
@@ -243,9 +240,8 @@ def _segmentation(items: list, item_labels: list[np.ndarray], input_labels: np.n
     }
 
 
-def _meshes(meshes: dict, segmentation: dict, truth: dict, root: Path, to_run: np.ndarray) -> dict:
-    import trimesh
-
+def _meshes(meshes: dict, segmentation: dict, true_meshes: list, to_run: np.ndarray) -> dict:
+    """true_meshes : each placed object's (vertices (v, 3), faces (f, 3)), in the truth's order."""
     from dtpipe.synth.objects import complete_cloud
     from dtpipe.synth.shapes import Part
 
@@ -254,12 +250,11 @@ def _meshes(meshes: dict, segmentation: dict, truth: dict, root: Path, to_run: n
         mesh = meshes.get(r["segment"]) if r["found"] else None
         if mesh is None or len(mesh.faces) == 0:
             continue
-        t = trimesh.load(root / truth["objects"][k]["mesh"], force="mesh", process=False)
-        tf = np.asarray(t.faces)
-        tv = _apply(to_run, t.vertices)
+        t_vertices, tf = true_meshes[k]
+        tv = _apply(to_run, t_vertices)
         mv, mf = _apply(mesh.pose, mesh.vertices), np.asarray(mesh.faces)
         acc = distance_to_mesh(sample_surface(mv, mf, MESH_SAMPLES, seed=k), tv, tf)
-        outer = complete_cloud(Part(r["class"], np.asarray(t.vertices), tf), MESH_SAMPLES,
+        outer = complete_cloud(Part(r["class"], t_vertices, tf), MESH_SAMPLES,
                                np.random.default_rng(k), name=r["object"])  # fmt: skip
         comp = distance_to_mesh(_apply(to_run, outer), mv, mf)
         rows.append({"object": r["object"], "segment": r["segment"], "triangles": int(len(mf)),
@@ -272,8 +267,13 @@ def _meshes(meshes: dict, segmentation: dict, truth: dict, root: Path, to_run: n
     return out
 
 
-def evaluate(output: str | Path, truth_path: str | Path, cache: str | Path | None = None) -> dict:
-    """Score the run in `output` against `truth_path`; returns what `dtpipe eval run` writes to eval.json."""
+def evaluate(
+    output: str | Path, truth_path: str | Path, cache: str | Path | None = None, surfaces: tuple | None = None
+) -> dict:
+    """Score the run in `output` against `truth_path`; returns what `dtpipe eval run` writes to eval.json.
+
+    surfaces : `synth.visibility.true_surfaces` of this truth, when the caller scores several runs
+    of one scene (they are computed here otherwise, once the run has exported meshes)."""
     from dtpipe.artifacts import Collection, Mesh
     from dtpipe.synth.dataset import read_truth
 
@@ -313,10 +313,13 @@ def evaluate(output: str | Path, truth_path: str | Path, cache: str | Path | Non
         for s in run.inputs(exp):
             art = run.load(s)
             if isinstance(art, Collection) and art.item_kind == Mesh.kind:
+                from dtpipe.synth.visibility import true_surfaces
+
+                samples, true_meshes = surfaces if surfaces is not None else true_surfaces(truth, root)
                 meshes = {m.name: m for m in art.items}
-                result["meshes"] = _meshes(meshes, result["segmentation"], truth, root, to_run)
+                result["meshes"] = _meshes(meshes, result["segmentation"], true_meshes, to_run)
                 result["meshes"]["stage"] = s["tag"]
-                result["coverage"] = _coverage(list(art.items), truth, root, to_run)
+                result["coverage"] = _coverage(list(art.items), samples, true_meshes, to_run)
                 result["coverage"]["stage"] = s["tag"]
                 break
         else:
@@ -324,14 +327,12 @@ def evaluate(output: str | Path, truth_path: str | Path, cache: str | Path | Non
     return result
 
 
-def _coverage(meshes: list, truth: dict, root: Path, to_run: np.ndarray) -> dict:
+def _coverage(meshes: list, samples: list, true_meshes: list, to_run: np.ndarray) -> dict:
     """`coverage.score` of the run's meshes against the truth's surfaces split seen / hidden."""
     from dtpipe.coverage import TwinMesh, score
-    from dtpipe.synth.visibility import true_surfaces
 
-    surfaces, truth_meshes = true_surfaces(truth, root)
     to_truth = np.linalg.inv(to_run)
     twin = [TwinMesh(m.name, m.meta.get("kind", "object"), m.meta.get("role"),
                      _apply(to_truth, _apply(m.pose, m.vertices)), np.asarray(m.faces))
             for m in meshes]  # fmt: skip
-    return score(surfaces, twin, truth_meshes)
+    return score(samples, twin, true_meshes)

@@ -104,6 +104,16 @@ def _dilate(mask: np.ndarray) -> np.ndarray:
     return out
 
 
+def _beyond(o, u, v, lo: np.ndarray, cell: float, shape: tuple, neighbours: list) -> np.ndarray:
+    """(shape) bool: raster cells whose centre lies beyond (outside the room of) some neighbour plane."""
+    ci, cj = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
+    centres = o + ((lo[0] + (ci + 0.5) * cell)[..., None] * u) + ((lo[1] + (cj + 0.5) * cell)[..., None] * v)
+    out = np.zeros(shape, bool)
+    for q in neighbours:
+        out |= centres @ q[:3] + q[3] < 0
+    return out
+
+
 def _rle(mask: np.ndarray) -> list[int]:
     """Run lengths of a flattened bool raster, starting with a run of False (possibly 0)."""
     flat = mask.ravel().astype(np.int8)
@@ -155,11 +165,7 @@ def extent(
     occupied = np.zeros(shape, bool)
     occupied[ij[:, 0], ij[:, 1]] = True
 
-    ci, cj = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
-    centres = o + ((lo[0] + (ci + 0.5) * cell)[..., None] * u) + ((lo[1] + (cj + 0.5) * cell)[..., None] * v)
-    out_of_room = np.zeros(shape, bool)
-    for q in neighbours:
-        out_of_room |= centres @ q[:3] + q[3] < 0
+    out_of_room = _beyond(o, u, v, lo, cell, shape, neighbours)
 
     through = np.zeros(shape, np.int64)
     if len(beyond):
@@ -174,7 +180,7 @@ def extent(
 
     cells = np.unique(np.concatenate([ij, np.floor((feet - lo) / cell).astype(np.int64)]), axis=0)
     hull = convex_hull(cells.astype(np.float64) + 0.5)
-    inside = _in_hull(np.c_[ci.ravel() + 0.5, cj.ravel() + 0.5], hull).reshape(shape)
+    inside = _in_hull(np.indices(shape).reshape(2, -1).T + 0.5, hull).reshape(shape)  # cell centres
     gaps = inside & ~occupied & ~out_of_room
     labels, count = _components(gaps)
     filled = occupied.copy()  # observed surface stays, beyond a neighbour too (floor through a wide door)
@@ -203,11 +209,7 @@ def plane_mesh(ext: dict) -> tuple[np.ndarray, np.ndarray]:
     n = np.asarray(ext["plane"][:3])
     cell, lo = float(ext["cell"]), np.asarray(ext["lo"], np.float64)
     neighbours = [np.asarray(q, np.float64) for q in ext["neighbours"]]
-    ci, cj = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
-    centres = o + ((lo[0] + (ci + 0.5) * cell)[..., None] * u) + ((lo[1] + (cj + 0.5) * cell)[..., None] * v)
-    out_of_room = np.zeros(shape, bool)
-    for q in neighbours:
-        out_of_room |= centres @ q[:3] + q[3] < 0
+    out_of_room = _beyond(o, u, v, lo, cell, shape, neighbours)
     cells = filled | (_dilate(filled) & out_of_room)  # one more cell across each junction, pulled back below
     ii, jj = np.nonzero(cells)
     if not len(ii):

@@ -325,9 +325,9 @@ class _Views:
             inside = np.all((ij >= 0) & (ij < near.shape), axis=1)
             d = np.full(len(points), np.inf)
             d[inside] = near[ij[inside, 0], ij[inside, 1]]
-            seen = r < d - margin if self.whole else ~(np.isfinite(d) & (r >= d - margin))
+            seen = r < d - margin  # an empty cell (d inf) passes: the ray went by the object
             if self.whole:
-                seen &= np.isfinite(d)
+                seen &= np.isfinite(d)  # ... unless the scene is known: then no return is no proof
             if normals is not None:
                 ray = (points - origin) / np.maximum(r, 1e-9)[:, None]
                 seen &= np.abs(np.einsum("ij,ij->i", ray, normals)) > cut
@@ -376,7 +376,9 @@ class _Completer:
                 raise BadInput(
                     self.config.device, f"device unavailable: {err}", fix="set device: cpu"
                 ) from None
-        if name == "fmpnet_adapted" and name not in self._models:  # adapted once, on the whole scan
+        # adapted once, on the whole scan: the self-check's hidden patches are then not hidden from
+        # it, so its scores flatter it (adapting per patch would cost `trials` times the steps)
+        if name == "fmpnet_adapted" and name not in self._models:
             from dtpipe.completion.data import box_frame, normalise, object_frame
 
             model = self._models["fmpnet"]

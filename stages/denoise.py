@@ -81,6 +81,9 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     ranged = config.radius_per_m is not None and len(cloud.sensors) and (
         cloud.sensor_index is not None or len(cloud.sensors) == 1
     )
+    if config.radius_per_m is not None and config.method == "radius" and not ranged:
+        log.warning("%s: radius_per_m needs the scanners' positions, which this cloud lacks; using radius %s m",
+                    cloud.name, config.radius)  # fmt: skip
     if config.method == "radius" and ranged:
         kept = _by_range(cloud, config)
         setting = f"radius {config.radius} m or {config.radius_per_m} m per m of range, min_neighbors {config.min_neighbors}"

@@ -78,6 +78,21 @@ def raycaster(meshes: list[tuple[np.ndarray, np.ndarray]]):
     return rc
 
 
+def distance(points: np.ndarray, rc) -> np.ndarray:
+    """(n,) unsigned distance from each point (n, 3) to the nearest triangle of `raycaster` `rc`, metres."""
+    import open3d as o3d
+
+    if not len(points):
+        return np.zeros(0)
+    return rc.compute_distance(o3d.core.Tensor(np.asarray(points, np.float32))).numpy().astype(np.float64)
+
+
+def mesh_area(v: np.ndarray, f: np.ndarray) -> float:
+    """Surface area of a triangle mesh (vertices (v, 3), faces (f, 3)), m^2."""
+    t = np.asarray(v, np.float64)[np.asarray(f)]
+    return float(np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum() / 2)
+
+
 def _count(area: float, density: float, lo: int, hi: int) -> int:
     return int(np.clip(round(area * density), lo, hi))
 
@@ -110,8 +125,7 @@ def _room_faces(v, f, bounds: np.ndarray, rng, density: float, lo: int, hi: int)
     f = f[facing & crosses]
     if not len(f):
         return np.zeros((0, 3)), np.zeros((0, 3)), 0.0
-    t = v[f]
-    whole = float(np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum() / 2)
+    whole = mesh_area(v, f)
     m = 4 * _count(whole, density, lo, hi)
     p, n = _sample_triangles(v, f, m, rng)
     keep = np.all((p >= bounds[0] - slack) & (p <= bounds[1] + slack), axis=1)
