@@ -30,6 +30,16 @@ BatchOpt = Annotated[int, typer.Option("--batch", min=1, help="Clouds a step (th
 SeedOpt = Annotated[
     int, typer.Option("--seed", help="Seed of initialisation, batches, splits and augmentation.")
 ]
+SidedOpt = Annotated[
+    float,
+    typer.Option(
+        "--sided",
+        min=0.0,
+        max=1.0,
+        help="Share of the samples whose hidden patches are one side or the top of the scan, not a random "
+        "pick: the model learns to extend a scan beyond its edge, as completion must.",
+    ),
+]
 ExcludeOpt = Annotated[
     list[str],
     typer.Option(
@@ -90,6 +100,7 @@ def train_command(
     batch: BatchOpt = 8,
     lr: Annotated[float, typer.Option("--lr", min=0.0, help="AdamW learning rate.")] = 1e-4,
     seed: SeedOpt = 0,
+    sided: SidedOpt = 0.0,
     exclude: ExcludeOpt = [],  # noqa: B006
     without: Annotated[
         list[str],
@@ -109,11 +120,12 @@ def train_command(
       dtpipe synth objects pairs --objects 140 --views 8
       dtpipe train pairs --preset small --self-supervised --out models/pretrain
     """
+    from dtpipe.completion.losses import LossConfig
     from dtpipe.completion.train import TrainConfig
 
     try:
         config = TrainConfig(preset=preset, mode="self-supervised" if self_supervised else "supervised", steps=steps,
-                             batch=batch, lr=lr, seed=seed, without=tuple(without))  # fmt: skip
+                             batch=batch, lr=lr, seed=seed, without=tuple(without), loss=LossConfig(sided=sided))  # fmt: skip
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None
     label = f"train {preset} ({config.mode})" + (f" without {', '.join(without)}" if without else "")
@@ -157,6 +169,7 @@ def finetune_command(
     steps: StepsOpt = 2000,
     batch: BatchOpt = 8,
     seed: SeedOpt = 0,
+    sided: SidedOpt = 0.0,
     exclude: ExcludeOpt = [],  # noqa: B006
 ) -> None:
     """Fine-tune a pretrained FMPNet on the target domain (paper 4.5, Table 4's defaults).
@@ -165,6 +178,7 @@ def finetune_command(
 
       dtpipe finetune cad-pairs --from models/pretrain --out models/finetuned --exclude ur10e
     """
+    from dtpipe.completion.losses import LossConfig
     from dtpipe.completion.train import TrainConfig
 
     try:
@@ -182,8 +196,9 @@ def finetune_command(
     stem = init / "model" if init.is_dir() else init
     try:
         config = TrainConfig(
-            init=str(stem), steps=steps, batch=batch, lr=lr, seed=seed, freeze=frozen, level_lr=rates
-        )
+            init=str(stem), steps=steps, batch=batch, lr=lr, seed=seed, freeze=frozen, level_lr=rates,
+            loss=LossConfig(sided=sided),
+        )  # fmt: skip
     except ValueError as err:
         raise typer.BadParameter(str(err)) from None
     _run(_pairs(data, exclude), out, config, f"fine-tune {stem}")
@@ -217,7 +232,10 @@ def eval_completion(
         typer.Option("--only", help="Score only this object's pairs (repeatable).", show_default=False),
     ] = [],  # noqa: B006
 ) -> None:
-    """Score a completion model per class (CD-l2, CD-l1, UCD-l2 x 1e4) next to the identity baseline.
+    """Score a completion model per class (CD-l2, CD-l1, UCD-l2 x 1e4) next to the identity and mirror baselines.
+
+    "model" is the completion as the complete stage adds it (the scan, plus the predicted points
+    its scanner could not have seen); "network" is the network's output as it stands.
 
     [bold]Example[/]
 
@@ -228,7 +246,7 @@ def eval_completion(
 
     from dtpipe.completion import checkpoint
     from dtpipe.completion.data import PairSet
-    from dtpipe.completion.evaluate import score
+    from dtpipe.completion.evaluate import WHO, score
 
     pairs = PairSet.load(data, set(only) if only else None)
     path = Path(model)
@@ -256,28 +274,21 @@ def eval_completion(
         box=box.SIMPLE_HEAD,
         pad_edge=False,
     )
-    t.add_column("class", no_wrap=True)
-    t.add_column("n", justify="right")
-    for who in ("model", "identity", "mirror"):
-        for metric in ("CD-l2", "CD-l1", "UCD-l2"):
-            t.add_column(f"{who}\n{metric}", justify="right", no_wrap=True)
-    for r in result["rows"]:
-        t.add_row(
-            r["class"], str(r["n"]), *_fmt_row(r["model"]), *_fmt_row(r["identity"]), *_fmt_row(r["mirror"])
-        )
-    t.add_section()
-    t.add_row(
-        "[bold]mean[/]",
-        str(result["pairs"]),
-        *_fmt_row(result["mean"]["model"]),
-        *_fmt_row(result["mean"]["identity"]),
-        *_fmt_row(result["mean"]["mirror"]),
-    )
+    for name, justify in (("class", "left"), ("n", "right"), ("", "left"), ("CD-l2", "right"),
+                          ("CD-l1", "right"), ("UCD-l2", "right")):  # fmt: skip
+        t.add_column(name, justify=justify, no_wrap=True)
+    whos = [w for w in WHO if w in result["mean"]]
+    for r in [*result["rows"], {"class": "[bold]mean[/]", "n": result["pairs"], **result["mean"]}]:
+        if r is not result["rows"][0]:
+            t.add_section()
+        for i, who in enumerate(whos):
+            t.add_row(r["class"] if i == 0 else "", str(r["n"]) if i == 0 else "", who, *_fmt_row(r[who]))
     con.print(t)
     mean = result["mean"]
     for who in ("identity", "mirror"):
-        con.print(f"against the {who} baseline: " + ", ".join(
-            _change(name, mean["model"][k], mean[who][k]) for name, k in (("CD-l2", "cd_l2"), ("UCD-l2", "ucd_l2"))
+        con.print(f"model against the {who} baseline: " + ", ".join(
+            _change(name, mean["model"][k], mean[who][k])
+            for name, k in (("CD-l2", "cd_l2"), ("CD-l1", "cd_l1"), ("UCD-l2", "ucd_l2"))
         ))  # fmt: skip
     if json_out:
         tmp = json_out.with_name(f".tmp-{json_out.name}")

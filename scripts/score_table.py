@@ -10,9 +10,9 @@ import sys
 
 
 def table(doc: dict) -> str:
-    who = ("model", "identity", "mirror")
+    who = [w for w in ("model", "network", "identity", "mirror") if w in doc["mean"]]
     head = "| class | n | " + " | ".join(f"{w} CD-l2 | {w} CD-l1 | {w} UCD-l2" for w in who) + " |"
-    lines = [head, "|---|---:|" + "---:|" * 9]
+    lines = [head, "|---|---:|" + "---:|" * (3 * len(who))]
 
     def cells(row: dict) -> str:
         return " | ".join(

@@ -19,6 +19,7 @@ CAD_VIEWS=${CAD_VIEWS:-24}         # views per CAD mesh
 PRETRAIN_STEPS=${PRETRAIN_STEPS:-1000}  # of 250..1500, the best CD-l1 on validation pairs (docs/model-card.md)
 FINETUNE_STEPS=${FINETUNE_STEPS:-800}
 LR=${LR:-5e-4}                     # pretraining, above the paper's 1e-4 for a CPU's 1,000 steps (not compared at equal steps)
+SIDED=${SIDED:-0}                  # share of samples whose hidden patches are one side or the top (docs/model-card.md)
 # CAD meshes held out for testing: one object of each class that has two or more.
 TEST_MESHES=${TEST_MESHES:-"kuka_kr6r900sixx ur10e ifra_conveyor aws_desk_c gz_cabinet"}
 INSTALL=${INSTALL:-dtpipe/completion/weights/fmpnet-small}
@@ -36,9 +37,9 @@ exclude=() only=()
 for m in $TEST_MESHES; do exclude+=(--exclude "$m"); only+=(--only "$m"); done
 
 step "pretraining on procedural equipment"
-"$DTPIPE" train "$WORK/proc-train" --preset small --self-supervised --steps "$PRETRAIN_STEPS" --lr "$LR" --seed "$SEED" --out "$WORK/pretrained"
+"$DTPIPE" train "$WORK/proc-train" --preset small --self-supervised --steps "$PRETRAIN_STEPS" --lr "$LR" --seed "$SEED" --sided "$SIDED" --out "$WORK/pretrained"
 step "fine-tuning on the CAD meshes' scans (test meshes excluded)"
-"$DTPIPE" finetune "$WORK/cad" --from "$WORK/pretrained" --steps "$FINETUNE_STEPS" --seed "$SEED" --out "$WORK/finetuned" "${exclude[@]}"
+"$DTPIPE" finetune "$WORK/cad" --from "$WORK/pretrained" --steps "$FINETUNE_STEPS" --seed "$SEED" --sided "$SIDED" --out "$WORK/finetuned" "${exclude[@]}"
 
 step "scores on objects no training step saw"
 "$DTPIPE" eval completion "$WORK/proc-test" --model "$WORK/finetuned" --json "$WORK/score-procedural.json"

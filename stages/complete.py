@@ -28,9 +28,9 @@ meta["completion"] (and so in the USD's customData).
 
 The winner's points farther than `fill_distance` from every observed point are added (so
 completion only fills what is missing), unless `free_space` finds that a scanner which saw the
-object would have seen them (`_Views`: in front of the nearest return around its ray, of the
+object would have seen them (`FreeSpace`: in front of the nearest return around its ray, of the
 whole scene when the stage has it, so other objects occlude too; a surface the ray would meet
-above `GRAZING` degrees is not ruled out, as it returns nothing). Added points copy the intensity
+above `freespace.GRAZING` degrees is not ruled out, as it returns nothing). Added points copy the intensity
 and colour of their nearest observed point. The output carries oriented normals for the mesh
 stage: observed points' face the scanner that saw them, added points' face away from the object's
 bounding-box centre. The model's weights file enters the cache key by its SHA-256.
@@ -46,6 +46,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from dtpipe.artifacts import PointCloud
+from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import AssetPath, In, StageConfig
 
@@ -57,8 +58,6 @@ TAKES = (
 GIVES = PointCloud
 
 log = logging.getLogger(__name__)
-WINDOW = 0.3  # m: the depth maps reach at least this far beyond an object's box
-GRAZING = 75.0  # degrees: a predicted surface met more steeply than this may return nothing
 PRIOR = 20  # self-check: points of precision 1 every candidate starts with
 Candidate = Literal["fmpnet", "fmpnet_adapted", "box", "cylinder", "mirror"]
 
@@ -230,111 +229,6 @@ def _normals(points: np.ndarray, cloud: PointCloud, observed: int, spacing: floa
     return n.astype(np.float32)
 
 
-class _Views:
-    """What each scanner that saw an object saw around it: per sensor with at least `min_seen` of
-    the object's points, a depth map over (azimuth, elevation) cells of twice their median angular
-    spacing, holding the nearest return of `scene` (the whole cleaned cloud when the stage has it,
-    else the object alone) in each cell of a window around the object. All in the object cloud's
-    frame."""
-
-    def __init__(self, cloud: PointCloud, scene: PointCloud | None, min_seen: int = 32) -> None:
-        import torch
-
-        from dtpipe.completion import ops
-
-        self.maps: list[tuple] = []
-        self.whole = scene is not None
-        if not len(cloud.sensors) or (cloud.sensor_index is None and len(cloud.sensors) > 1):
-            return
-        index = np.zeros(len(cloud), int) if cloud.sensor_index is None else np.asarray(cloud.sensor_index)
-        if scene is not None:
-            to_obj = np.linalg.inv(cloud.pose) @ scene.pose
-            scene_pts = scene.points.astype(np.float64) @ to_obj[:3, :3].T + to_obj[:3, 3]
-            scene_index = (
-                np.zeros(len(scene), int) if scene.sensor_index is None else np.asarray(scene.sensor_index)
-            )
-        rng = np.random.default_rng(0)
-        lo_xyz, hi = cloud.points.min(0).astype(np.float64), cloud.points.max(0).astype(np.float64)
-        for s in range(len(cloud.sensors)):
-            seen = cloud.points[index == s].astype(np.float64)
-            if len(seen) < min_seen:
-                continue
-            origin = cloud.sensors[s, :3, 3]
-            middle = seen.mean(0) - origin
-            towards = float(np.arctan2(middle[1], middle[0]))
-            ang, r = self.polar(seen, origin, towards)
-            sub = ang[rng.choice(len(ang), min(len(ang), 1024), replace=False)]
-            _, d2 = ops.knn(torch.from_numpy(np.pad(sub, ((0, 0), (0, 1))).astype(np.float32))[None],
-                            torch.from_numpy(np.pad(ang, ((0, 0), (0, 1))).astype(np.float32))[None], 2)  # fmt: skip
-            cell = 2 * max(float(np.median(np.sqrt(d2[0, :, 1].numpy()))), 1e-6)
-            ij = np.floor(ang / cell).astype(np.int64)
-            # the window: the object's box grown by a quarter of its size (at least WINDOW metres), where
-            # completions may stand
-            grow = np.maximum(0.25 * (hi - lo_xyz), WINDOW)
-            corners = (
-                np.array(np.meshgrid(*zip(lo_xyz - grow, hi + grow, strict=True), indexing="ij"))
-                .reshape(3, -1)
-                .T
-            )
-            box_ij = np.floor(self.polar(corners, origin, towards)[0] / cell).astype(np.int64)
-            lo = np.minimum(ij.min(0), box_ij.min(0)) - 2
-            shape = np.maximum(ij.max(0), box_ij.max(0)) - lo + 3
-            if scene is not None:  # the whole scene's returns in the window: other objects occlude too
-                mine = scene_pts[scene_index == s]
-                ang, r = self.polar(mine, origin, towards)
-                ij = np.floor(ang / cell).astype(np.int64)
-                inside = np.all((ij >= lo) & (ij < lo + shape), axis=1)
-                ij, r = ij[inside], r[inside]
-            depth = np.full(shape, np.inf)
-            np.minimum.at(depth, (ij[:, 0] - lo[0], ij[:, 1] - lo[1]), r)
-            # a point's depth: the nearest return of its cell and the 8 around it (random thinning
-            # leaves single cells empty; nine of them hold about 8 points)
-            pad = np.pad(depth, 1, constant_values=np.inf)
-            near = np.min([pad[1 + a : 1 + a + shape[0], 1 + b : 1 + b + shape[1]]
-                           for a in (-1, 0, 1) for b in (-1, 0, 1)], axis=0)  # fmt: skip
-            self.maps.append((origin, towards, cell, lo, near))
-
-    @staticmethod
-    def polar(xyz: np.ndarray, origin: np.ndarray, towards: float) -> tuple[np.ndarray, np.ndarray]:
-        """(azimuth from `towards` x cos(elevation), elevation) (n, 2) and range (n,) from `origin`."""
-        v = xyz.astype(np.float64) - origin
-        r = np.linalg.norm(v, axis=1)
-        el = np.arcsin(np.clip(v[:, 2] / np.maximum(r, 1e-9), -1, 1))
-        az = (np.arctan2(v[:, 1], v[:, 0]) - towards + np.pi) % (2 * np.pi) - np.pi
-        return np.stack([az * np.cos(el), el], 1), r
-
-    def hidden(
-        self, points: np.ndarray, margin: float = 0.0, normals: np.ndarray | None = None
-    ) -> np.ndarray:
-        """Which of `points` (m, 3) no scanner that saw the object could have seen -> bool (m,).
-
-        A point is seen when, for some scanner, the nearest return around its ray lies farther
-        than it by more than `margin` (the ray passed where it is), and, where its surface normal
-        (m, 3) is given, the ray meets it below `GRAZING` degrees of incidence (steeper surfaces
-        return nothing, so no return says nothing). A ray with no return around it at all is
-        unknown with the whole scene (indoors nearly every ray returns: none means the surface
-        it met was too steep or dark), and seen with the object alone (the ray passed it).
-        Sensors that saw none of the object say nothing; without sensors every point is hidden."""
-        hidden = np.ones(len(points), bool)
-        cut = np.cos(np.radians(GRAZING))
-        for origin, towards, cell, lo, near in self.maps:
-            if not len(points):
-                break
-            ang, r = self.polar(points, origin, towards)
-            ij = np.floor(ang / cell).astype(np.int64) - lo
-            inside = np.all((ij >= 0) & (ij < near.shape), axis=1)
-            d = np.full(len(points), np.inf)
-            d[inside] = near[ij[inside, 0], ij[inside, 1]]
-            seen = r < d - margin  # an empty cell (d inf) passes: the ray went by the object
-            if self.whole:
-                seen &= np.isfinite(d)  # ... unless the scene is known: then no return is no proof
-            if normals is not None:
-                ray = (points - origin) / np.maximum(r, 1e-9)[:, None]
-                seen &= np.abs(np.einsum("ij,ij->i", ray, normals)) > cut
-            hidden &= ~seen
-        return hidden
-
-
 def _adapt(model, x, config: Config):
     import copy
 
@@ -452,7 +346,7 @@ def _f1(p: float, r: float) -> float:
     return 0.0 if p + r == 0 else 2 * p * r / (p + r)
 
 
-def _fill(name: str, world: np.ndarray, cloud: PointCloud, views: _Views, complete: _Completer, limit: float,
+def _fill(name: str, world: np.ndarray, cloud: PointCloud, views: FreeSpace, complete: _Completer, limit: float,
           free_space: bool) -> dict:  # fmt: skip
     """Candidate `name` on the whole scan: its points `pred` (m, 3) world, `normals` (m, 3), the
     nearest observed point `idx` (m,) of each, `far` (m,): farther than `limit` from every observed
@@ -468,7 +362,7 @@ def _fill(name: str, world: np.ndarray, cloud: PointCloud, views: _Views, comple
     return {"pred": pred, "normals": normals, "idx": idx, "far": far, "new": new, "plausible": plausible}
 
 
-def _self_check(world: np.ndarray, cloud: PointCloud, views: _Views, complete: _Completer, names: list[str],
+def _self_check(world: np.ndarray, cloud: PointCloud, views: FreeSpace, complete: _Completer, names: list[str],
                 config: Config, spacing: float, limit: float, plausible: dict[str, float]) -> dict[str, dict]:  # fmt: skip
     """Per candidate: mean recall and precision over the hidden patches, the share of its
     whole completion no scanner contradicts (`plausible`), and the score: the F1 of the recall and
@@ -521,7 +415,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     spacing = _spacing(world)
     limit = config.fill_distance or 3 * spacing
     complete = _Completer(config, spacing)
-    views = _Views(cloud, scene)
+    views = FreeSpace(cloud, scene)
     names = list(dict.fromkeys(config.candidates))
     scores: dict[str, dict] = {}
     fills = {}

@@ -168,6 +168,25 @@ def test_losses_are_finite_weighted_and_reach_the_parameters():
     assert set(sparts) == {"complete", "normal"} and torch.isfinite(sup)
 
 
+def test_a_sided_split_hides_one_side_of_the_scan_and_a_random_one_scatters():
+    from dtpipe.completion.losses import _split
+
+    x = torch.linspace(-0.5, 0.5, 64)
+    centres = torch.stack([x, torch.zeros(64), torch.zeros(64)], 1).expand(200, 64, 3)  # patches on a line
+    span = lambda order: x[order[:, :20]].amax(1) - x[order[:, :20]].amin(1)  # noqa: E731  visible extent
+
+    random = _split(centres, 0.0, torch.Generator().manual_seed(0))
+    assert (random == random[0]).all()  # one permutation for the whole batch, as P2C's
+    assert span(random)[0] > 0.8
+    sided = span(_split(centres, 1.0, torch.Generator().manual_seed(0)))
+    # sideways the shown third is one end of the line; from the top (a quarter) the order is the noise's
+    assert 0.6 < (sided < 0.6).float().mean() < 0.85
+    half = span(_split(centres, 0.5, torch.Generator().manual_seed(0)))
+    assert 0.2 < (half < 0.6).float().mean() < 0.5
+    with pytest.raises(ValueError, match="sided"):
+        LossConfig(sided=1.5)
+
+
 def test_the_split_must_fit_the_patches():
     with pytest.raises(ValueError, match="the split needs 64"):
         self_supervised(FMPNet(TINY), torch.randn(1, 40, 3), LossConfig())

@@ -40,8 +40,11 @@ def unseen(tmp_path_factory):
 def test_the_shipped_model_completes_unseen_objects_better_than_their_scans(unseen):
     model, _ = checkpoint.load(SHIPPED)
     table = score(model, unseen)
-    got, identity, mirror = (table["mean"][k] for k in ("model", "identity", "mirror"))
+    got, net, identity, mirror = (table["mean"][k] for k in ("model", "network", "identity", "mirror"))
     # measured: CD-l2 321 against the identity's 544 and the mirror's 409 (x 1e4), UCD-l2 43;
     # an untrained network's blob scores UCD-l2 above 300 (docs/completion.md)
-    assert got["cd_l2"] < 0.7 * identity["cd_l2"] and got["cd_l2"] < mirror["cd_l2"]
-    assert got["ucd_l2"] < 80
+    assert net["cd_l2"] < 0.7 * identity["cd_l2"] and net["ucd_l2"] < 80
+    # as the complete stage adds it (the scan, plus what its scanner could not see); measured:
+    # CD-l2 294, CD-l1 531 against the identity's 544 and 773, UCD-l2 10
+    assert got["cd_l2"] < 0.6 * identity["cd_l2"] and got["cd_l1"] < 0.75 * identity["cd_l1"]
+    assert got["cd_l2"] < mirror["cd_l2"] and got["ucd_l2"] < net["ucd_l2"]

@@ -67,14 +67,14 @@ def test_completion_keeps_every_observed_point_and_adds_only_far_predictions(mod
 def test_free_space_keeps_only_what_the_scanner_could_not_have_seen():
     """A scanner 1.6 m above the origin saw two faces and the top of a box: a point behind them is
     hidden; a point in front of them, or beside the box where the scanner's rays passed it, was seen."""
-    from dtpipe.stages.complete import _Views
+    from dtpipe.completion.freespace import FreeSpace
 
     pts = half_box(4000)
     cloud = PointCloud(pts, sensor_index=np.zeros(len(pts), np.uint16), sensors=HEAD[None],
                        sensor_names=("st",), name="object_01", meta={"kind": "object"})  # fmt: skip
 
     def _hidden(probes, c, margin=0.0):
-        return _Views(c, None).hidden(probes, margin)
+        return FreeSpace(c, None).hidden(probes, margin)
 
     probes = np.array([
         [3.4, 2.2, 0.4],  # inside the box, behind the near faces: hidden
@@ -228,12 +228,12 @@ def test_a_shape_no_candidate_explains_is_left_as_scanned(model_file):
 
 
 def test_the_whole_scene_occludes_and_a_grazing_surface_is_not_seen_through():
-    from dtpipe.stages.complete import _Views
+    from dtpipe.completion.freespace import FreeSpace
 
     # an occluder between the scanner and a box: the box's middle is in its shadow
     obj, scene, s = scanned([((0.8, 0.8, 1.0), (4.0, 0.0, 0.5)), ((0.3, 0.3, 2.0), (2.0, 0.0, 1.0))], only=0)
     probe = np.array([[3.55, 0.0, 0.5]])  # just in front of the box's face, in the occluder's shadow
-    alone, whole = _Views(obj, None), _Views(obj, scene)
+    alone, whole = FreeSpace(obj, None), FreeSpace(obj, scene)
     assert not alone.hidden(probe, 0.02)[0]  # the box alone: no return of it there, so rays seem to pass
     assert whole.hidden(probe, 0.02)[0]  # with the occluder in the scene: behind it, hidden
     free = np.array([[3.4, 0.6, 0.5]])  # beside both, where the scanner's rays reached the wall

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from dtpipe.cli import app
 from dtpipe.completion import checkpoint
 from dtpipe.completion.data import Augment, PairSet, box_frame, normalise
-from dtpipe.completion.evaluate import metrics, score
+from dtpipe.completion.evaluate import WHO, added, metrics, score
 from dtpipe.completion.losses import LossConfig
 from dtpipe.completion.model import PRESETS, FMPNet, FMPNetConfig
 from dtpipe.completion.train import FINETUNE, TrainConfig, param_groups, schedules, train
@@ -50,8 +50,38 @@ def test_pairs_load_split_by_object_and_keep_their_index_positions(pairs):
     train_set, test_set = data.split({"tank_0"})
     assert set(test_set.objects) == {"tank_0"} and "tank_0" not in train_set.objects
     assert test_set.positions == (4, 5, 6, 7)
+    assert data.sensors.shape == (12, 3) and np.allclose(test_set.sensors, data.sensors[4:8])
     with pytest.raises(BadInput, match="no index.json"):
         PairSet.load(pairs / "cabinet_0")
+
+
+def test_pairs_without_sensors_load_and_broken_sensors_are_refused(pairs, tmp_path):
+    import shutil
+
+    root = tmp_path / "p"
+    shutil.copytree(pairs, root)
+    doc = json.loads((root / "index.json").read_text())
+    for p in doc["pairs"]:
+        del p["sensor"]
+    (root / "index.json").write_text(json.dumps(doc))
+    assert PairSet.load(root).sensors is None
+    doc["pairs"][0]["sensor"] = [1.0, "x"]
+    for p in doc["pairs"][1:]:
+        p["sensor"] = [0.0, 0.0, 1.0]
+    (root / "index.json").write_text(json.dumps(doc))
+    with pytest.raises(BadInput, match="sensor positions"):
+        PairSet.load(root)
+
+
+def test_only_what_the_scanner_could_not_see_is_added():
+    """A wall of points at x = 1 seen from the origin: a guess in front of it was seen empty, one
+    on it adds nothing, one behind it and one outside the scanner's view of the wall are added."""
+    y, z = np.meshgrid(np.linspace(-0.5, 0.5, 40), np.linspace(-0.5, 0.5, 40))
+    wall = np.stack([np.ones(y.size), y.ravel(), z.ravel()], 1)
+    guess = np.array([[0.6, 0.0, 0.0], [1.0, 0.01, 0.01], [1.3, 0.1, 0.0], [1.4, 0.0, 0.2]])
+    assert added(guess, wall, np.zeros(3)).tolist() == [False, False, True, True]
+    # from the other side, the wall hides the first guess and the others stand in front of it
+    assert added(guess, wall, np.array([2.5, 0.0, 0.0])).tolist() == [True, False, False, False]
 
 
 def test_augmentation_moves_partial_and_complete_together_and_renormalises():
@@ -146,12 +176,13 @@ def test_score_puts_the_identity_next_to_the_model_and_saves_predictions(pairs, 
     data = PairSet.load(pairs)
     result = score(FMPNet(TINY), data, batch=5, save=tmp_path)
     assert [r["class"] for r in result["rows"]] == ["cabinet", "table", "tank"]
-    assert all(
-        r["n"] == 4 and set(r) == {"class", "n", "model", "identity", "mirror"} for r in result["rows"]
-    )
+    assert all(r["n"] == 4 and set(r) == {"class", "n", *WHO} for r in result["rows"])
     ident, mirror = result["mean"]["identity"], result["mean"]["mirror"]
     assert ident["cd_l2"] > ident["ucd_l2"] > 0  # the partial lies on the shape but misses its back
     assert mirror["cd_l2"] < ident["cd_l2"]  # boxes and tanks are symmetric: the half-turn fills some
+    # the model reading keeps the scan: an untrained network's blob lies off the shape, the scan on it
+    assert result["mean"]["model"]["ucd_l2"] < result["mean"]["network"]["ucd_l2"]
+    assert result["sensors"] and "could not have seen" in result["convention"]
     assert "longest bounding-box side is 1" in result["convention"]
     saved = sorted(tmp_path.glob("*.npy"), key=lambda p: int(p.stem))
     assert [p.stem for p in saved] == [str(i) for i in range(12)]
@@ -178,7 +209,7 @@ def test_cli_trains_finetunes_and_scores(pairs, tmp_path, monkeypatch):
     assert r.exit_code == 0, r.output
     doc = json.loads(out.read_text())
     assert [row["class"] for row in doc["rows"]] == ["tank"] and doc["pairs"] == 4
-    assert set(doc["mean"]) == {"model", "identity", "mirror"} and "identity baseline" in r.output
+    assert set(doc["mean"]) == set(WHO) and "identity baseline" in r.output and "network" in r.output
     bad = runner.invoke(app, ["finetune", str(pairs), "--from", str(tmp_path / "pre"), "--freeze", "9"])
     assert bad.exit_code == 2 and "--freeze" in bad.output
 

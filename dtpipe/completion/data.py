@@ -81,11 +81,26 @@ def object_frame(
     return (world[pick] - centre) @ turn.T, centre, turn
 
 
+def _sensors(pairs: list[dict], index: Path) -> np.ndarray | None:
+    """(P, 3) scanner positions of the pairs, or None when some pair records none."""
+    if not all("sensor" in p for p in pairs):
+        return None
+    try:
+        sensors = np.asarray([p["sensor"] for p in pairs], dtype=np.float64)
+    except (TypeError, ValueError):
+        sensors = np.zeros(0)
+    if sensors.shape != (len(pairs), 3) or not np.isfinite(sensors).all():
+        raise BadInput(str(index), f"sensor positions of shape {sensors.shape}, or not finite",
+                       expected="one finite [x, y, z] per pair")  # fmt: skip
+    return sensors
+
+
 @dataclass(frozen=True, eq=False)
 class PairSet:
     """Pairs of one data folder. partial, complete : (P, n, 3) float32 in the objects' frames
     (complete None for partial scans only); classes, objects : (P,) names; positions : (P,) each
-    pair's place in index.json; root : the folder."""
+    pair's place in index.json; root : the folder; sensors : (P, 3) float64, where the scanner of
+    each partial stood (objects' frames), or None unless every pair records one."""
 
     root: Path
     partial: torch.Tensor
@@ -93,6 +108,7 @@ class PairSet:
     classes: tuple[str, ...]
     objects: tuple[str, ...]
     positions: tuple[int, ...]
+    sensors: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.objects)
@@ -128,8 +144,9 @@ class PairSet:
             if b is not None:
                 comps.append(b)
         complete = torch.from_numpy(np.stack(comps)).float() if comps else None
+        sensors = _sensors(pairs, index)
         return cls(root, torch.from_numpy(np.stack(parts)).float(), complete, tuple(p["class"] for p in pairs),
-                   tuple(p["object"] for p in pairs), tuple(i for i, _ in chosen))  # fmt: skip
+                   tuple(p["object"] for p in pairs), tuple(i for i, _ in chosen), sensors)  # fmt: skip
 
     def split(self, test_objects: set[str]) -> tuple[PairSet, PairSet]:
         """(pairs of the other objects, pairs of `test_objects`): a split by object."""
@@ -139,8 +156,9 @@ class PairSet:
     def _subset(self, mask: torch.Tensor) -> PairSet:
         idx = mask.nonzero()[:, 0].tolist()
         complete = None if self.complete is None else self.complete[mask]
+        sensors = None if self.sensors is None else self.sensors[mask.numpy()]
         return PairSet(self.root, self.partial[mask], complete, tuple(self.classes[i] for i in idx),
-                       tuple(self.objects[i] for i in idx), tuple(self.positions[i] for i in idx))  # fmt: skip
+                       tuple(self.objects[i] for i in idx), tuple(self.positions[i] for i in idx), sensors)  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -6,6 +6,9 @@ The partial cloud (B, N, 3) is grouped into G patches (FPS + kNN, as the encoder
 one random permutation per batch splits them into `visible` patches (the encoder's only input),
 `completion` patches (hidden; targets of the matching loss) and `latent` patches (hidden; targets
 of the latent loss) -- P2C's [20, 40, 4] of 64, which the paper writes as "[20%, 40%, 4%]".
+With `sided`, that share of the samples is split along a random direction instead (a side, or the
+top): the shown patches are one end of the scan and the hidden ones lie beyond them, as a
+scanner leaves a machine's back or top (`_split`; docs/model-card.md measures it).
 
 - **recon** (alpha, Eq. 14): for each visible centre, the ``region_ratio * M`` predicted points
   nearest to it; CD-L1 between them and the visible points.
@@ -25,6 +28,7 @@ CD-L1 is ops.chamfer(..., "l1"): half the sum of the two mean unsquared nearest 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -47,6 +51,7 @@ class LossConfig:
     latent_patches: int = 4
     region_ratio: int = 2  # predicted points a region: region_ratio x group_size
     per_branch: bool = True  # recon and match on input-started and seeded queries' points separately
+    sided: float = 0.0  # share of samples whose hidden patches are one side of the scan, not a random pick
     normal_k: int = 32
     normal_support: int = 16
 
@@ -55,6 +60,8 @@ class LossConfig:
             raise ValueError(
                 f"loss weights must be >= 0, got {self.recon}, {self.match}, {self.latent}, {self.normal}"
             )
+        if not 0 <= self.sided <= 1:
+            raise ValueError(f"sided is a share of the samples, in [0, 1]; got {self.sided}")
         if self.visible < 1 or self.completion < 0 or self.latent_patches < 0:
             raise ValueError(f"need visible >= 1, completion >= 0, latent_patches >= 0; got "
                              f"{self.visible}, {self.completion}, {self.latent_patches}")  # fmt: skip
@@ -64,6 +71,28 @@ def _regions(pred: torch.Tensor, centres: torch.Tensor, k: int) -> torch.Tensor:
     """The k predicted points nearest each centre: (B, P, 3), (B, R, 3) -> (B, R, k, 3), differentiable."""
     idx, _ = ops.knn(centres, pred, min(k, pred.shape[1]))
     return ops.gather(pred, idx)
+
+
+def _split(centres: torch.Tensor, sided: float, generator: torch.Generator | None) -> torch.Tensor:
+    """Patch order (B, G) per sample: the first patches are shown, the next hidden for matching,
+    the last for the latent loss. One random permutation for the whole batch, except for a
+    `sided` share of the samples, whose patches are ordered along a random direction (a side of
+    the object, or its top a quarter of the time), so that what is hidden is one contiguous
+    region beyond what is shown, as a scanner leaves a machine's back or top."""
+    b, g, _ = centres.shape
+    order = torch.randperm(g, generator=generator).to(centres.device).expand(b, g).clone()
+    if sided <= 0:
+        return order
+    pick = torch.rand(b, generator=generator) < sided
+    azimuth = torch.rand(b, generator=generator) * (2 * math.pi)
+    top = torch.rand(b, generator=generator) < 0.25
+    u = torch.stack([azimuth.cos(), azimuth.sin(), torch.zeros(b)], 1)
+    u[top] = torch.tensor([0.0, 0.0, 1.0])
+    along = (centres * u[:, None].to(centres)).sum(-1)  # (B, G)
+    along = along + 0.05 * torch.randn(b, g, generator=generator).to(centres)  # a ragged border
+    sided_order = along.argsort(1)
+    order[pick.to(centres.device)] = sided_order[pick.to(centres.device)]
+    return order
 
 
 def normal_consistency(pred: torch.Tensor, k: int = 32, support: int = 16) -> torch.Tensor:
@@ -87,13 +116,19 @@ def self_supervised(model: FMPNet, partial: torch.Tensor, config: LossConfig = L
             f"{partial.shape[1]} points make only {patches.shape[1]} patches; the split needs {groups}"
         )
     m = patches.shape[2]
-    perm = torch.randperm(groups, generator=generator).to(partial.device)
-    vis, com = perm[: c.visible], perm[c.visible : c.visible + c.completion]
-    lat = perm[c.visible + c.completion :]
+    order = _split(centres, c.sided, generator)  # (B, groups): visible, completion, latent
+    vis, com = order[:, : c.visible], order[:, c.visible : c.visible + c.completion]
+    lat = order[:, c.visible + c.completion :]
     absolute = patches + centres[:, :, None]
 
-    memory, _, feat = model.encode(patches[:, vis], centres[:, vis])
-    seen = absolute[:, vis].reshape(partial.shape[0], -1, 3)
+    def patches_of(idx: torch.Tensor) -> torch.Tensor:  # (B, K) -> (B, K, M, 3), centre-relative
+        return ops.gather(patches.flatten(2), idx).unflatten(-1, (m, 3))
+
+    def centres_of(idx: torch.Tensor) -> torch.Tensor:  # (B, K) -> (B, K, 3)
+        return ops.gather(centres, idx)
+
+    memory, _, feat = model.encode(patches_of(vis), centres_of(vis))
+    seen = ops.gather(absolute.flatten(2), vis).reshape(partial.shape[0], -1, 3)
     pred = model.decode(memory, feat, seen)
 
     terms: dict[str, torch.Tensor] = {}
@@ -105,14 +140,14 @@ def self_supervised(model: FMPNet, partial: torch.Tensor, config: LossConfig = L
     def region_cd(targets_at: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
         return sum(ops.chamfer(_regions(p, targets_at, k).flatten(1, 2), targets, "l1").mean() for p in parts)
 
-    terms["recon"] = c.recon * region_cd(centres[:, vis], seen)
+    terms["recon"] = c.recon * region_cd(centres_of(vis), seen)
     if c.completion and c.match:
-        hidden = absolute[:, com].reshape(partial.shape[0], -1, 3)
-        terms["match"] = c.match * region_cd(centres[:, com], hidden)
+        hidden = ops.gather(absolute.flatten(2), com).reshape(partial.shape[0], -1, 3)
+        terms["match"] = c.match * region_cd(centres_of(com), hidden)
     if c.latent_patches and c.latent:
-        guess = _regions(pred, centres[:, lat], m).detach() - centres[:, lat][:, :, None]
-        _, _, f_true = model.encode(patches[:, lat], centres[:, lat])
-        _, _, f_pred = model.encode(guess, centres[:, lat])
+        guess = _regions(pred, centres_of(lat), m).detach() - centres_of(lat)[:, :, None]
+        _, _, f_true = model.encode(patches_of(lat), centres_of(lat))
+        _, _, f_pred = model.encode(guess, centres_of(lat))
         terms["latent"] = c.latent * F.smooth_l1_loss(f_pred, f_true)
     if c.normal:
         terms["normal"] = c.normal * normal_consistency(pred, c.normal_k, c.normal_support)
