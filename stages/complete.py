@@ -20,7 +20,8 @@ patches of the observed points (the top first, as scanners miss a machine's top;
 each candidate complete what is left, and scores *recall* (the share of what hiding took away
 that comes back within `tolerance`) and *precision* (of what the candidate adds around the patch
 where the whole scan saw, the share on the scan). *Plausibility* is the share of the candidate's
-completion of the whole scan that no scanner saw through. The score is the F1 of recall and
+completion of the whole scan that no scanner saw through (by more than `plausible_depth`, so
+that a face fitted across a shallow recess does not count against it). The score is the F1 of recall and
 precision x plausibility; the best candidate passing `min_score`, `min_precision` and
 `min_plausible` completes the object, else it is left as scanned ("none"; the cloud goes on
 unchanged, so its mesh is the one without completion). The choice and every score are in
@@ -50,7 +51,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import AssetPath, In, StageConfig
 
-VERSION = 4
+VERSION = 5
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -99,10 +100,15 @@ class Config(StageConfig):
         description="Self-check: the least precision times plausibility (the share of its completion no scanner saw through) that completes.",
     )
     min_plausible: float = Field(
-        0.7,
+        0.5,
         ge=0,
         le=1,
         description="Self-check: the least share of a candidate's completion that no scanner saw through.",
+    )
+    plausible_depth: float = Field(
+        0.1,
+        ge=0,
+        description="Self-check: a candidate's point counts as seen through only this far in front of what a scanner saw, metres (a face fitted across a shallow recess is not).",
     )
     tolerance: float | None = Field(
         None,
@@ -347,18 +353,21 @@ def _f1(p: float, r: float) -> float:
 
 
 def _fill(name: str, world: np.ndarray, cloud: PointCloud, views: FreeSpace, complete: _Completer, limit: float,
-          free_space: bool) -> dict:  # fmt: skip
+          config: Config) -> dict:  # fmt: skip
     """Candidate `name` on the whole scan: its points `pred` (m, 3) world, `normals` (m, 3), the
     nearest observed point `idx` (m,) of each, `far` (m,): farther than `limit` from every observed
     point, `new` (m,): far and not seen by any scanner (or far only, without `free_space`), and
-    `plausible`: the share of its far points that no scanner contradicts."""
+    `plausible`: the share of its far points that no scanner saw through by more than
+    `plausible_depth` (a box face across a recess is plausible, a box around a robot arm is not)."""
     pred, normals = complete(name, world)
     idx, dist = _nearest(pred, world)
     inv = np.linalg.inv(cloud.pose)
+    local, local_normals = pred @ inv[:3, :3].T + inv[:3, 3], normals @ inv[:3, :3].T
     far = dist > limit
-    hidden = views.hidden(pred @ inv[:3, :3].T + inv[:3, 3], limit, normals @ inv[:3, :3].T)
-    new = far & hidden if free_space else far
-    plausible = float((far & hidden).sum() / far.sum()) if far.any() else 1.0
+    hidden = views.hidden(local, limit, local_normals)
+    new = far & hidden if config.free_space else far
+    deep = views.hidden(local, max(limit, config.plausible_depth), local_normals)
+    plausible = float((far & deep).sum() / far.sum()) if far.any() else 1.0
     return {"pred": pred, "normals": normals, "idx": idx, "far": far, "new": new, "plausible": plausible}
 
 
@@ -420,7 +429,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     scores: dict[str, dict] = {}
     fills = {}
     if config.select == "auto":
-        fills = {n: _fill(n, world, cloud, views, complete, limit, config.free_space) for n in names}
+        fills = {n: _fill(n, world, cloud, views, complete, limit, config) for n in names}
         scores = _self_check(world, cloud, views, complete, names, config, spacing, limit,
                              {n: f["plausible"] for n, f in fills.items()})  # fmt: skip
         fit = [n for n in names if scores[n]["precision"] * scores[n]["plausible"] >= config.min_precision
@@ -428,7 +437,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
         chosen = max(fit, key=lambda n: scores[n]["score"]) if fit else "none"
     else:
         chosen = config.select
-    fill = fills.get(chosen) or _fill(chosen, world, cloud, views, complete, limit, config.free_space)
+    fill = fills.get(chosen) or _fill(chosen, world, cloud, views, complete, limit, config)
     far, new = fill["far"], fill["new"]
     nearest = fill["idx"][new]
     inv = np.linalg.inv(cloud.pose)

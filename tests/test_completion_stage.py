@@ -216,6 +216,18 @@ def test_the_self_check_completes_a_box_with_a_prior_and_records_every_score(mod
     assert (added[:, 0] > 3.55).mean() > 0.2  # the back
 
 
+def test_a_box_fitted_across_a_shallow_recess_stays_plausible(model_file):
+    # a cabinet whose front is set back 6 cm between two pilasters: the box's front face stands in
+    # front of the recess, where the scanner saw through, but by less than plausible_depth
+    parts = [((1.14, 0.6, 1.0), (3.03, 1.0, 0.5)), ((1.2, 0.1, 1.0), (3.0, 0.65, 0.5)),
+             ((1.2, 0.1, 1.0), (3.0, 1.35, 0.5))]  # fmt: skip
+    obj, scene, _ = scanned(parts, res=0.2)  # 1 cm apart: the recess is deeper than 3 spacings
+    strict = run(obj, scene, model=model_file, candidates=["box"], plausible_depth=0.0)
+    lenient = run(obj, scene, model=model_file, candidates=["box"])
+    q0, q1 = (o.meta["completion"]["scores"]["box"]["plausible"] for o in (strict, lenient))
+    assert q1 > q0 + 0.1 and q1 > 0.9
+
+
 def test_a_shape_no_candidate_explains_is_left_as_scanned(model_file):
     # a thin T: a post and a bar far apart, seen from one side; a box or a cylinder round it
     # would stand where the scanner saw through
