@@ -6,8 +6,8 @@ training, and others) and one object 0.3-0.7 m from a wall, four TLS stations at
 E57. Each is run through `pipelines/workshop.yaml` as shipped and without its `complete` stage,
 and scored by `dtpipe eval run --compare`: per object the share of its seen and its hidden
 surface within 5 cm of the twin, and over the scene the equipment surface within 5 cm, structure
-(floor and walls) within 5 cm, the twin's 95th-percentile distance to the truth and the objects
-found as their own segment.
+(floor and walls) within 5 cm, the twin's 95th-percentile distance to the truth, the objects
+found as their own segment and which candidate the `complete` stage's self-check chose for each.
 
 Options: --seeds 1 2 3, --meshes DIR, --keep DIR (keep the scenes and runs there), --json FILE.
 Prints Markdown tables (docs/completion.md, the issue's closing note).
@@ -58,6 +58,19 @@ def without_complete(pipeline: Path, out: Path) -> Path:
     return out
 
 
+def chosen(output: Path) -> dict[str, str]:
+    """Each completed object's segment -> the candidate the self-check chose (the USD's customData)."""
+    from pxr import Usd
+
+    stage = Usd.Stage.Open(str(output / "twin.usdc"))
+    out = {}
+    for prim in stage.Traverse():
+        info = prim.GetCustomData().get("dtpipe")
+        if isinstance(info, dict) and "completion" in info:
+            out[prim.GetName()] = info["completion"]["method"]
+    return out
+
+
 def pct(v) -> str:
     return "-" if v is None else f"{100 * v:.1f}"
 
@@ -92,6 +105,7 @@ def main() -> None:
                "--compare", str(site / "without"), cwd=work, env=env)  # fmt: skip
         results[seed] = {
             "seconds": t,
+            "chosen": chosen(site / "shipped"),
             "shipped": json.loads((site / "shipped" / "eval.json").read_text()),
             "without": json.loads((site / "without" / "eval.json").read_text()),
         }
@@ -101,16 +115,22 @@ def main() -> None:
         )
 
     print(
-        "| seed | object | class | seen share | seen 5 cm | hidden 5 cm | hidden 5 cm without complete | found |"
+        "| seed | object | class | seen share | seen 5 cm | hidden 5 cm | hidden 5 cm without complete | found | chosen |"
     )
-    print("|---:|---|---|---:|---:|---:|---:|---|")
+    print("|---:|---|---|---:|---:|---:|---:|---|---|")
+    wins: dict[str, int] = {}
     for seed, r in results.items():
         a = {s["surface"]: s for s in r["shipped"]["coverage"]["surfaces"] if s["kind"] == "object"}
         b = {s["surface"]: s for s in r["without"]["coverage"]["surfaces"]}
         found = {o["object"]: o["found"] for o in r["shipped"]["segmentation"]["objects"]}
+        segment = {o["object"]: o.get("segment") for o in r["shipped"]["segmentation"]["objects"]}
         for k, s in a.items():
+            method = r["chosen"].get(segment.get(k), "-")
+            wins[method] = wins.get(method, 0) + 1
             print(f"| {seed} | {k} | {s['class']} | {pct(s['seen_share'])} | {pct(s['seen']['5cm'])} | "
-                  f"{pct(s['hidden']['5cm'])} | {pct(b[k]['hidden']['5cm'])} | {'yes' if found.get(k) else '**no**'} |")  # fmt: skip
+                  f"{pct(s['hidden']['5cm'])} | {pct(b[k]['hidden']['5cm'])} | {'yes' if found.get(k) else '**no**'} | "
+                  f"{method} |")  # fmt: skip
+    print("\nchosen by the self-check: " + ", ".join(f"{k} {v}" for k, v in sorted(wins.items())))
     print()
     print("| seed | equipment 5 cm | seen 5 cm | hidden 5 cm, mean over objects | floor 5 cm | walls 5 cm | "
           "equipment p95 cm | found | complete s |")  # fmt: skip

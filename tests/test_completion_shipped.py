@@ -48,3 +48,22 @@ def test_the_shipped_model_completes_unseen_objects_better_than_their_scans(unse
     # CD-l2 294, CD-l1 531 against the identity's 544 and 773, UCD-l2 10
     assert got["cd_l2"] < 0.6 * identity["cd_l2"] and got["cd_l1"] < 0.75 * identity["cd_l1"]
     assert got["cd_l2"] < mirror["cd_l2"] and got["ucd_l2"] < net["ucd_l2"]
+
+
+HELD_OUT = ["kuka_kr6r900sixx", "ur10e", "ifra_conveyor", "aws_desk_c", "gz_cabinet"]  # docs/model-card.md
+
+
+def test_the_shipped_model_completes_held_out_cad_meshes_as_the_stage_adds_it(shared_data, tmp_path):
+    """The CAD meshes no training step saw, three views each with a seed no training used: the
+    completion as the complete stage adds it beats the identity in CD-l2 and CD-l1, in every class."""
+    from dtpipe.synth.library import load_meshes
+    from dtpipe.synth.objects import make_pairs, write_index
+
+    sources = [(m.name, m.part) for m in load_meshes(shared_data / "meshes", HELD_OUT)]
+    write_index(tmp_path, make_pairs(tmp_path, sources, 3, 2027), {"seed": 2027, "n_points": 2048})
+    model, _ = checkpoint.load(SHIPPED)
+    table = score(model, PairSet.load(tmp_path))
+    got, identity = table["mean"]["model"], table["mean"]["identity"]
+    # measured: CD-l2 0.45x and CD-l1 0.67x the identity's (24 views a mesh, the model card: 0.36x, 0.66x)
+    assert got["cd_l2"] < 0.5 * identity["cd_l2"] and got["cd_l1"] < 0.85 * identity["cd_l1"]
+    assert all(r["model"]["cd_l1"] < r["identity"]["cd_l1"] for r in table["rows"])
