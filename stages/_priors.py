@@ -7,9 +7,11 @@ normals (m, 3), or None where the prior does not know them:
 
 - `box`: the upright box of the points (minimum-area footprint rectangle, floor to top), its four
   sides and its top; suits cabinets, machine tools, control consoles;
-- `cylinder`: the vertical cylinder of the points (least-squares circle of the footprint, floor to
-  top), its side and its top; suits tanks, drums, silos (nothing when the circle is wider than the
-  footprint: the points lie on no arc);
+- `cylinder`: the surface of revolution of the points about a vertical axis (the least-squares
+  circle of the footprint, refitted to the points near it so that legs and fittings do not pull
+  it), with the profile the scan shows: the outermost radius at each height, revolved, and closed
+  by a lid where it ends; suits tanks, drums and silos with flat, domed or coned tops (nothing when
+  the circle is wider than the footprint: the points lie on no arc);
 - `mirror`: the points reflected across the footprint's two vertical mid-planes and turned half
   a turn about its vertical axis; suits symmetric equipment seen from one side.
 """
@@ -19,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 MAX_POINTS = 400_000  # per face: a coarser grid beyond it
+SECTORS = 36  # cylinder: azimuth sectors a height band's points are counted in
 
 
 def _grid(extent_u: float, extent_v: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -76,28 +79,78 @@ def circle(xy: np.ndarray) -> tuple[np.ndarray, float]:
     return np.array([cx, cy]), float(np.sqrt(max(k + cx**2 + cy**2, 0.0)))
 
 
-def cylinder(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    """Points on the side and top of the vertical cylinder of `points`."""
+def axis(points: np.ndarray, spacing: float, rounds: int = 2) -> tuple[np.ndarray, float] | None:
+    """The vertical axis of points (n, 3) on a round shell: centre xy (2,) and radius, from the
+    least-squares circle of the footprint refitted `rounds` times to the points within a tenth of
+    the radius (at least 2 spacings) of it; None where the points lie on no arc (the circle is
+    wider than the footprint, or most points lie off it)."""
     xy = points[:, :2].astype(np.float64)
+    reach = float(np.linalg.norm(np.ptp(xy, axis=0)))  # a circle wider than the footprint explains nothing
+
+    def arc(c: np.ndarray, radius: float) -> bool:
+        return bool(np.isfinite(radius) and 0 < radius <= reach and np.linalg.norm(c - xy.mean(0)) <= reach)
+
     c, radius = circle(xy)
-    z0, z1 = float(points[:, 2].min()), float(points[:, 2].max())
-    reach = float(
-        np.linalg.norm(np.ptp(xy, axis=0))
-    )  # a circle wider than the points' footprint explains nothing
-    if not np.isfinite(radius) or radius <= 0 or radius > reach or np.linalg.norm(c - xy.mean(0)) > reach:
+    if not arc(c, radius):
+        return None
+    for _ in range(rounds):
+        near = np.abs(np.linalg.norm(xy - c, axis=1) - radius) < max(0.1 * radius, 2 * spacing)
+        if near.sum() < 10:
+            break
+        c, radius = circle(xy[near])
+    on = np.median(np.abs(np.linalg.norm(xy - c, axis=1) - radius)) < max(0.05 * radius, 2 * spacing)
+    return (c, radius) if arc(c, radius) and on else None
+
+
+def cylinder(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points on the vertical surface of revolution of `points` and its lid, with outward normals.
+
+    The profile r(z) is the 90th percentile of the points' distance from the axis in bands two
+    spacings high (at most 1.1 x the shell's radius), over the bands whose points spread round the
+    axis at least half as widely as the widest band's (in `SECTORS` sectors: legs and posts do
+    not), interpolated across the others and revolved a `spacing` apart from the lowest such band
+    up; the lid is a disc of the last band's radius at the top. Nothing when those bands span less
+    than half the radius in height (a table's top, a ring: no vessel)."""
+    found = axis(points, spacing)
+    if found is None:
         return np.zeros((0, 3)), np.zeros((0, 3))
-    arc, z = _grid(2 * np.pi * radius, z1 - z0, spacing)
-    ang = arc / radius
-    radial = np.c_[np.cos(ang), np.sin(ang)]
-    side = np.c_[c + radius * radial, z0 + z]
-    s, t = _grid(2 * radius, 2 * radius, spacing)
-    disc = np.c_[s - radius, t - radius]
-    disc = disc[np.linalg.norm(disc, axis=1) <= radius]
-    points = np.concatenate([side, np.c_[c + disc, np.full(len(disc), z1)]])
-    normals = np.concatenate(
-        [np.c_[radial, np.zeros(len(radial))], np.broadcast_to([0.0, 0, 1], (len(disc), 3))]
-    )
-    return points, normals
+    c, radius = found
+    rho = np.linalg.norm(points[:, :2].astype(np.float64) - c, axis=1)
+    z = points[:, 2].astype(np.float64)
+    z0, z1 = float(z.min()), float(z.max())
+    band = max(2 * spacing, (z1 - z0) / 400)
+    k = np.minimum(((z - z0) / band).astype(int), max(int(np.ceil((z1 - z0) / band)) - 1, 0))
+    d = points[:, :2].astype(np.float64) - c
+    azimuth = np.arctan2(d[:, 1], d[:, 0])
+    sector = ((azimuth + np.pi) / (2 * np.pi) * SECTORS).astype(int) % SECTORS
+    bands = [b for b in np.unique(k) if (k == b).sum() >= 3]
+    arcs = {b: len(np.unique(sector[k == b])) for b in bands}
+    widest = max(arcs.values(), default=0)
+    # a band is shell when its points spread round the axis as the best band's do; legs, posts and
+    # fittings below or beside a shell stand at a few azimuths and are not revolved
+    shell = [b for b in bands if arcs[b] >= widest / 2]
+    if not shell or (shell[-1] - shell[0] + 1) * band < radius / 2:  # a slab or a ring is no vessel
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    at = [z0 + (b + 0.5) * band for b in shell]
+    r_at = [min(float(np.quantile(rho[k == b], 0.9)), 1.1 * radius) for b in shell]
+    heights = np.arange(z0 + shell[0] * band, z1 + 1e-9, spacing)
+    r = np.interp(heights, at, r_at)
+    slope = np.gradient(r, heights) if len(heights) > 1 else np.zeros(1)
+    pts, nrm = [], []
+    for h, rr, dr in zip(heights, r, slope, strict=True):
+        m = max(8, int(np.ceil(2 * np.pi * rr / spacing)))
+        ang = np.linspace(0, 2 * np.pi, m, endpoint=False)
+        radial = np.c_[np.cos(ang), np.sin(ang)]
+        pts.append(np.c_[c + rr * radial, np.full(m, h)])
+        n = np.c_[radial, np.full(m, -dr)]
+        nrm.append(n / np.linalg.norm(n, axis=1, keepdims=True))
+    top = r[-1]
+    s, t = _grid(2 * top, 2 * top, spacing)
+    disc = np.c_[s - top, t - top]
+    disc = disc[np.linalg.norm(disc, axis=1) <= top]
+    pts.append(np.c_[c + disc, np.full(len(disc), z1)])
+    nrm.append(np.broadcast_to([0.0, 0.0, 1.0], (len(disc), 3)))
+    return np.concatenate(pts), np.concatenate(nrm)
 
 
 def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:

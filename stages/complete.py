@@ -12,8 +12,8 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   mean of its neighbours and thinned to the observed point spacing (`_consensus`);
 - `fmpnet_adapted`: the same after `adapt_steps` self-supervised steps on the object's own scan
   (test-time adaptation; slow on a CPU);
-- `box`, `cylinder`, `mirror`: the shape priors of `_priors` (upright box, vertical cylinder,
-  reflections across the footprint's mid-planes).
+- `box`, `cylinder`, `mirror`: the shape priors of `_priors` (upright box, vertical surface of
+  revolution with the scanned profile, reflections across the footprint's mid-planes).
 
 The **self-check** (`select: auto`) picks among them from the scan alone. It hides `trials`
 patches of the observed points (the top first, as scanners miss a machine's top; `_patches`), lets
@@ -51,7 +51,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import AssetPath, In, StageConfig
 
-VERSION = 5
+VERSION = 6
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -432,8 +432,10 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
         fills = {n: _fill(n, world, cloud, views, complete, limit, config) for n in names}
         scores = _self_check(world, cloud, views, complete, names, config, spacing, limit,
                              {n: f["plausible"] for n, f in fills.items()})  # fmt: skip
+        # a candidate that adds nothing to the whole scan (a prior that finds no shape there) is no choice
         fit = [n for n in names if scores[n]["precision"] * scores[n]["plausible"] >= config.min_precision
-               and scores[n]["plausible"] >= config.min_plausible and scores[n]["score"] >= config.min_score]  # fmt: skip
+               and scores[n]["plausible"] >= config.min_plausible and scores[n]["score"] >= config.min_score
+               and fills[n]["new"].any()]  # fmt: skip
         chosen = max(fit, key=lambda n: scores[n]["score"]) if fit else "none"
     else:
         chosen = config.select

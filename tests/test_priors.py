@@ -1,0 +1,70 @@
+"""The shape priors of the `complete` stage on hand-made partial scans with known surfaces."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dtpipe.stages import _priors
+
+
+def tank_surface(n: int, seed: int = 0) -> np.ndarray:
+    """n points (n, 3) on a tank at (2, 1): a shell of radius 0.6 m from 0.3 to 1.8 m, a dome 0.25 m
+    high on it, and four 8 cm legs just inside the shell down to the floor."""
+    rng = np.random.default_rng(seed)
+    part = rng.choice(3, n, p=[0.7, 0.2, 0.1])
+    a = rng.uniform(0, 2 * np.pi, n)
+    shell = np.c_[0.6 * np.cos(a), 0.6 * np.sin(a), rng.uniform(0.3, 1.8, n)]
+    u = np.sqrt(rng.uniform(0, 1, n))  # radius / 0.6 on the dome, uniform by area in plan
+    dome = np.c_[0.6 * u * np.cos(a), 0.6 * u * np.sin(a), 1.8 + 0.25 * np.sqrt(1 - u**2)]
+    leg = rng.integers(0, 4, n) * (np.pi / 2) + np.pi / 4
+    legs = np.c_[0.5 * np.cos(leg) + rng.uniform(-0.04, 0.04, n), 0.5 * np.sin(leg) + rng.uniform(-0.04, 0.04, n),
+                 rng.uniform(0.0, 0.3, n)]  # fmt: skip
+    p = np.where((part == 0)[:, None], shell, np.where((part == 1)[:, None], dome, legs))
+    return p + [2.0, 1.0, 0.0]
+
+
+def off_tank(p: np.ndarray) -> np.ndarray:
+    """Distance (m,) of points from the tank's shell and dome (legs aside)."""
+    q = p - [2.0, 1.0, 0.0]
+    rho = np.linalg.norm(q[:, :2], axis=1)
+    shell = np.where(q[:, 2] <= 1.8, np.abs(rho - 0.6), np.inf)
+    u = np.clip(rho / 0.6, 0, 1)
+    dome = np.where(q[:, 2] >= 1.8, np.abs(q[:, 2] - (1.8 + 0.25 * np.sqrt(1 - u**2))), np.inf)
+    below = np.where(q[:, 2] < 0.3, np.abs(rho - 0.6), np.inf)  # where the legs stand: the shell's line
+    return np.minimum(np.minimum(shell, dome), below)
+
+
+def test_the_cylinder_prior_revolves_the_scanned_profile_round_the_hidden_side():
+    whole = tank_surface(6000)
+    seen = whole[whole[:, 0] < 2.0]  # the half towards a scanner at x < 2
+    pts, normals = _priors.cylinder(seen, 0.02)
+    back = pts[pts[:, 0] > 2.3]
+    assert len(back) > 500  # the far side is there
+    # on the shell and the dome, not on a cylinder to the dome's top or a lid across it, and the
+    # legs are not revolved into a skirt
+    off = off_tank(pts)
+    assert np.quantile(off, 0.95) < 0.02 and np.median(off) < 0.01
+    assert pts[:, 2].min() > 0.25
+    above = pts[pts[:, 2] > 2.0]  # the dome's radius there: 0.36 m
+    assert len(above) and np.linalg.norm(above[:, :2] - [2.0, 1.0], axis=1).max() < 0.42
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)
+    outward = np.einsum("ij,ij->i", normals[:, :2], pts[:, :2] - [2.0, 1.0])
+    assert (outward >= -1e-9).mean() > 0.99
+
+
+def test_the_cylinder_prior_refuses_points_on_no_arc():
+    rng = np.random.default_rng(1)
+    wall = np.c_[rng.uniform(0, 2, 500), np.zeros(500), rng.uniform(0, 1, 500)]  # a flat panel
+    pts, normals = _priors.cylinder(wall, 0.02)
+    assert len(pts) == 0 and normals.shape == (0, 3)
+
+
+def test_the_cylinder_prior_is_no_vessel_for_a_table():
+    """A 1.6 x 0.8 m table top 5 cm thick on four legs: its top's points spread round any axis,
+    its legs stand at four azimuths; no surface of revolution explains it."""
+    rng = np.random.default_rng(2)
+    top = np.c_[rng.uniform(-0.8, 0.8, 3000), rng.uniform(-0.4, 0.4, 3000), rng.uniform(0.7, 0.75, 3000)]
+    corner = rng.integers(0, 4, 800)
+    legs = np.c_[np.where(corner % 2, 0.7, -0.7), np.where(corner // 2, 0.3, -0.3), rng.uniform(0, 0.7, 800)]
+    pts, _ = _priors.cylinder(np.concatenate([top, legs]), 0.02)
+    assert len(pts) == 0
