@@ -105,7 +105,7 @@ def axis(points: np.ndarray, spacing: float, rounds: int = 2) -> tuple[np.ndarra
 def cylinder(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
     """Points on the vertical surface of revolution of `points` and its lid, with outward normals.
 
-    The profile r(z) is the 90th percentile of the points' distance from the axis in bands two
+    The profile r(z) is the median of the points' distance from the axis in bands two
     spacings high (at most 1.1 x the shell's radius), over the bands whose points spread round the
     axis at least half as widely as the widest band's (in `SECTORS` sectors: legs and posts do
     not), interpolated across the others and revolved a `spacing` apart from the lowest such band
@@ -132,7 +132,7 @@ def cylinder(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray
     if not shell or (shell[-1] - shell[0] + 1) * band < radius / 2:  # a slab or a ring is no vessel
         return np.zeros((0, 3)), np.zeros((0, 3))
     at = [z0 + (b + 0.5) * band for b in shell]
-    r_at = [min(float(np.quantile(rho[k == b], 0.9)), 1.1 * radius) for b in shell]
+    r_at = [min(float(np.quantile(rho[k == b], 0.5)), 1.1 * radius) for b in shell]
     heights = np.arange(z0 + shell[0] * band, z1 + 1e-9, spacing)
     r = np.interp(heights, at, r_at)
     slope = np.gradient(r, heights) if len(heights) > 1 else np.zeros(1)
