@@ -9,7 +9,7 @@ normals (m, 3), or None where the prior does not know them:
   sides and its top; suits cabinets, machine tools, control consoles;
 - `cylinder`: the surface of revolution of the points about a vertical axis (the least-squares
   circle of the footprint, refitted to the points near it so that legs and fittings do not pull
-  it), with the profile the scan shows: the outermost radius at each height, revolved, and closed
+  it), with the profile the scan shows: the shell's radius at each height, revolved, and closed
   by a lid where it ends; suits tanks, drums and silos with flat, domed or coned tops (nothing when
   the circle is wider than the footprint: the points lie on no arc);
 - `mirror`: the points reflected across the footprint's two vertical mid-planes and turned half
@@ -115,13 +115,12 @@ def cylinder(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray
     if found is None:
         return np.zeros((0, 3)), np.zeros((0, 3))
     c, radius = found
-    rho = np.linalg.norm(points[:, :2].astype(np.float64) - c, axis=1)
+    d = points[:, :2].astype(np.float64) - c
+    rho, azimuth = np.linalg.norm(d, axis=1), np.arctan2(d[:, 1], d[:, 0])
     z = points[:, 2].astype(np.float64)
     z0, z1 = float(z.min()), float(z.max())
     band = max(2 * spacing, (z1 - z0) / 400)
     k = np.minimum(((z - z0) / band).astype(int), max(int(np.ceil((z1 - z0) / band)) - 1, 0))
-    d = points[:, :2].astype(np.float64) - c
-    azimuth = np.arctan2(d[:, 1], d[:, 0])
     sector = ((azimuth + np.pi) / (2 * np.pi) * SECTORS).astype(int) % SECTORS
     bands = [b for b in np.unique(k) if (k == b).sum() >= 3]
     arcs = {b: len(np.unique(sector[k == b])) for b in bands}

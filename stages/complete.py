@@ -20,19 +20,20 @@ patches of the observed points (the top first, as scanners miss a machine's top;
 each candidate complete what is left, and scores *recall* (the share of what hiding took away
 that comes back within `tolerance`) and *precision* (of what the candidate adds around the patch
 where the whole scan saw, the share on the scan). *Plausibility* is the share of the candidate's
-completion of the whole scan that no scanner saw through (by more than `plausible_depth`, so
-that a face fitted across a shallow recess does not count against it). The score is the F1 of recall and
-precision x plausibility; the best candidate passing `min_score`, `min_precision` and
-`min_plausible` completes the object, else it is left as scanned ("none"; the cloud goes on
+completion of the whole scan that no scanner saw through (by more than `plausible_depth`, so that
+a face fitted across a shallow recess does not count against it). The score is the F1 of recall
+and precision x plausibility; the best candidate passing `min_score`, `min_precision` and
+`min_plausible` that adds something to the whole scan completes the object, else it is left as
+scanned ("none"; the cloud goes on
 unchanged, so its mesh is the one without completion). The choice and every score are in
 meta["completion"] (and so in the USD's customData).
 
 The winner's points farther than `fill_distance` from every observed point are added (so
 completion only fills what is missing), unless `free_space` finds that a scanner which saw the
-object would have seen them (`FreeSpace`: in front of the nearest return around its ray, of the
-whole scene when the stage has it, so other objects occlude too; a surface the ray would meet
-above `freespace.GRAZING` degrees is not ruled out, as it returns nothing). Added points copy the intensity
-and colour of their nearest observed point. The output carries oriented normals for the mesh
+object would have seen them (`freespace.FreeSpace`: in front of the nearest return around its
+ray, of the whole scene when the stage has it, so other objects occlude too; a surface the ray
+would meet above `freespace.GRAZING` degrees is not ruled out, as it returns nothing). Added
+points copy the intensity and colour of their nearest observed point. The output carries oriented normals for the mesh
 stage: observed points' face the scanner that saw them, added points' face away from the object's
 bounding-box centre. The model's weights file enters the cache key by its SHA-256.
 """
