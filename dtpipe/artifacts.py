@@ -138,6 +138,15 @@ class PointCloud(Artifact):
     def __len__(self) -> int:
         return len(self.points)
 
+    def point_sensors(self) -> np.ndarray | None:
+        """(n,) int64: which of `sensors` captured each point, or None when that is not known (no
+        sensors, or several of them and no `sensor_index`)."""
+        if not len(self.sensors) or (self.sensor_index is None and len(self.sensors) > 1):
+            return None
+        if self.sensor_index is None:
+            return np.zeros(len(self), np.int64)
+        return self.sensor_index.astype(np.int64)
+
     def replace(self, **changes: Any) -> PointCloud:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)

@@ -24,18 +24,18 @@ completion of the whole scan that no scanner saw through (by more than `plausibl
 a face fitted across a shallow recess does not count against it). The score is the F1 of recall
 and precision x plausibility; the best candidate passing `min_score`, `min_precision` and
 `min_plausible` that adds something to the whole scan completes the object, else it is left as
-scanned ("none"; the cloud goes on
-unchanged, so its mesh is the one without completion). The choice and every score are in
-meta["completion"] (and so in the USD's customData).
+scanned ("none"; the cloud goes on unchanged, so its mesh is the one without completion). The
+choice and every score are in meta["completion"] (and so in the USD's customData).
 
 The winner's points farther than `fill_distance` from every observed point are added (so
 completion only fills what is missing), unless `free_space` finds that a scanner which saw the
 object would have seen them (`freespace.FreeSpace`: in front of the nearest return around its
 ray, of the whole scene when the stage has it, so other objects occlude too; a surface the ray
 would meet above `freespace.GRAZING` degrees is not ruled out, as it returns nothing). Added
-points copy the intensity and colour of their nearest observed point. The output carries oriented normals for the mesh
-stage: observed points' face the scanner that saw them, added points' face away from the object's
-bounding-box centre. The model's weights file enters the cache key by its SHA-256.
+points copy the intensity and colour of their nearest observed point. The output carries oriented
+normals for the mesh stage: observed points' face the scanner that saw them, added points' face
+away from the object's bounding-box centre. The model's weights file enters the cache key by its
+SHA-256.
 """
 
 from __future__ import annotations
@@ -48,6 +48,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from dtpipe.artifacts import PointCloud
+from dtpipe.completion import freespace
 from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import AssetPath, In, StageConfig
@@ -153,19 +154,6 @@ class Config(StageConfig):
         return self
 
 
-def _spacing(points: np.ndarray, samples: int = 2048) -> float:
-    """Median distance from a point (n, 3) to its nearest neighbour, over `samples` seeded points
-    (against all of them: the work grows as n, not n^2)."""
-    import torch
-
-    from dtpipe.completion import ops
-
-    p = torch.from_numpy(points.astype(np.float32))[None]
-    pick = np.random.default_rng(0).choice(len(points), min(samples, len(points)), replace=False)
-    _, d2 = ops.knn(p[:, np.sort(pick)], p, 2)
-    return float(np.median(np.sqrt(d2[0, :, 1].numpy())))
-
-
 def _nearest(query: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Index into `points` (m, 3) of each query's (n, 3) nearest point, and the distance."""
     import open3d as o3d
@@ -224,8 +212,8 @@ def _normals(points: np.ndarray, cloud: PointCloud, observed: int, spacing: floa
     pc.estimate_normals(_o3d.o3d().geometry.KDTreeSearchParamHybrid(radius=max(spacing, 1e-3) * 2, max_nn=30))
     n = np.asarray(pc.normals).copy()
     pts = points.astype(np.float64)
-    if len(cloud.sensors) and (cloud.sensor_index is not None or len(cloud.sensors) == 1):
-        index = None if cloud.sensor_index is None else np.asarray(cloud.sensor_index)
+    index = cloud.point_sensors()
+    if index is not None:
         n[:observed] = orient_to_sensors(pts[:observed], n[:observed], cloud.sensors, index)
         start = observed
     else:
@@ -422,8 +410,8 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
         )
         return cloud
     world = cloud.points.astype(np.float64) @ cloud.pose[:3, :3].T + cloud.pose[:3, 3]
-    spacing = _spacing(world)
-    limit = config.fill_distance or 3 * spacing
+    spacing = freespace.spacing(world)
+    limit = config.fill_distance or freespace.FILL * spacing
     complete = _Completer(config, spacing)
     views = FreeSpace(cloud, scene)
     names = list(dict.fromkeys(config.candidates))
@@ -457,9 +445,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     log.info("%s: %s (self-check %s); %d observed points, %d added, %d dropped as seen", cloud.name, chosen,
              ", ".join(f"{k} {v['score']:.2f}" for k, v in scores.items()) or "not run", len(cloud), int(new.sum()),
              int((far & ~new).sum()))  # fmt: skip
-    if (
-        not new.any()
-    ):  # nothing to add: the scan goes on as it came, so the mesh is the one without completion
+    if not new.any():  # nothing to add: the scan goes on as it came, so its mesh is the one without completion
         return cloud.replace(meta=meta)
     points = np.concatenate([cloud.points, local.astype(np.float32)])
     normals = _normals(points, cloud, len(cloud), limit)

@@ -4,9 +4,10 @@
 metres (isolated returns from reflections and dust). A terrestrial scanner's points spread apart
 with range, so with `radius_per_m` the radius grows with each point's distance from the scanner
 that returned it, to `radius_per_m` times that distance (never below `radius`): far walls and
-machines keep their sparse but true returns, a stray point in mid-air still has no neighbours. `statistical` drops points whose mean distance to their
-`neighbors` nearest points exceeds the cloud's mean by `std_ratio` standard deviations. A filter that
-removes more than `warn_above` of the cloud logs a warning; one that would remove every point fails.
+machines keep their sparse but true returns, a stray point in mid-air still has no neighbours.
+`statistical` drops points whose mean distance to their `neighbors` nearest points exceeds the
+cloud's mean by `std_ratio` standard deviations. A filter that removes more than `warn_above` of
+the cloud logs a warning; one that would remove every point fails.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import logging
 from typing import Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from dtpipe.artifacts import PointCloud
 from dtpipe.errors import BadInput
@@ -51,14 +52,19 @@ class Config(StageConfig):
         0.5, gt=0, le=1, description="Warn when the filter removes more than this fraction of the points."
     )
 
+    @model_validator(mode="after")
+    def _range_is_used(self) -> Config:
+        if self.radius_per_m is not None and self.method != "radius":
+            raise ValueError("radius_per_m applies to method: radius only; remove it or set method: radius")
+        return self
+
 
 def _by_range(cloud: PointCloud, config: Config, step: float = 1.15) -> np.ndarray:
     """Indices of the points with at least `min_neighbors` points within their own radius: the
     larger of `radius` and `radius_per_m` x their range, rounded up to steps of `step`x."""
     o3d = _o3d.o3d()
     pts = cloud.points.astype(np.float64)
-    index = np.zeros(len(pts), int) if cloud.sensor_index is None else np.asarray(cloud.sensor_index)
-    rng = np.linalg.norm(pts - cloud.sensors[index, :3, 3], axis=1)
+    rng = np.linalg.norm(pts - cloud.sensors[cloud.point_sensors(), :3, 3], axis=1)
     want = np.maximum(config.radius, config.radius_per_m * rng)
     band = np.ceil(np.log(want / config.radius) / np.log(step) - 1e-9).astype(int)
     nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(pts.astype(np.float32)))
@@ -78,9 +84,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     if n == 0:
         raise BadInput(cloud.name, "the cloud has no points", fix="check the stages before denoise")
     pc = _o3d.cloud(cloud.points)
-    ranged = config.radius_per_m is not None and len(cloud.sensors) and (
-        cloud.sensor_index is not None or len(cloud.sensors) == 1
-    )
+    ranged = config.radius_per_m is not None and cloud.point_sensors() is not None
     if config.radius_per_m is not None and config.method == "radius" and not ranged:
         log.warning("%s: radius_per_m needs the scanners' positions, which this cloud lacks; using radius %s m",
                     cloud.name, config.radius)  # fmt: skip

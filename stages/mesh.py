@@ -118,12 +118,11 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
         )
     progress.report(0.1, "normals")
     normals = np.asarray(pc.normals)
+    index = cloud.point_sensors()
     if cloud.normals is not None:
         how = "as the cloud carries them"
-    elif len(cloud.sensors) and (cloud.sensor_index is not None or len(cloud.sensors) == 1):
-        pc.normals = o3d.utility.Vector3dVector(
-            orient_to_sensors(pts, normals, cloud.sensors, cloud.sensor_index)
-        )
+    elif index is not None:
+        pc.normals = o3d.utility.Vector3dVector(orient_to_sensors(pts, normals, cloud.sensors, index))
         how = "towards the scanners"
     else:
         pc.orient_normals_consistent_tangent_plane(config.orient_neighbors)

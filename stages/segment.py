@@ -4,15 +4,17 @@ Planes are found one at a time with RANSAC (`plane_distance`) and kept as struct
 bound the room: a floor or ceiling is near-horizontal with at least `bound_fraction` of the other
 points above (below) it; a wall is near-vertical, spans at least `min_wall_span` metres and has that
 fraction of the other points on one side. The fraction counts the whole scene, floor and walls found
-before included, so a big flat machine side fails it and stays with the equipment. What is left is clustered with DBSCAN (`cluster_eps`,
-`cluster_min_points`), and clusters that come within `merge_gap` of each other in plan view are
-joined (a machine's head above its body, the arcs of a tank seen from different stations, split
-where grazing angles gave no returns); clusters smaller than `min_object_points` (dust, mixed pixels, stray returns) are
-dropped, unless they span `min_object_size` (a small machine far from the scanners). Every dropped
-cluster is logged with its size, place and reason, and listed in the collection's meta["dropped"]. Planes are searched and clusters built on a `voxel` grid, so both stay fast on millions of
-points. The output is one cloud per object, largest first (`object_01`, ...), each with its upright
-bounding box in `meta`, then one cloud per structure plane (`floor`, `wall_1`, ...) with its plane
-equation; later stages run once per item.
+before included, so a big flat machine side fails it and stays with the equipment. What is left is
+clustered with DBSCAN (`cluster_eps`, `cluster_min_points`), and clusters that come within
+`merge_gap` of each other in plan view are joined (a machine's head above its body, the arcs of a
+tank seen from different stations, split where grazing angles gave no returns); clusters smaller
+than `min_object_points` (dust, mixed pixels, stray returns) are dropped, unless they span
+`min_object_size` (a small machine far from the scanners). Every dropped cluster is logged with its
+size, place and reason, and listed in the collection's meta["dropped"]. Planes are searched and
+clusters built on a `voxel` grid, so both stay fast on millions of points. The output is one cloud
+per object, largest first (`object_01`, ...), each with its upright bounding box in `meta`, then one
+cloud per structure plane (`floor`, `wall_1`, ...) with its plane equation; later stages run once
+per item.
 """
 
 from __future__ import annotations
@@ -197,8 +199,8 @@ def _extent(k: int, planes: list, structure: list, inliers: np.ndarray, grid: np
 
     plane = planes[k]
     out = (grid @ plane[:3] + plane[3]) < -2 * config.plane_distance
-    if len(cloud.sensors) and (cloud.sensor_index is not None or len(cloud.sensors) == 1):
-        index = np.zeros(len(cloud), int) if cloud.sensor_index is None else np.asarray(cloud.sensor_index)
+    index = cloud.point_sensors()
+    if index is not None:
         origins = (cloud.sensors[:, :3, 3] @ cloud.pose[:3, :3].T) + cloud.pose[:3, 3]
         beyond, sensors = grid[out], origins[index[first[out]]]
     else:  # no scanner positions: every enclosed hole is filled
@@ -269,7 +271,8 @@ def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
     )
     voxel_clusters = [idx[labels == k] for k in range(labels.max() + 1)] if len(labels) else []
     # Clusters too small to be an object even joined with others take no part in joining.
-    floor_points = config.min_object_points / 10 if config.min_object_size else config.min_object_points / 4
+    least = config.min_object_points / 10  # what a cluster needs however far it spans (min_object_size)
+    floor_points = least if config.min_object_size else config.min_object_points / 4
     big = [c for c in voxel_clusters if weight[c].sum() >= floor_points]
     dropped = [_dropped(grid[c], int(weight[c].sum()), config) for c in voxel_clusters if weight[c].sum() < floor_points]
     if config.merge_gap is not None and len(big) > 1:
@@ -283,10 +286,11 @@ def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
     order = np.argsort(point_owner.astype(np.int16 if len(big) < 2**15 - 1 else np.int64), kind="stable")
     edges = np.searchsorted(point_owner[order], np.arange(len(big) + 1))
     clusters = [order[edges[k] : edges[k + 1]] for k in range(len(big))]
+
     def keeps(c: np.ndarray) -> bool:
         if len(c) >= config.min_object_points:
             return True
-        return bool(config.min_object_size and len(c) >= config.min_object_points / 10
+        return bool(config.min_object_size and len(c) >= least
                     and np.ptp(pts[c], axis=0).max() >= config.min_object_size)  # fmt: skip
 
     kept = sorted((c for c in clusters if keeps(c)), key=lambda c: (-len(c), c[0]))

@@ -113,3 +113,14 @@ def test_denoise_radius_grows_with_range_so_far_sparse_surfaces_stay():
     kept = ranged.points
     assert (kept[:, 0] > 14).sum() > 390 and (kept[:, 0] < 3).sum() > 3990
     assert not np.any(np.all(np.isclose(kept[:, None], stray[None].astype(np.float32)), axis=-1))
+    # a scanner position per point is what the radius grows from: without one, a warning and the fixed radius
+    several = cloud.replace(sensors=np.stack([np.eye(4)] * 2), sensor_names=("s", "t"))
+    assert several.point_sensors() is None and cloud.point_sensors().tolist() == [0] * len(cloud)
+    assert len(run("denoise", several, radius=0.05, min_neighbors=4, radius_per_m=0.01)) == len(fixed)
+
+
+def test_denoise_refuses_a_range_radius_for_the_statistical_filter():
+    from dtpipe.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="radius_per_m applies to method: radius only"):
+        validated(registry.get("denoise").config, {"method": "statistical", "radius_per_m": 0.01})

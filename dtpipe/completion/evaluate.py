@@ -41,7 +41,6 @@ from dtpipe.errors import BadInput
 SCALE = 1e4
 METRICS = ("cd_l2", "cd_l1", "ucd_l2")
 WHO = ("model", "network", "identity", "mirror")  # the rows of a table, in order
-FILL = 3.0  # point spacings: nearer the scan than this, a predicted point adds nothing (the stage's fill_distance)
 
 
 @torch.no_grad()
@@ -74,17 +73,13 @@ def mirrored(partial: torch.Tensor) -> torch.Tensor:
 
 def added(guess: np.ndarray, partial: np.ndarray, sensor: np.ndarray) -> np.ndarray:
     """Which points of a completion `guess` (P, 3) the `complete` stage would add to `partial`
-    (N, 3), scanned from `sensor` (3,), all in one frame -> bool (P,): farther than `FILL` point
-    spacings from the partial and in no space the scanner saw empty."""
+    (N, 3), scanned from `sensor` (3,), all in one frame -> bool (P,): farther than `freespace.FILL`
+    point spacings from the partial and in no space the scanner saw empty."""
     from dtpipe.artifacts import PointCloud
-    from dtpipe.completion.freespace import FreeSpace
+    from dtpipe.completion.freespace import FILL, FreeSpace, spacing
 
-    p, g = (
-        torch.from_numpy(partial.astype(np.float32))[None],
-        torch.from_numpy(guess.astype(np.float32))[None],
-    )
-    spacing = float(ops.knn(p, p, 2)[1][0, :, 1].sqrt().median())
-    limit = FILL * spacing
+    limit = FILL * spacing(partial)
+    p, g = torch.from_numpy(partial.astype(np.float32))[None], torch.from_numpy(guess.astype(np.float32))[None]
     far = ops.nearest_sq(g, p)[0].sqrt().numpy() > limit
     pose = np.eye(4)
     pose[:3, 3] = sensor

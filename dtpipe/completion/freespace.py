@@ -15,6 +15,20 @@ from dtpipe.artifacts import PointCloud
 
 WINDOW = 0.3  # m: the depth maps reach at least this far beyond an object's box
 GRAZING = 75.0  # degrees: a predicted surface met more steeply than this may return nothing
+FILL = 3.0  # point spacings: a completion adds only points farther than this from the scan
+
+
+def spacing(points: np.ndarray, samples: int = 2048) -> float:
+    """Median distance from a point (n, 3) to its nearest neighbour, over `samples` seeded points
+    (against all of them: the work grows as n, not n^2)."""
+    import torch
+
+    from dtpipe.completion import ops
+
+    p = torch.from_numpy(points.astype(np.float32))[None]
+    pick = np.random.default_rng(0).choice(len(points), min(samples, len(points)), replace=False)
+    _, d2 = ops.knn(p[:, np.sort(pick)], p, 2)
+    return float(np.median(np.sqrt(d2[0, :, 1].numpy())))
 
 
 class FreeSpace:
@@ -31,15 +45,15 @@ class FreeSpace:
 
         self.maps: list[tuple] = []
         self.whole = scene is not None
-        if not len(cloud.sensors) or (cloud.sensor_index is None and len(cloud.sensors) > 1):
+        index = cloud.point_sensors()
+        if index is None:
             return
-        index = np.zeros(len(cloud), int) if cloud.sensor_index is None else np.asarray(cloud.sensor_index)
         if scene is not None:
             to_obj = np.linalg.inv(cloud.pose) @ scene.pose
             scene_pts = scene.points.astype(np.float64) @ to_obj[:3, :3].T + to_obj[:3, 3]
-            scene_index = (
-                np.zeros(len(scene), int) if scene.sensor_index is None else np.asarray(scene.sensor_index)
-            )
+            scene_index = scene.point_sensors()
+            if scene_index is None:  # the scene's scanners unknown: its points count for every scanner's map
+                scene_index = np.zeros(len(scene), np.int64)
         rng = np.random.default_rng(0)
         lo_xyz, hi = cloud.points.min(0).astype(np.float64), cloud.points.max(0).astype(np.float64)
         for s in range(len(cloud.sensors)):
