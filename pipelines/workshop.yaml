@@ -16,6 +16,7 @@ stages:
   - type: denoise            # radius outlier removal, as in the paper; the radius grows with range
     radius: 0.05
     radius_per_m: 0.015      # about 3x the point spacing of a 0.3 degree scan thinned by half
+    grazing_reach: 3         # and sparse returns of surfaces met at a grazing angle stay
     min_neighbors: 6
   - type: segment            # floor and walls by RANSAC (to their full extent), machines by DBSCAN
   - type: complete           # each machine's unseen sides: FMPNet or a shape prior, as its own scan vouches

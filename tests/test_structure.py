@@ -122,5 +122,33 @@ def test_denoise_radius_grows_with_range_so_far_sparse_surfaces_stay():
 def test_denoise_refuses_a_range_radius_for_the_statistical_filter():
     from dtpipe.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="radius_per_m applies to method: radius only"):
-        validated(registry.get("denoise").config, {"method": "statistical", "radius_per_m": 0.01})
+    for name, value in (("radius_per_m", 0.01), ("grazing_reach", 3)):
+        with pytest.raises(ConfigError, match=f"{name} applies to method: radius only"):
+            validated(registry.get("denoise").config, {"method": "statistical", name: value})
+
+
+def test_denoise_keeps_a_surface_met_at_a_grazing_angle_and_drops_what_lies_off_it():
+    """A floor seen from a scanner 1.5 m up, 6-10 m away (about 80 degrees of incidence): rings of
+    returns 4 cm apart across the ray and 20-30 cm apart along it, half of them kept (a random
+    downsample). The ranged radius finds too few neighbours on it; `grazing_reach` keeps it and
+    still drops points a few centimetres off it and points in mid-air."""
+    rng = np.random.default_rng(4)
+    step = np.radians(0.3)
+    el, az = np.meshgrid(np.arange(np.radians(-14), np.radians(-8.5), step), np.arange(-0.3, 0.3, step))
+    el, az = el.ravel(), az.ravel()
+    r = 1.5 / np.sin(-el)
+    floor = np.c_[r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), rng.normal(0, 0.002, len(r))]
+    floor = floor[rng.random(len(floor)) < 0.5]
+    off = floor[rng.choice(len(floor), 10, replace=False)] + [0, 0, 0.08]  # 8 cm above the floor
+    stray = np.array([[7.0, 0.3, 0.9], [9.0, -0.5, 0.5]])
+    pts = np.concatenate([floor, off, stray])
+    sensor = np.eye(4)
+    sensor[2, 3] = 1.5
+    cloud = PointCloud(points=pts, sensors=sensor[None], sensor_names=("s",))
+    params = dict(radius=0.05, radius_per_m=0.015, min_neighbors=6)
+    plain = run("denoise", cloud, **params)
+    assert len(plain) < 0.5 * len(floor)  # most of the grazing floor has too few neighbours
+    kept = run("denoise", cloud, **params, grazing_reach=3).points
+    on_floor = np.abs(kept[:, 2]) < 0.01
+    assert on_floor.sum() > 0.97 * len(floor)
+    assert (~on_floor).sum() == 0  # neither the points above the floor nor the strays
