@@ -6,7 +6,10 @@ scanner that saw each point when the cloud knows its scanners (one tenth of a se
 points), otherwise made consistent over a `orient_neighbors`-nearest-neighbour graph (slow on big
 clouds). Poisson (Kazhdan and Hoppe 2013) at octree `depth` closes every surface, so two trims follow:
 vertices whose Poisson density is in the lowest `density_trim` quantile go (the "bubbles" spanning
-holes), then vertices farther than `max_distance` from every input point.
+holes), then vertices farther than `max_distance` from every input point. Poisson loses parts
+thinner than its cells, where the normals of both sides cancel (posts, shelves, arms, thin tops):
+the points farther than `gap_fill` point spacings (or Poisson cells, if larger) from what is left
+are meshed by ball pivoting (Bernardini et al. 1999) at 2, 4 and 8 of them and join the mesh.
 
 A floor, wall or ceiling whose extent `segment` found (meta "extent", `fill_structure`) is meshed
 flat instead, to that extent (`_planes.plane_mesh`): its blind spots and shadows filled, its
@@ -26,7 +29,7 @@ from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig
 from dtpipe.stages import _o3d
 
-VERSION = 4
+VERSION = 5
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = Mesh
 
@@ -49,6 +52,11 @@ class Config(StageConfig):
         None,
         gt=0,
         description="Drop vertices farther than this from the data, metres (default: 3 point spacings, at least 1.5 octree cells).",
+    )
+    gap_fill: float | None = Field(
+        1.5,
+        gt=0,
+        description="Ball-pivot the points farther than this many point spacings (or Poisson cells, if larger) from the trimmed Poisson surface (thin parts); null: off.",
     )
     min_points: int = Field(100, ge=4, description="Fail on clouds with fewer points than this.")
     flat_structure: bool = Field(
@@ -98,6 +106,26 @@ def _flat(cloud: PointCloud) -> Mesh:
                 name=cloud.name, meta=meta)  # fmt: skip
 
 
+def _fill_gaps(mesh, pc, spacing: float, reach: float):
+    """`mesh` (open3d) joined by the ball-pivoted mesh of the points of `pc` (with normals)
+    farther than `reach` x `spacing` from it, and the number of triangles that added."""
+    o3d = _o3d.o3d()
+    pts = np.asarray(pc.points)
+    if len(mesh.triangles):
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+        loose = scene.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy() > reach * spacing
+    else:
+        loose = np.ones(len(pts), bool)
+    if not loose.any():
+        return mesh, 0
+    around = np.flatnonzero(loose)
+    radii = o3d.utility.DoubleVector([2 * spacing, 4 * spacing, 8 * spacing])
+    pivot = o3d.geometry.TriangleMesh.create_from_point_cloud_ball_pivoting
+    pivoted = pivot(pc.select_by_index(around.tolist()), radii)
+    return mesh + pivoted, len(pivoted.triangles)
+
+
 def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
     (cloud,) = inputs
     o3d = _o3d.o3d()
@@ -139,16 +167,20 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
         if config.density_trim > 0
         else np.zeros(len(density), bool)
     )
+    spacing = float(np.median(np.asarray(pc.compute_nearest_neighbor_distance())))
+    cell = 1.1 * float(np.ptp(pts, axis=0).max()) / 2**config.depth  # Poisson's cube: scale 1.1
     if config.max_distance is not None:
         limit = config.max_distance
     else:  # what sampling and the octree allow: 3 point spacings, but never under 1.5 Poisson cells
-        spacing = float(np.median(np.asarray(pc.compute_nearest_neighbor_distance())))
-        cell = 1.1 * float(np.ptp(pts, axis=0).max()) / 2**config.depth  # Poisson's cube: scale 1.1
         limit = max(3.0 * spacing, 1.5 * cell)
     verts = o3d.geometry.PointCloud(mesh.vertices)
     far = np.asarray(verts.compute_point_cloud_distance(pc)) > limit
     mesh.remove_vertices_by_mask(drop | far)
     mesh.remove_unreferenced_vertices()
+    pivoted = 0
+    if config.gap_fill is not None and spacing > 0:
+        progress.report(0.9, "ball pivoting what Poisson left out")
+        mesh, pivoted = _fill_gaps(mesh, pc, max(spacing, cell), config.gap_fill)
     mesh.remove_degenerate_triangles()
     mesh.compute_vertex_normals()
     if len(mesh.triangles) == 0:
@@ -156,7 +188,8 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
             cloud.name, "trimming removed the whole surface", fix="lower density_trim or raise max_distance"
         )
     log.info(
-        "%s: normals oriented %s; Poisson depth %d gave %d triangles, %d after trimming (density < q%.2f, distance > %.3f m)",
+        "%s: normals oriented %s; Poisson depth %d gave %d triangles, %d after trimming (density < q%.2f, distance > %.3f m), "
+        "%d of them ball-pivoted",
         cloud.name,
         how,
         config.depth,
@@ -164,6 +197,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
         len(mesh.triangles),
         config.density_trim,
         limit,
+        pivoted,
     )
     return Mesh(
         vertices=np.asarray(mesh.vertices),

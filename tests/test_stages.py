@@ -140,6 +140,33 @@ def test_mesh_trims_surface_far_from_the_data():
     assert m.vertices[:, 2].min() > -0.15
 
 
+def test_mesh_ball_pivots_a_part_thinner_than_the_poisson_cells():
+    """A 0.6 m cube with a fin 2 mm thick on top, both its sides sampled: at depth 6 (1.5 cm
+    cells) their normals cancel and Poisson leaves the fin out; `gap_fill` meshes it."""
+    from dtpipe.synth.visibility import distance, raycaster
+
+    rng = np.random.default_rng(0)
+
+    def face(n, corner, u, v, normal):
+        a, b = rng.random((2, n))
+        return np.asarray(corner) + a[:, None] * u + b[:, None] * v, np.broadcast_to(normal, (n, 3))
+
+    x, y, z = np.eye(3) * 0.6
+    cube = [face(3600, [0, 0, 0], x, z, [0, -1, 0]), face(3600, y, x, z, [0, 1, 0]),
+            face(3600, [0, 0, 0], y, z, [-1, 0, 0]), face(3600, x, y, z, [1, 0, 0]), face(3600, z, x, y, [0, 0, 1])]  # fmt: skip
+    fin = [face(1200, [0.1, 0.299, 0.6], x * 2 / 3, z / 2, [0, -1, 0]),
+           face(1200, [0.1, 0.301, 0.6], x * 2 / 3, z / 2, [0, 1, 0])]  # fmt: skip
+    cloud = PointCloud(points=np.concatenate([p for p, _ in cube + fin]),
+                       normals=np.concatenate([n for _, n in cube + fin]).astype(np.float32))  # fmt: skip
+
+    def near(m, parts):
+        return (distance(np.concatenate([p for p, _ in parts]), raycaster([(m.vertices, m.faces)])) < 0.01).mean()
+
+    plain, filled = call("mesh", cloud, depth=6, gap_fill=None), call("mesh", cloud, depth=6)
+    assert near(plain, fin) < 0.2 and near(plain, cube) > 0.99
+    assert near(filled, fin) > 0.95 and near(filled, cube) > 0.99  # but its root, within 1.5 cells of the cube
+
+
 def test_mesh_rejects_tiny_clouds():
     with pytest.raises(BadInput, match="too few to mesh"):
         call("mesh", sphere_cloud(n=50))
