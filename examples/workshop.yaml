@@ -16,6 +16,7 @@ stages:
   - type: denoise           # radius outlier removal, as in the paper; the radius grows with range
     radius: 0.12
     radius_per_m: 0.03      # about 3x the point spacing of the 0.6 degree scans thinned to 70 %
+    grazing_reach: 3        # and sparse returns of surfaces met at a grazing angle stay
     min_neighbors: 4
   - type: segment           # floor and walls (RANSAC), machines (DBSCAN)
     cluster_eps: 0.25

@@ -138,9 +138,9 @@ def test_example_twin_is_within_its_bounds_of_the_truth(runs):
 def test_completion_covers_more_hidden_surface_and_never_less(runs, tmp_path):
     """The same run without `complete` (its upstream stages come from the cache), both scored by
     coverage. Measured on 2026-12-17 (2-core CPU): the self-check mirrors cabinet_00 (its hidden
-    surface within 5 cm 30.7 -> 44.4 %, seen 92.0 -> 99.9 %) and leaves the other four as
+    surface within 5 cm 30.7 -> 44.5 %, seen 92.0 -> 100 %) and leaves the other four as
     scanned, whose meshes are then the same as without completion; hidden surface over the
-    objects 30.5 -> 33.2 %; floor and walls 100 % both ways; the twin's equipment p95 3.1 cm."""
+    objects 34.2 % with completion; floor and walls 100 % both ways; the twin's equipment p95 3.6 cm."""
     import yaml
 
     *_, out, ev = runs
@@ -168,7 +168,7 @@ def test_completion_covers_more_hidden_surface_and_never_less(runs, tmp_path):
     )
     assert gain > 0.01  # at least one object completed, and it shows
     assert after["structure"]["all"]["all"]["5cm"] >= 0.98  # floor and walls to their full extent
-    assert after["accuracy"]["equipment"]["p95_m"] < 0.05  # measured 3.1 cm
+    assert after["accuracy"]["equipment"]["p95_m"] < 0.05  # measured 3.6 cm
     methods = {c["method"] for c in _completions(root)}
     assert methods <= {"none", "fmpnet", "box", "cylinder", "mirror"} and methods - {"none"}
 
