@@ -9,7 +9,8 @@ surface within 5 cm of the twin, and over the scene the equipment surface within
 (floor and walls) within 5 cm, the twin's 95th-percentile distance to the truth, the objects
 found as their own segment and which candidate the `complete` stage's self-check chose for each.
 
-Options: --seeds 1 2 3, --meshes DIR, --keep DIR (keep the scenes and runs there), --json FILE.
+Options: --seeds 1 2 3 (4 and 5: `UNSEEN`, other meshes), --meshes DIR, --keep DIR (keep the scenes
+and runs there), --json FILE.
 Prints Markdown tables (docs/completion.md, the issue's closing note).
 """
 
@@ -34,6 +35,11 @@ SCENES = {
     1: ["kuka_kr6r900sixx", "aws_shelf_d", "gz_control_console"],
     2: ["ur10e", "ifra_conveyor", "ariac_parts_bin"],
     3: ["aws_desk_c", "gz_cabinet", "fanuc_m20ia"],
+}
+# Workshops no setting was tuned on, with other meshes: run them with --seeds 4 5.
+UNSEEN = {
+    4: ["abb_irb2400", "ariac_conveyor", "aws_pallet_jack_b"],
+    5: ["ariac_kit_tray_table", "fanuc_lrmate200ic", "gz_control_console"],
 }
 
 
@@ -92,7 +98,7 @@ def main() -> None:
     results = {}
     for seed in args.seeds:
         site = work / f"site_{seed}"
-        only = [a for m in SCENES.get(seed, SCENES[1]) for a in ("--only", m)]
+        only = [a for m in {**SCENES, **UNSEEN}.get(seed, SCENES[1]) for a in ("--only", m)]
         if not (site / "truth.json").exists():
             dtpipe("synth", "scene", str(site), "--seed", str(seed), "--stations", "4", "--objects", "3",
                    "--meshes", str(args.meshes), *only, "--near-wall", "1", "--resolution", "0.3",
