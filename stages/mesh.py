@@ -9,7 +9,8 @@ vertices whose Poisson density is in the lowest `density_trim` quantile go (the 
 holes), then vertices farther than `max_distance` from every input point. Poisson loses parts
 thinner than its cells, where the normals of both sides cancel (posts, shelves, arms, thin tops):
 the points farther than `gap_fill` point spacings (or Poisson cells, if larger) from what is left
-are meshed by ball pivoting (Bernardini et al. 1999) at 2, 4 and 8 of them and join the mesh.
+are meshed by ball pivoting (Bernardini et al. 1999) with balls of 2, 4 and 8 spacings (or
+cells), and join the mesh.
 
 A floor, wall or ceiling whose extent `segment` found (meta "extent", `fill_structure`) is meshed
 flat instead, to that extent (`_planes.plane_mesh`): its blind spots and shadows filled, its
