@@ -9,9 +9,10 @@ normals (m, 3), or None where the prior does not know them:
   sides and its top; suits cabinets, machine tools, control consoles;
 - `cylinder`: the surface of revolution of the points about a vertical axis (the least-squares
   circle of the footprint, refitted to the points near it so that legs and fittings do not pull
-  it), with the profile the scan shows: the shell's radius at each height, revolved, and closed
-  by a lid where it ends; suits tanks, drums and silos with flat, domed or coned tops (nothing when
-  the circle is wider than the footprint: the points lie on no arc);
+  it), with the profile the scan shows: the shell's radius at each height, revolved, closed
+  underneath, and closed by a lid where it ends, or, where it narrows at its top, by the rest of
+  that domed head; suits tanks, drums and silos with flat or domed tops (nothing when the circle
+  is wider than the footprint: the points lie on no arc);
 - `mirror`: the points reflected across the footprint's two vertical mid-planes and turned half
   a turn about its vertical axis; suits symmetric equipment seen from one side.
 """
@@ -22,6 +23,7 @@ import numpy as np
 
 MAX_POINTS = 400_000  # per face: a coarser grid beyond it
 SECTORS = 36  # cylinder: azimuth sectors a height band's points are counted in
+HEAD = 0.95  # cylinder: a profile that ends narrower than this share of its widest ends in a domed head
 
 
 def _grid(extent_u: float, extent_v: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -109,8 +111,11 @@ def cylinder(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray
     spacings high (at most 1.1 x the shell's radius), over the bands whose points spread round the
     axis at least half as widely as the widest band's (in `SECTORS` sectors: legs and posts do
     not), interpolated across the others and revolved a `spacing` apart from the lowest such band
-    up; the lid is a disc of the last band's radius at the top. Nothing when those bands span less
-    than half the radius in height (a table's top, a ring: no vessel)."""
+    up; the lid is a disc of the last band's radius at the top, unless the profile, with the bands
+    above the shell, narrows there (`_head`): then the head goes on as a quarter-ellipse to its
+    apex. The bottom is a disc of the lowest band's radius (a vessel on legs is closed
+    underneath). Nothing when those bands span less than half the radius in height (a table's
+    top, a ring: no vessel)."""
     found = axis(points, spacing)
     if found is None:
         return np.zeros((0, 3)), np.zeros((0, 3))
@@ -130,10 +135,22 @@ def cylinder(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray
     shell = [b for b in bands if arcs[b] >= widest / 2]
     if not shell or (shell[-1] - shell[0] + 1) * band < radius / 2:  # a slab or a ring is no vessel
         return np.zeros((0, 3)), np.zeros((0, 3))
-    at = [z0 + (b + 0.5) * band for b in shell]
-    r_at = [min(float(np.quantile(rho[k == b], 0.5)), 1.1 * radius) for b in shell]
+
+    def profile(of: list) -> tuple[list, list]:  # the heights and radii of bands
+        middles = [z0 + (b + 0.5) * band for b in of]
+        return middles, [min(float(np.median(rho[k == b])), 1.1 * radius) for b in of]
+
+    at, r_at = profile(shell)
     heights = np.arange(z0 + shell[0] * band, z1 + 1e-9, spacing)
     r = np.interp(heights, at, r_at)
+    # the head is fitted to every band above the shell's too: a scanner below a dome sees it at few azimuths
+    head = _head(*map(np.array, profile(shell + [b for b in bands if b > shell[-1]])))
+    if head is not None:  # a domed head, seen from below: its quarter-ellipse, on to the apex
+        base, full, depth = head
+        rise = np.arange(base + spacing, base + depth - spacing / 2, spacing)
+        heights = np.r_[heights[heights <= base], rise, base + depth]
+        r = np.where(heights <= base, np.interp(heights, at, r_at),
+                     full * np.sqrt(np.clip(1 - ((heights - base) / depth) ** 2, 0, 1)))  # fmt: skip
     slope = np.gradient(r, heights) if len(heights) > 1 else np.zeros(1)
     pts, nrm = [], []
     for h, rr, dr in zip(heights, r, slope, strict=True):
@@ -143,13 +160,30 @@ def cylinder(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray
         pts.append(np.c_[c + rr * radial, np.full(m, h)])
         n = np.c_[radial, np.full(m, -dr)]
         nrm.append(n / np.linalg.norm(n, axis=1, keepdims=True))
-    top = r[-1]
-    s, t = _grid(2 * top, 2 * top, spacing)
-    disc = np.c_[s - top, t - top]
-    disc = disc[np.linalg.norm(disc, axis=1) <= top]
-    pts.append(np.c_[c + disc, np.full(len(disc), z1)])
-    nrm.append(np.broadcast_to([0.0, 0.0, 1.0], (len(disc), 3)))
+    for rr, h, up in ((r[-1], heights[-1], 1.0), (r[0], heights[0], -1.0)):  # the lid and the bottom
+        s, t = _grid(2 * rr, 2 * rr, spacing)
+        disc = np.c_[s - rr, t - rr]
+        disc = disc[np.linalg.norm(disc, axis=1) <= rr]
+        pts.append(np.c_[c + disc, np.full(len(disc), h)])
+        nrm.append(np.broadcast_to([0.0, 0.0, up], (len(disc), 3)))
     return np.concatenate(pts), np.concatenate(nrm)
+
+
+def _head(at: np.ndarray, r_at: np.ndarray) -> tuple[float, float, float] | None:
+    """Where the profile (radii r_at at heights at, (k,) each) narrows at its top below `HEAD` of
+    its widest, the domed head it begins: the height of its base (the highest band at full radius),
+    the full radius, and the depth of the quarter-ellipse r = full * sqrt(1 - ((z - base) / depth)^2)
+    through the narrowing bands (their median, at least to the last band, at most the full
+    radius); None for a flat top."""
+    full = float(r_at.max())
+    if r_at[-1] >= HEAD * full:
+        return None
+    base = float(at[np.flatnonzero(r_at >= 0.98 * full)[-1]])
+    cap = (at > base) & (r_at < 0.98 * full)
+    if not cap.any():
+        return None
+    depth = float(np.median((at[cap] - base) / np.sqrt(1 - (r_at[cap] / full) ** 2)))
+    return base, full, float(np.clip(depth, at[-1] - base, full))
 
 
 def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:

@@ -24,14 +24,15 @@ def tank_surface(n: int, seed: int = 0) -> np.ndarray:
 
 
 def off_tank(p: np.ndarray) -> np.ndarray:
-    """Distance (m,) of points from the tank's shell and dome (legs aside)."""
+    """Distance (m,) of points from the tank's shell, dome and bottom (legs aside)."""
     q = p - [2.0, 1.0, 0.0]
     rho = np.linalg.norm(q[:, :2], axis=1)
     shell = np.where(q[:, 2] <= 1.8, np.abs(rho - 0.6), np.inf)
     u = np.clip(rho / 0.6, 0, 1)
     dome = np.where(q[:, 2] >= 1.8, np.abs(q[:, 2] - (1.8 + 0.25 * np.sqrt(1 - u**2))), np.inf)
     below = np.where(q[:, 2] < 0.3, np.abs(rho - 0.6), np.inf)  # where the legs stand: the shell's line
-    return np.minimum(np.minimum(shell, dome), below)
+    bottom = np.where(rho <= 0.6, np.abs(q[:, 2] - 0.3), np.inf)
+    return np.minimum(np.minimum(shell, dome), np.minimum(below, bottom))
 
 
 def test_the_cylinder_prior_revolves_the_scanned_profile_round_the_hidden_side():
@@ -44,12 +45,28 @@ def test_the_cylinder_prior_revolves_the_scanned_profile_round_the_hidden_side()
     # legs are not revolved into a skirt
     off = off_tank(pts)
     assert np.quantile(off, 0.95) < 0.02 and np.median(off) < 0.01
-    assert pts[:, 2].min() > 0.25
+    assert pts[:, 2].min() > 0.25 and (pts[:, 2] < 0.31).sum() > 500  # closed underneath, above the legs
     above = pts[pts[:, 2] > 2.0]  # the dome's radius there: 0.36 m
     assert len(above) and np.linalg.norm(above[:, :2] - [2.0, 1.0], axis=1).max() < 0.42
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)
     outward = np.einsum("ij,ij->i", normals[:, :2], pts[:, :2] - [2.0, 1.0])
     assert (outward >= -1e-9).mean() > 0.99
+
+
+def test_the_cylinder_prior_closes_a_dome_seen_only_from_below():
+    """The tank's dome (0.25 m high on a 0.6 m shell) seen only up to 1.95 m, as scanners below it
+    see it: the prior goes on along the dome's curve to its apex instead of a flat lid at 1.95 m."""
+    whole = tank_surface(8000)
+    seen = whole[(whole[:, 0] < 2.0) & (whole[:, 2] < 1.95)]
+    pts, normals = _priors.cylinder(seen, 0.02)
+    off = off_tank(pts)  # a flat lid at 1.95 m: p95 6.7 cm, 11 cm at most
+    assert np.quantile(off, 0.95) < 0.03 and off.max() < 0.05
+    assert pts[:, 2].max() > 2.0  # the apex is at 2.05 m
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)
+    # a flat-topped drum keeps its flat lid
+    drum = whole[whole[:, 2] <= 1.8]
+    flat, _ = _priors.cylinder(drum[drum[:, 0] < 2.0], 0.02)
+    assert abs(flat[:, 2].max() - 1.8) < 0.02 and (np.abs(flat[:, 2] - flat[:, 2].max()) < 1e-9).sum() > 500
 
 
 def test_the_cylinder_prior_refuses_points_on_no_arc():
