@@ -6,8 +6,9 @@ Generates the example's scans (the Makefile's EXAMPLE_SCENE), runs examples/work
 and draws both twins' meshes from the same viewpoint:
 - left, "as scanned": fixed-radius denoise, floors and walls meshed by Poisson from their points,
   no completion (what the pipeline made before the twin-completeness work);
-- right, "completed": the pipeline as shipped (range-aware denoise, floors and walls flat to their
-  full extent, each machine completed by FMPNet or a shape prior, as its self-check picks).
+- right, "completed": the pipeline as shipped (range- and grazing-aware denoise, floors and walls
+  flat to their full extent, thin parts ball-pivoted, each machine completed by FMPNet or a shape
+  prior, as its self-check picks).
 Each panel's title gives the share of the true equipment and structure surface within 5 cm
 (`dtpipe eval run`).
 """
@@ -26,8 +27,8 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
 SCENE = ["--seed", "7", "--stations", "4", "--objects", "5", "--room", "10x7", "--resolution", "0.6"]
-BEFORE = ["--set", "denoise.radius_per_m=null", "--set", "segment.fill_structure=false", "--set",
-          "complete.select=none"]  # fmt: skip
+BEFORE = ["--set", "denoise.radius_per_m=null", "--set", "denoise.grazing_reach=null", "--set",
+          "segment.fill_structure=false", "--set", "mesh.gap_fill=null", "--set", "complete.select=none"]  # fmt: skip
 
 
 def dtpipe(*args: str, env: dict) -> None:
