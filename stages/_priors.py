@@ -105,7 +105,8 @@ def axis(points: np.ndarray, spacing: float, rounds: int = 2) -> tuple[np.ndarra
 
 
 def cylinder(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    """Points on the vertical surface of revolution of `points` and its lid, with outward normals.
+    """Points on the vertical surface of revolution of `points`, its lid and its bottom, with
+    outward normals.
 
     The profile r(z) is the median of the points' distance from the axis in bands two
     spacings high (at most 1.1 x the shell's radius), over the bands whose points spread round the

@@ -120,10 +120,9 @@ def _fill_gaps(mesh, pc, spacing: float, reach: float):
         loose = np.ones(len(pts), bool)
     if not loose.any():
         return mesh, 0
-    around = np.flatnonzero(loose)
     radii = o3d.utility.DoubleVector([2 * spacing, 4 * spacing, 8 * spacing])
     pivot = o3d.geometry.TriangleMesh.create_from_point_cloud_ball_pivoting
-    pivoted = pivot(pc.select_by_index(around.tolist()), radii)
+    pivoted = pivot(pc.select_by_index(np.flatnonzero(loose).tolist()), radii)
     return mesh + pivoted, len(pivoted.triangles)
 
 
