@@ -54,7 +54,7 @@ def frame(plane: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return o, u, v
 
 
-def _components(mask: np.ndarray) -> tuple[np.ndarray, int]:
+def components(mask: np.ndarray) -> tuple[np.ndarray, int]:
     """4-connected components of a 2-D bool raster -> labels (same shape, -1 off the mask), count."""
     labels = np.full(mask.shape, -1)
     ij = np.argwhere(mask)
@@ -86,7 +86,7 @@ def convex_hull(p: np.ndarray) -> np.ndarray:
     return np.array(half(p) + half(p[::-1]))
 
 
-def _in_hull(q: np.ndarray, hull: np.ndarray) -> np.ndarray:
+def in_hull(q: np.ndarray, hull: np.ndarray) -> np.ndarray:
     """(n,) bool: points q (n, 2) inside or on the counter-clockwise convex polygon `hull` (h, 2)."""
     if len(hull) < 3:
         return np.zeros(len(q), bool)
@@ -180,9 +180,9 @@ def extent(
 
     cells = np.unique(np.concatenate([ij, np.floor((feet - lo) / cell).astype(np.int64)]), axis=0)
     hull = convex_hull(cells.astype(np.float64) + 0.5)
-    inside = _in_hull(np.indices(shape).reshape(2, -1).T + 0.5, hull).reshape(shape)  # cell centres
+    inside = in_hull(np.indices(shape).reshape(2, -1).T + 0.5, hull).reshape(shape)  # cell centres
     gaps = inside & ~occupied & ~out_of_room
-    labels, count = _components(gaps)
+    labels, count = components(gaps)
     filled = occupied.copy()  # observed surface stays, beyond a neighbour too (floor through a wide door)
     openings = 0
     for k in range(count):

@@ -14,7 +14,12 @@ normals (m, 3), or None where the prior does not know them:
   that domed head; suits tanks, drums and silos with flat or domed tops (nothing when the circle
   is wider than the footprint: the points lie on no arc);
 - `mirror`: the points reflected across the footprint's two vertical mid-planes and turned half
-  a turn about its vertical axis; suits symmetric equipment seen from one side.
+  a turn about its vertical axis; suits symmetric equipment seen from one side;
+- `levels`: every horizontal surface the scan shows below the scanners (table tops, shelf
+  boards) and the object's top, carried across the object at its height (the stage adds them to
+  a mirrored object: what no side shows, no reflection restores). It takes the scanners' lowest
+  height too, and returns, third, each point's level: the stage judges each level on its own
+  and drops those that stand where a scanner saw through.
 """
 
 from __future__ import annotations
@@ -24,6 +29,8 @@ import numpy as np
 MAX_POINTS = 400_000  # per face: a coarser grid beyond it
 SECTORS = 36  # cylinder: azimuth sectors a height band's points are counted in
 HEAD = 0.95  # cylinder: a profile that ends narrower than this share of its widest ends in a domed head
+LEVEL_AREA = 0.04  # levels: m^2 of horizontal surface at one height that make a level
+LEVEL_RISE = 0.3  # levels: a wall rising this far above a level bounds it (m)
 
 
 def _grid(extent_u: float, extent_v: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -187,6 +194,80 @@ def _head(at: np.ndarray, r_at: np.ndarray) -> tuple[float, float, float] | None
     return base, full, float(np.clip(depth, at[-1] - base, full))
 
 
+def _heights(z: np.ndarray, z0: float, step: float, need: float) -> list[float]:
+    """Heights of the horizontal surfaces among the heights z (k,) of horizontal points: runs of
+    bins `step` high from z0 with at least `need` points each, the median of each run."""
+    if not len(z):
+        return []
+    b = np.floor((z - z0) / step).astype(int)
+    full = np.flatnonzero(np.bincount(b) >= need)
+    runs = np.split(full, np.flatnonzero(np.diff(full) > 1) + 1) if len(full) else []
+    return [float(np.median(z[(b >= r[0]) & (b <= r[-1])])) for r in runs]
+
+
+def levels(
+    points: np.ndarray, spacing: float, eye: float = np.inf
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points on every level of `points`: each height below `eye` (the lowest scanner's) where at
+    least `LEVEL_AREA` of horizontal surface shows (normals within 25 degrees of vertical; above
+    the scanners, the bottoms of pipes side by side would look like one), and the top (the
+    highest height with 8 points within 3 spacings below it: stray returns above it do not
+    count). A level covers the convex hull of the object's points within 3 spacings of its
+    height, reflected across the footprint's mid-planes (a board seen at its front edge and posts
+    spans the rack; a top seen on two sides spans the box), less what lies beyond a wall rising
+    from it (points with horizontal normals up to `LEVEL_RISE` above: a desk does not run on into
+    the cabinet behind it). Normals point up; the third array numbers each point's level."""
+    from dtpipe.stages import _o3d
+    from dtpipe.stages._planes import components, convex_hull, in_hull
+
+    pts = points.astype(np.float64)
+    pc = _o3d.cloud(pts)
+    pc.estimate_normals(_o3d.o3d().geometry.KDTreeSearchParamKNN(16))
+    nz = np.abs(np.asarray(pc.normals)[:, 2])
+    c, r, h, z0, z1 = footprint(pts)
+    cell = max(2 * spacing, 0.02, float(np.sqrt(4 * h.prod() / MAX_POINTS)))
+    band = max(3 * spacing, 0.03)
+    shape = np.maximum(np.ceil(2 * h / cell).astype(int), 1)
+    ij = np.clip(np.floor(((pts[:, :2] - c) @ r + h) / cell).astype(int), 0, shape - 1)  # footprint cells
+    found = _heights(pts[nz > 0.9, 2], z0, max(2 * spacing, 0.02), LEVEL_AREA / max(spacing, 1e-3) ** 2 / 2)
+    found = [z for z in found if z < eye]
+    z = np.sort(pts[:, 2])[::-1]
+    dense = np.flatnonzero(z[:-7] - z[7:] <= band) if len(z) > 8 else []
+    top = float(z[dense[0]]) if len(dense) else z1  # the highest height with 8 points within a band below it
+    if not found or top - max(found) > band:
+        found.append(top)
+    centres = np.indices(shape).reshape(2, -1).T + 0.5
+    k = max(1, round(cell / max(spacing, 1e-3)))  # points about a spacing apart in each cell
+    sub = (np.indices((k, k)).reshape(2, -1).T + 0.5) / k
+    wall = nz < 0.5
+    out, parts = [], []
+    for part, height in enumerate(found):
+        near = np.abs(pts[:, 2] - height) <= band
+        flat = near & (nz > 0.9)
+        if near.sum() < 8:
+            continue
+        cells = ij[near]
+        mirrored = np.concatenate([cells, [shape[0] - 1, 0] + [-1, 1] * cells,
+                                   [0, shape[1] - 1] + [1, -1] * cells, shape - 1 - cells])  # fmt: skip
+        free = in_hull(centres, convex_hull(mirrored + 0.5)).reshape(shape)
+        free[cells[:, 0], cells[:, 1]] = True
+        rising = wall & (pts[:, 2] > height + band) & (pts[:, 2] < height + LEVEL_RISE)
+        free[ij[rising, 0], ij[rising, 1]] = False
+        seeds = ij[flat] if flat.sum() >= 8 else cells  # the level's own surface, where it shows
+        labels, _ = components(free)
+        joined = np.unique(labels[seeds[:, 0], seeds[:, 1]])
+        at = np.argwhere(np.isin(labels, joined[joined >= 0]))
+        if not len(at):
+            continue
+        uv = ((at[:, None, :] + sub[None]).reshape(-1, 2)) * cell - h
+        out.append(np.c_[uv @ r.T + c, np.full(len(uv), height)])
+        parts.append(np.full(len(uv), part))
+    if not out:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
+    grid = np.concatenate(out)
+    return grid, np.broadcast_to([0.0, 0.0, 1.0], grid.shape).copy(), np.concatenate(parts)
+
+
 def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:
     """`points` reflected across both vertical mid-planes of their footprint box and turned half a
     turn about its vertical axis (three copies)."""
@@ -199,4 +280,4 @@ def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:
     return np.concatenate(out), None
 
 
-PRIORS = {"box": box, "cylinder": cylinder, "mirror": mirror}
+PRIORS = {"box": box, "cylinder": cylinder, "mirror": mirror, "levels": levels}

@@ -13,7 +13,10 @@ candidates (`candidates`) each infer the object's whole surface from its observe
 - `fmpnet_adapted`: the same after `adapt_steps` self-supervised steps on the object's own scan
   (test-time adaptation; slow on a CPU);
 - `box`, `cylinder`, `mirror`: the shape priors of `_priors` (upright box, vertical surface of
-  revolution with the scanned profile, reflections across the footprint's mid-planes).
+  revolution with the scanned profile, reflections across the footprint's mid-planes). A
+  mirrored object also gets its levels (`_priors.levels`, `FINISHED`): the horizontal surfaces
+  its scan shows below the scanners, and its top, carried across it, each dropped where a
+  scanner saw through; no reflection restores a top that no side shows.
 
 The **self-check** (`select: auto`) picks among them from the scan alone. It hides `trials`
 patches of the observed points (the top first, as scanners miss a machine's top; `_patches`), lets
@@ -53,7 +56,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import AssetPath, In, StageConfig
 
-VERSION = 8
+VERSION = 9
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -62,6 +65,7 @@ GIVES = PointCloud
 
 log = logging.getLogger(__name__)
 PRIOR = 20  # self-check: points of precision 1 every candidate starts with
+FINISHED = {"mirror": "levels"}  # a chosen candidate -> the prior that completes it further
 Candidate = Literal["fmpnet", "fmpnet_adapted", "box", "cylinder", "mirror"]
 
 
@@ -245,10 +249,15 @@ def _adapt(model, x, config: Config):
 
 
 class _Completer:
-    """The candidates for one object: each maps observed world points (n, 3) to surface points."""
+    """The candidates for one object: each maps observed world points (n, 3) to surface points.
+    With `views` (the object's FreeSpace) and `pose` (its cloud's), a prior's parts that stand
+    mostly where a scanner saw through are dropped; `eye` is the lowest height of the scanners
+    that saw the object (world z; inf where unknown), below which `levels` looks for levels."""
 
-    def __init__(self, config: Config, spacing: float) -> None:
-        self.config, self.spacing = config, spacing
+    def __init__(self, config: Config, spacing: float, limit: float, views: FreeSpace | None = None,
+                 pose: np.ndarray | None = None, eye: float = np.inf) -> None:  # fmt: skip
+        self.config, self.spacing, self.limit, self.views, self.pose = config, spacing, limit, views, pose
+        self.eye = eye
         self._models: dict[str, object] = {}
         self.doc: dict | None = None
 
@@ -304,16 +313,46 @@ class _Completer:
         if name == "none":
             return np.zeros((0, 3)), np.zeros((0, 3))
         if name.startswith("fmpnet"):
-            points, normals = self.fmpnet(world, name), None
+            points, normals, parts = self.fmpnet(world, name), None, []
         else:
-            points, normals = _priors.PRIORS[name](world, self.spacing)
+            extra = {"eye": self.eye} if name == "levels" else {}  # the one prior that needs the scanners
+            points, normals, *parts = _priors.PRIORS[name](world, self.spacing, **extra)
         if normals is None and len(points):
             from dtpipe.stages import _o3d
 
             pc = _o3d.cloud(points)
             pc.estimate_normals(_o3d.o3d().geometry.KDTreeSearchParamKNN(16))
             normals = np.asarray(pc.normals)
-        return points, np.asarray(normals, np.float64).reshape(-1, 3)
+        normals = np.asarray(normals, np.float64).reshape(-1, 3)
+        if parts and self.views is not None and len(points):
+            keep = self._plausible_parts(world, points, normals, parts[0])
+            points, normals = points[keep], normals[keep]
+        return points, normals
+
+    def _plausible_parts(self, world: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                         parts: np.ndarray) -> np.ndarray:  # fmt: skip
+        """(m,) bool: the points of the parts (numbers (m,)) whose points away from the scan `world`
+        (n, 3) stand where no scanner saw through (`_fill`'s plausibility, part by part) in at least
+        `min_plausible` of cases."""
+        far = _nearest(points, world)[1] > self.limit
+        inv = np.linalg.inv(self.pose)
+        local, local_normals = points @ inv[:3, :3].T + inv[:3, 3], normals @ inv[:3, :3].T
+        deep = self.views.hidden(local, max(self.limit, self.config.plausible_depth), local_normals)
+        keep = np.ones(len(points), bool)
+        for part in np.unique(parts):
+            at = (parts == part) & far
+            if at.any() and (deep & at).sum() < self.config.min_plausible * at.sum():
+                keep[parts == part] = False
+        return keep
+
+
+def _eye(cloud: PointCloud) -> float:
+    """The lowest height (world z) of the scanners that saw `cloud`; inf where they are not known."""
+    index = cloud.point_sensors()
+    if index is None or not len(cloud):
+        return float("inf")
+    origins = cloud.sensors[np.unique(index), :3, 3] @ cloud.pose[:3, :3].T + cloud.pose[:3, 3]
+    return float(origins[:, 2].min())
 
 
 def _patches(world: np.ndarray, trials: int, rng: np.random.Generator) -> list[np.ndarray]:
@@ -358,6 +397,15 @@ def _fill(name: str, world: np.ndarray, cloud: PointCloud, views: FreeSpace, com
     deep = views.hidden(local, max(limit, config.plausible_depth), local_normals)
     plausible = float((far & deep).sum() / far.sum()) if far.any() else 1.0
     return {"pred": pred, "normals": normals, "idx": idx, "far": far, "new": new, "plausible": plausible}
+
+
+def _join(fill: dict, more: dict, limit: float) -> dict:
+    """Two `_fill`s as one; `more`'s new points within `limit` of `fill`'s are left out."""
+    near = _nearest(more["pred"], fill["pred"][fill["new"]])[1] <= limit if fill["new"].any() else None
+    new = more["new"] & ~near if near is not None else more["new"]
+    joined = {k: np.concatenate([fill[k], more[k]]) for k in ("pred", "normals", "idx", "far")}
+    return joined | {"new": np.concatenate([fill["new"], new]), "plausible": fill["plausible"],
+                     "finish_added": int(new.sum())}  # fmt: skip
 
 
 def _self_check(world: np.ndarray, cloud: PointCloud, views: FreeSpace, complete: _Completer, names: list[str],
@@ -412,8 +460,8 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     world = cloud.points.astype(np.float64) @ cloud.pose[:3, :3].T + cloud.pose[:3, 3]
     spacing = freespace.spacing(world)
     limit = config.fill_distance or freespace.FILL * spacing
-    complete = _Completer(config, spacing)
     views = FreeSpace(cloud, scene)
+    complete = _Completer(config, spacing, limit, views, cloud.pose, _eye(cloud))
     names = list(dict.fromkeys(config.candidates))
     scores: dict[str, dict] = {}
     fills = {}
@@ -429,6 +477,8 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     else:
         chosen = config.select
     fill = fills.get(chosen) or _fill(chosen, world, cloud, views, complete, limit, config)
+    if chosen in FINISHED:  # the levels close what no reflection restores: a top no side shows
+        fill = _join(fill, _fill(FINISHED[chosen], world, cloud, views, complete, limit, config), limit)
     far, new = fill["far"], fill["new"]
     nearest = fill["idx"][new]
     inv = np.linalg.inv(cloud.pose)
@@ -441,6 +491,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
         "method": chosen, "scores": scores, "added": int(new.sum()), "observed": len(cloud), "fill_distance": limit,
         "seen_dropped": int((far & ~new).sum()), "spacing": spacing,
         "model": complete.doc["weights_sha256"] if complete.doc else None,
+        **({"finished_by": FINISHED[chosen], "finish_added": fill["finish_added"]} if "finish_added" in fill else {}),
     }}  # fmt: skip
     log.info("%s: %s (self-check %s); %d observed points, %d added, %d dropped as seen", cloud.name, chosen,
              ", ".join(f"{k} {v['score']:.2f}" for k, v in scores.items()) or "not run", len(cloud), int(new.sum()),

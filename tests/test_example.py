@@ -113,10 +113,13 @@ def test_example_twin_is_within_its_bounds_of_the_truth(runs):
     - 90 % of injected outliers removed (measured 96.7 %) and 98 % of surface points kept (99.8 %);
     - every placed object found, each segment at least 85 % one object's (measured 0.93-0.99);
     - mesh accuracy: 95th-percentile distance from each object's mesh to its true mesh under 8 cm
-      (measured 1.6-6.8 cm with completion, the pipe rack worst; 0.6-4.7 cm without it: predicted
-      points are less exact than scanned ones). Poisson meshing at depth 8 of a cloud with
-      2-5 mm range noise rounds edges and fills the narrow gaps between pipes; 8 cm is above the
-      worst case with completion, so a change that misplaces or bloats a mesh fails.
+      (measured 0.6-4.9 cm on 2026-12-18, the mirrored cabinet_00 worst; 0.6-4.7 cm without
+      completion: predicted points are less exact than scanned ones). Poisson meshing at depth 8
+      of a cloud with 2-5 mm range noise rounds edges and fills the narrow gaps between pipes; a
+      change that misplaces or bloats a mesh fails (a plane across the pipe rack's pipes put it
+      at 51 cm).
+    - the objects the self-check completes within 2 cm of their truth on average (cabinet_00:
+      1.25 cm), the others missing their occluded sides (truth -> mesh farther than mesh -> truth).
     """
     *_, ev = runs
     reg = ev["registration"]
@@ -131,16 +134,24 @@ def test_example_twin_is_within_its_bounds_of_the_truth(runs):
     meshes = ev["meshes"]["objects"]
     assert len(meshes) == 5
     assert ev["meshes"]["max_p95_mesh_to_truth"] < 0.08, meshes
-    # occluded sides are missing until completion fills them: completeness is worse than accuracy
-    assert all(m["mean_truth_to_mesh"] > m["mean_mesh_to_truth"] for m in meshes)
+    # occluded sides stay missing where the self-check leaves an object as scanned: completeness is
+    # worse than accuracy there; the objects it completes come within 2 cm of their truth on average
+    methods = _completions(runs[-2].parent)
+    for m in meshes:
+        if methods[m["segment"]] == "none":
+            assert m["mean_truth_to_mesh"] > m["mean_mesh_to_truth"], m
+        else:
+            assert m["mean_truth_to_mesh"] < 0.02, m
+    assert set(methods.values()) - {"none"}
 
 
 def test_completion_covers_more_hidden_surface_and_never_less(runs, tmp_path):
     """The same run without `complete` (its upstream stages come from the cache), both scored by
-    coverage. Measured on 2026-12-17 (2-core CPU): the self-check mirrors cabinet_00 (its hidden
-    surface within 5 cm 30.7 -> 44.5 %, seen 92.0 -> 100 %) and leaves the other four as
-    scanned, whose meshes are then the same as without completion; hidden surface over the
-    objects 34.2 % with completion; floor and walls 100 % both ways; the twin's equipment p95 3.6 cm."""
+    coverage. Measured on 2026-12-18 (2-core CPU): the self-check mirrors cabinet_00 and closes
+    its top (its hidden surface within 5 cm 30.7 -> 100 %, seen 92.6 -> 99.7 %) and leaves the
+    other four as scanned, whose meshes are then the same as without completion; hidden surface
+    over the objects 31.5 -> 45.3 %; floor and walls 100 % both ways; the twin's equipment p95
+    3.2 -> 4.2 cm."""
     import yaml
 
     *_, out, ev = runs
@@ -168,13 +179,15 @@ def test_completion_covers_more_hidden_surface_and_never_less(runs, tmp_path):
     )
     assert gain > 0.01  # at least one object completed, and it shows
     assert after["structure"]["all"]["all"]["5cm"] >= 0.98  # floor and walls to their full extent
-    assert after["accuracy"]["equipment"]["p95_m"] < 0.05  # measured 3.6 cm
-    methods = {c["method"] for c in _completions(root)}
+    assert after["accuracy"]["equipment"]["p95_m"] < 0.05  # measured 4.2 cm
+    methods = set(_completions(root).values())
     assert methods <= {"none", "fmpnet", "box", "cylinder", "mirror"} and methods - {"none"}
 
 
-def _completions(root: Path) -> list[dict]:
+def _completions(root: Path) -> dict[str, str]:
+    """Each object's segment -> the candidate the complete stage chose for it."""
     from dtpipe.evaluate import _Run
 
     run = _Run(root / "out", root / "cache")
-    return [it.meta["completion"] for it in run.load(run.stage("complete")).items if "completion" in it.meta]
+    items = run.load(run.stage("complete")).items
+    return {it.name: it.meta["completion"]["method"] for it in items if "completion" in it.meta}

@@ -85,3 +85,45 @@ def test_the_cylinder_prior_is_no_vessel_for_a_table():
     legs = np.c_[np.where(corner % 2, 0.7, -0.7), np.where(corner // 2, 0.3, -0.3), rng.uniform(0, 0.7, 800)]
     pts, _ = _priors.cylinder(np.concatenate([top, legs]), 0.02)
     assert len(pts) == 0
+
+
+def grid(x: tuple, y: tuple, z: tuple, step: float = 0.02) -> np.ndarray:
+    """Points `step` apart on an axis-aligned rectangle (one of x, y, z a single value)."""
+    axes = [np.arange(a[0], a[1] + 1e-9, step) if len(a) == 2 else np.array(a) for a in (x, y, z)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+def rack(seen_depth: float) -> np.ndarray:
+    """A 2 x 0.5 m rack: four 4 cm posts to 1.6 m and boards at 0.4, 0.9 and 1.6 m, of whose tops a
+    scanner in front (y < 0) sees only the `seen_depth` nearest it; the top board's top is unseen."""
+    posts = [grid((x, x + 0.04), (y,), (0.0, 1.6)) for x in (0.0, 1.96) for y in (0.0, 0.5)]
+    posts += [grid((x,), (0.0, 0.5), (0.0, 1.6), 0.04) for x in (0.0, 2.0)]  # the side frames
+    boards = [grid((0.0, 2.0), (0.0, seen_depth), (z,)) for z in (0.4, 0.9)]
+    boards += [grid((0.0, 2.0), (0.0,), (z - 0.03, z)) for z in (0.4, 0.9, 1.6)]  # their front edges
+    return np.concatenate(posts + boards)
+
+
+def test_the_levels_carry_each_board_of_a_rack_across_it():
+    pts, normals, parts = _priors.levels(rack(seen_depth=0.1), 0.02)
+    np.testing.assert_allclose(normals, np.broadcast_to([0, 0, 1.0], normals.shape))
+    for z in (0.4, 0.9, 1.6):  # every board, the top one found at the rack's top edge
+        board = pts[np.abs(pts[:, 2] - z) < 0.05]
+        assert len(np.unique(parts[np.abs(pts[:, 2] - z) < 0.05])) == 1
+        assert board[:, 1].max() > 0.45 and board[:, 0].max() > 1.9 and board[:, 0].min() < 0.1  # to the back
+        assert board[:, 1].min() > -0.03 and board[:, 1].max() < 0.53  # and no farther
+    assert len(np.unique(parts)) == 3
+
+
+def test_the_levels_stop_at_a_wall_rising_from_them():
+    """A desk 0.6 m deep at 0.8 m in front of a cabinet 2 m tall: the desk's level does not run on
+    into the cabinet, whose top is its own level."""
+    desk = grid((0.0, 1.0), (0.0, 0.6), (0.8,))
+    front = grid((0.0, 1.0), (0.0,), (0.0, 0.8))
+    cabinet = grid((0.0, 1.0), (0.6,), (0.8, 2.0))  # its front, rising from the desk
+    sides = np.concatenate([grid((x,), (0.0, 1.0), (0.0, 2.0), 0.04) for x in (0.0, 1.0)])
+    rim = grid((0.0, 1.0), (1.0,), (1.9, 2.0))  # the top of its back, seen over it
+    pts, _, _ = _priors.levels(np.concatenate([desk, front, cabinet, sides, rim]), 0.02)
+    low = pts[np.abs(pts[:, 2] - 0.8) < 0.05]
+    assert len(low) and low[:, 1].max() < 0.66 and low[:, 1].max() > 0.55
+    top = pts[np.abs(pts[:, 2] - 2.0) < 0.05]
+    assert top[:, 1].min() < 0.05 and top[:, 1].max() > 0.95  # the top spans the whole footprint
