@@ -95,7 +95,8 @@ def in_hull(q: np.ndarray, hull: np.ndarray) -> np.ndarray:
     return np.all(cross >= -1e-9, axis=1)
 
 
-def _dilate(mask: np.ndarray) -> np.ndarray:
+def dilate(mask: np.ndarray) -> np.ndarray:
+    """A 2-D bool raster grown by one cell (4-connected)."""
     out = mask.copy()
     out[1:] |= mask[:-1]
     out[:-1] |= mask[1:]
@@ -210,7 +211,7 @@ def plane_mesh(ext: dict) -> tuple[np.ndarray, np.ndarray]:
     cell, lo = float(ext["cell"]), np.asarray(ext["lo"], np.float64)
     neighbours = [np.asarray(q, np.float64) for q in ext["neighbours"]]
     out_of_room = _beyond(o, u, v, lo, cell, shape, neighbours)
-    cells = filled | (_dilate(filled) & out_of_room)  # one more cell across each junction, pulled back below
+    cells = filled | (dilate(filled) & out_of_room)  # one more cell across each junction, pulled back below
     ii, jj = np.nonzero(cells)
     if not len(ii):
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)

@@ -31,6 +31,7 @@ SECTORS = 36  # cylinder: azimuth sectors a height band's points are counted in
 HEAD = 0.95  # cylinder: a profile that ends narrower than this share of its widest ends in a domed head
 LEVEL_AREA = 0.04  # levels: m^2 of horizontal surface at one height that make a level
 LEVEL_RISE = 0.3  # levels: a wall rising this far above a level bounds it (m)
+SLAB = 0.2  # levels: a level whose rim's walls stop within this below it tops a slab, with an underside
 
 
 def _grid(extent_u: float, extent_v: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -205,6 +206,33 @@ def _heights(z: np.ndarray, z0: float, step: float, need: float) -> list[float]:
     return [float(np.median(z[(b >= r[0]) & (b <= r[-1])])) for r in runs]
 
 
+def _underside(height: float, region: np.ndarray, z: np.ndarray, cells: np.ndarray, wall: np.ndarray,
+               gap: float, floor: float) -> float | None:  # fmt: skip
+    """The underside of a slab topped at `height` over `region` (bool grid), from the walls round
+    its rim (the points `wall` (n,) of heights z (n,) in grid `cells` (n, 2) on the cells either
+    side of the region's edge): in each rim cell, followed down from the top, they stop at a gap
+    wider than `gap`, within `SLAB` below the top and above `floor`, or run on (a leg at a corner;
+    a cabinet's sides everywhere). Where at least half the cells (and 3) stop, the lower quartile
+    of where they stop; None where fewer do or the slab shows no thickness (half a `gap`)."""
+    from dtpipe.stages._planes import dilate
+
+    outside = dilate(np.pad(~region, 1, constant_values=True))[1:-1, 1:-1]  # beyond the grid too
+    rim = outside & dilate(region)
+    below = wall & rim[cells[:, 0], cells[:, 1]] & (z < height) & (z > height - SLAB - 2 * gap)
+    key = cells[below, 0] * region.shape[1] + cells[below, 1]
+    cells_seen = np.unique(key)
+    stops = []
+    for k in cells_seen:
+        seq = np.r_[height, np.sort(z[below][key == k])[::-1], -np.inf]
+        last = int(np.flatnonzero(np.diff(seq) < -gap)[0])  # the lowest height before the first gap
+        if last and seq[last] > max(height - SLAB, floor):
+            stops.append(seq[last])
+    if len(stops) < max(3, len(cells_seen) / 2):  # too few cells show an edge that stops
+        return None
+    bottom = float(np.quantile(stops, 0.25))  # a cell's lowest point lies a little above the edge's
+    return bottom if height - bottom >= gap / 2 else None
+
+
 def levels(
     points: np.ndarray, spacing: float, eye: float = np.inf
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -216,7 +244,10 @@ def levels(
     height, reflected across the footprint's mid-planes (a board seen at its front edge and posts
     spans the rack; a top seen on two sides spans the box), less what lies beyond a wall rising
     from it (points with horizontal normals up to `LEVEL_RISE` above: a desk does not run on into
-    the cabinet behind it). Normals point up; the third array numbers each point's level."""
+    the cabinet behind it). A level below `eye` whose rim shows a slab's edge (`_underside`: a
+    table's top) gets the slab's underside too, the same cells at its bottom. Normals point out
+    of the slab (up, down at an underside); the third array numbers each point's level (an
+    underside is a level of its own)."""
     from dtpipe.stages import _o3d
     from dtpipe.stages._planes import components, convex_hull, in_hull
 
@@ -240,7 +271,7 @@ def levels(
     k = max(1, round(cell / max(spacing, 1e-3)))  # points about a spacing apart in each cell
     sub = (np.indices((k, k)).reshape(2, -1).T + 0.5) / k
     wall = nz < 0.5
-    out, parts = [], []
+    out, normals, parts = [], [], []
     for part, height in enumerate(found):
         near = np.abs(pts[:, 2] - height) <= band
         flat = near & (nz > 0.9)
@@ -260,12 +291,18 @@ def levels(
         if not len(at):
             continue
         uv = ((at[:, None, :] + sub[None]).reshape(-1, 2)) * cell - h
-        out.append(np.c_[uv @ r.T + c, np.full(len(uv), height)])
-        parts.append(np.full(len(uv), part))
+        region = np.zeros(shape, bool)
+        region[at[:, 0], at[:, 1]] = True
+        gap = max(2 * spacing, 0.02)
+        bottom = _underside(height, region, pts[:, 2], ij, wall, gap, z0 + band) if height < eye else None
+        for z, up, number in ((height, 1.0, part), (bottom, -1.0, len(found) + part)):
+            if z is not None:
+                out.append(np.c_[uv @ r.T + c, np.full(len(uv), z)])
+                normals.append(np.broadcast_to([0.0, 0.0, up], (len(uv), 3)))
+                parts.append(np.full(len(uv), number))
     if not out:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
-    grid = np.concatenate(out)
-    return grid, np.broadcast_to([0.0, 0.0, 1.0], grid.shape).copy(), np.concatenate(parts)
+    return np.concatenate(out), np.concatenate(normals), np.concatenate(parts)
 
 
 def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:

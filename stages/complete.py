@@ -36,9 +36,9 @@ object would have seen them (`freespace.FreeSpace`: in front of the nearest retu
 ray, of the whole scene when the stage has it, so other objects occlude too; a surface the ray
 would meet above `freespace.GRAZING` degrees is not ruled out, as it returns nothing). Added
 points copy the intensity and colour of their nearest observed point. The output carries oriented
-normals for the mesh stage: observed points' face the scanner that saw them, added points' face
-away from the object's bounding-box centre. The model's weights file enters the cache key by its
-SHA-256.
+normals for the mesh stage: observed points' face the scanner that saw them, added points' the
+way the prior's normals do (out of the box, the vessel, the slab), else away from the object's
+bounding-box centre. The model's weights file enters the cache key by its SHA-256.
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import AssetPath, In, StageConfig
 
-VERSION = 9
+VERSION = 10
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -206,9 +206,12 @@ def _consensus(passes: list[np.ndarray], radius: float, spacing: float) -> np.nd
     return _thin(mean[agree], spacing)
 
 
-def _normals(points: np.ndarray, cloud: PointCloud, observed: int, spacing: float) -> np.ndarray:
+def _normals(points: np.ndarray, cloud: PointCloud, observed: int, spacing: float,
+             outward: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """Unit normals (n, 3) of `points` (the cloud's frame): estimated over about 3 spacings, the
-    first `observed` turned towards their scanner, the rest away from the bounding-box centre."""
+    first `observed` turned towards their scanner, the rest the way `outward` (n - observed, 3)
+    says (a prior's normals, out of the object; NaN rows where unknown), else away from the
+    bounding-box centre."""
     from dtpipe.stages import _o3d
     from dtpipe.stages.mesh import orient_to_sensors
 
@@ -223,7 +226,11 @@ def _normals(points: np.ndarray, cloud: PointCloud, observed: int, spacing: floa
     else:
         start = 0
     centre = (pts.min(0) + pts.max(0)) / 2
-    inward = start + np.flatnonzero(np.einsum("ij,ij->i", n[start:], pts[start:] - centre) < 0)
+    away = pts - centre
+    if outward is not None:
+        known = np.flatnonzero(np.isfinite(outward).all(1))
+        away[observed + known] = outward[known]
+    inward = start + np.flatnonzero(np.einsum("ij,ij->i", n[start:], away[start:]) < 0)
     n[inward] *= -1
     return n.astype(np.float32)
 
@@ -305,18 +312,20 @@ class _Completer:
             out.append((y @ quarter) @ turn + centre)
         return _consensus(out, max(3 * self.spacing, 0.03), self.spacing)
 
-    def __call__(self, name: str, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Candidate `name`'s surface points (m, 3) for observed points `world` (n, 3), and their unit
-        normals (m, 3) (estimated where the candidate does not know them)."""
+    def __call__(self, name: str, world: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Candidate `name`'s surface points (m, 3) for observed points `world` (n, 3), their unit
+        normals (m, 3) (estimated where the candidate does not know them), and whether those face
+        out of the object (a prior's do; estimated ones may face either way)."""
         from dtpipe.stages import _priors
 
         if name == "none":
-            return np.zeros((0, 3)), np.zeros((0, 3))
+            return np.zeros((0, 3)), np.zeros((0, 3)), False
         if name.startswith("fmpnet"):
             points, normals, parts = self.fmpnet(world, name), None, []
         else:
             extra = {"eye": self.eye} if name == "levels" else {}  # the one prior that needs the scanners
             points, normals, *parts = _priors.PRIORS[name](world, self.spacing, **extra)
+        oriented = normals is not None
         if normals is None and len(points):
             from dtpipe.stages import _o3d
 
@@ -327,7 +336,7 @@ class _Completer:
         if parts and self.views is not None and len(points):
             keep = self._plausible_parts(world, points, normals, parts[0])
             points, normals = points[keep], normals[keep]
-        return points, normals
+        return points, normals, oriented
 
     def _plausible_parts(self, world: np.ndarray, points: np.ndarray, normals: np.ndarray,
                          parts: np.ndarray) -> np.ndarray:  # fmt: skip
@@ -386,8 +395,9 @@ def _fill(name: str, world: np.ndarray, cloud: PointCloud, views: FreeSpace, com
     nearest observed point `idx` (m,) of each, `far` (m,): farther than `limit` from every observed
     point, `new` (m,): far and not seen by any scanner (or far only, without `free_space`), and
     `plausible`: the share of its far points that no scanner saw through by more than
-    `plausible_depth` (a box face across a recess is plausible, a box around a robot arm is not)."""
-    pred, normals = complete(name, world)
+    `plausible_depth` (a box face across a recess is plausible, a box around a robot arm is not),
+    `oriented` (m,): whether the normal faces out of the object."""
+    pred, normals, oriented = complete(name, world)
     idx, dist = _nearest(pred, world)
     inv = np.linalg.inv(cloud.pose)
     local, local_normals = pred @ inv[:3, :3].T + inv[:3, 3], normals @ inv[:3, :3].T
@@ -396,14 +406,15 @@ def _fill(name: str, world: np.ndarray, cloud: PointCloud, views: FreeSpace, com
     new = far & hidden if config.free_space else far
     deep = views.hidden(local, max(limit, config.plausible_depth), local_normals)
     plausible = float((far & deep).sum() / far.sum()) if far.any() else 1.0
-    return {"pred": pred, "normals": normals, "idx": idx, "far": far, "new": new, "plausible": plausible}
+    return {"pred": pred, "normals": normals, "idx": idx, "far": far, "new": new, "plausible": plausible,
+            "oriented": np.full(len(pred), oriented)}  # fmt: skip
 
 
 def _join(fill: dict, more: dict, limit: float) -> dict:
     """Two `_fill`s as one; `more`'s new points within `limit` of `fill`'s are left out."""
     near = _nearest(more["pred"], fill["pred"][fill["new"]])[1] <= limit if fill["new"].any() else None
     new = more["new"] & ~near if near is not None else more["new"]
-    joined = {k: np.concatenate([fill[k], more[k]]) for k in ("pred", "normals", "idx", "far")}
+    joined = {k: np.concatenate([fill[k], more[k]]) for k in ("pred", "normals", "idx", "far", "oriented")}
     return joined | {"new": np.concatenate([fill["new"], new]), "plausible": fill["plausible"],
                      "finish_added": int(new.sum())}  # fmt: skip
 
@@ -423,7 +434,7 @@ def _self_check(world: np.ndarray, cloud: PointCloud, views: FreeSpace, complete
         if len(kept) < config.min_points or len(lost) < 8:
             continue
         for name in names:
-            pred, normals = complete(name, kept)
+            pred, normals, _ = complete(name, kept)
             far = _nearest(pred, kept)[1] > limit
             add, normals = pred[far], normals[far]
             recall = float((_nearest(lost, add)[1] <= tol).mean()) if len(add) else 0.0
@@ -499,7 +510,8 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     if not new.any():  # nothing to add: the scan goes on as it came, so its mesh is the one without completion
         return cloud.replace(meta=meta)
     points = np.concatenate([cloud.points, local.astype(np.float32)])
-    normals = _normals(points, cloud, len(cloud), limit)
+    outward = np.where(fill["oriented"][new][:, None], fill["normals"][new] @ inv[:3, :3].T, np.nan)
+    normals = _normals(points, cloud, len(cloud), limit, outward)
     return PointCloud(
         points=points,
         colors=extend(cloud.colors),

@@ -281,3 +281,17 @@ def test_a_level_that_stands_where_the_scanner_saw_through_is_dropped(model_file
     pts, _, _ = _priors.levels(world, 0.02)
     top = pts[pts[:, 2] > 0.8]
     assert np.ptp(top[:, 0]) > 0.6  # the level itself spans the plinth: the stage dropped it
+
+
+def test_a_mirrored_table_gets_its_underside_facing_down(model_file):
+    # a 1.2 x 0.8 m top 6 cm thick at 0.75 m on four legs inset 5 cm, 3 m before a scanner 1.6 m
+    # up: no scanner sees under it; the edge it sees shows how thick the top is
+    legs = [((0.06, 0.06, 0.69), (3.0 + sx * 0.49, sy * 0.29, 0.345)) for sx in (-1, 1) for sy in (-1, 1)]
+    obj, scene, _ = scanned([((1.2, 0.8, 0.06), (3.0, 0.0, 0.72)), *legs])
+    out = run(obj, scene, model=model_file, select="mirror")
+    added = out.points[len(obj) :].astype(np.float64)
+    under = np.abs(added[:, 2] - 0.69) < 0.02
+    inside = (np.abs(added[:, 0] - 3.0) < 0.5) & (np.abs(added[:, 1]) < 0.3)
+    assert (under & inside).sum() > 0.5 * 1.0 * 0.6 / out.meta["completion"]["spacing"] ** 2  # most of it
+    normals = out.normals[len(obj) :]
+    assert (normals[under & inside, 2] < -0.9).mean() > 0.95  # out of the slab: down

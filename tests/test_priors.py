@@ -105,13 +105,17 @@ def rack(seen_depth: float) -> np.ndarray:
 
 def test_the_levels_carry_each_board_of_a_rack_across_it():
     pts, normals, parts = _priors.levels(rack(seen_depth=0.1), 0.02)
-    np.testing.assert_allclose(normals, np.broadcast_to([0, 0, 1.0], normals.shape))
+    np.testing.assert_allclose(np.abs(normals), np.broadcast_to([0, 0, 1.0], normals.shape))
+    up = normals[:, 2] > 0
     for z in (0.4, 0.9, 1.6):  # every board, the top one found at the rack's top edge
-        board = pts[np.abs(pts[:, 2] - z) < 0.05]
-        assert len(np.unique(parts[np.abs(pts[:, 2] - z) < 0.05])) == 1
+        board = pts[up & (np.abs(pts[:, 2] - z) < 0.02)]
+        assert len(np.unique(parts[up & (np.abs(pts[:, 2] - z) < 0.02)])) == 1
         assert board[:, 1].max() > 0.45 and board[:, 0].max() > 1.9 and board[:, 0].min() < 0.1  # to the back
         assert board[:, 1].min() > -0.03 and board[:, 1].max() < 0.53  # and no farther
-    assert len(np.unique(parts)) == 3
+        # its front edge stops 3 cm down: a board, with an underside (a level of its own)
+        under = pts[~up & (np.abs(pts[:, 2] - (z - 0.03)) < 0.021)]
+        assert len(under) > 0.9 * len(board)
+    assert len(np.unique(parts)) == 6
 
 
 def test_the_levels_stop_at_a_wall_rising_from_them():
@@ -127,3 +131,22 @@ def test_the_levels_stop_at_a_wall_rising_from_them():
     assert len(low) and low[:, 1].max() < 0.66 and low[:, 1].max() > 0.55
     top = pts[np.abs(pts[:, 2] - 2.0) < 0.05]
     assert top[:, 1].min() < 0.05 and top[:, 1].max() > 0.95  # the top spans the whole footprint
+
+
+def test_a_table_top_gets_its_underside_and_a_cabinet_none():
+    """A 1.6 x 0.8 m top 6 cm thick at 0.75 m on four legs inset 5 cm, seen from above: its top,
+    its edges on the scanner's two sides and the legs. The edge stops 6 cm down: a slab, whose
+    underside the level adds (normals down). A cabinet's sides run on down: no underside."""
+    top = grid((0.0, 1.6), (0.0, 0.8), (0.75,))
+    edges = [grid((0.0, 1.6), (0.0,), (0.69, 0.75)), grid((0.0,), (0.0, 0.8), (0.69, 0.75))]
+    legs = [grid((x, x + 0.06), (y,), (0.0, 0.69)) for x in (0.05, 1.49) for y in (0.05, 0.75)]
+    pts, normals, parts = _priors.levels(np.concatenate([top, *edges, *legs]), 0.02, eye=1.6)
+    under = pts[normals[:, 2] < 0]
+    assert len(under) and np.allclose(under[:, 2], 0.69, atol=0.021)  # the edge's lowest point
+    assert under[:, 0].max() > 1.5 and under[:, 1].max() > 0.7  # the whole top, the unseen half too
+    assert len(np.unique(parts[normals[:, 2] < 0])) == 1 and set(np.unique(parts)) > set(parts[normals[:, 2] < 0])
+    cabinet = np.concatenate([top, grid((0.0, 1.6), (0.0,), (0.0, 0.75)), grid((0.0,), (0.0, 0.8), (0.0, 0.75))])
+    _, normals, _ = _priors.levels(cabinet, 0.02, eye=1.6)
+    assert len(normals) and (normals[:, 2] > 0).all()
+    _, normals, _ = _priors.levels(np.concatenate([top, *edges, *legs]), 0.02, eye=0.5)  # seen from below
+    assert (normals[:, 2] > 0).all()
