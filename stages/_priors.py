@@ -268,7 +268,8 @@ def levels(
     if not found or top - max(found) > band:
         found.append(top)
     centres = np.indices(shape).reshape(2, -1).T + 0.5
-    k = max(1, round(cell / max(spacing, 1e-3)))  # points about a spacing apart in each cell
+    # points about a spacing apart in each cell, MAX_POINTS a level at most
+    k = max(1, min(round(cell / max(spacing, 1e-3)), int(np.sqrt(MAX_POINTS / shape.prod()))))
     sub = (np.indices((k, k)).reshape(2, -1).T + 0.5) / k
     wall = nz < 0.5
     out, normals, parts = [], [], []
