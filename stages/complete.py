@@ -56,7 +56,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import AssetPath, In, StageConfig
 
-VERSION = 11
+VERSION = 12
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -411,12 +411,15 @@ def _fill(name: str, world: np.ndarray, cloud: PointCloud, views: FreeSpace, com
 
 
 def _join(fill: dict, more: dict, limit: float) -> dict:
-    """Two `_fill`s as one; `more`'s new points within `limit` of `fill`'s are left out."""
-    near = _nearest(more["pred"], fill["pred"][fill["new"]])[1] <= limit if fill["new"].any() else None
-    new = more["new"] & ~near if near is not None else more["new"]
-    joined = {k: np.concatenate([fill[k], more[k]]) for k in ("pred", "normals", "idx", "far", "oriented")}
-    return joined | {"new": np.concatenate([fill["new"], new]), "plausible": fill["plausible"],
-                     "finish_added": int(new.sum())}  # fmt: skip
+    """Two `_fill`s as one; `more`'s points within `limit` of what `fill` adds are left out (as
+    if they lay on the scan: neither added nor counted as seen)."""
+    near = np.zeros(len(more["pred"]), bool)
+    if fill["new"].any() and len(near):
+        near = _nearest(more["pred"], fill["pred"][fill["new"]])[1] <= limit
+    new, far = more["new"] & ~near, more["far"] & ~near
+    joined = {k: np.concatenate([fill[k], more[k]]) for k in ("pred", "normals", "idx", "oriented")}
+    return joined | {"far": np.concatenate([fill["far"], far]), "new": np.concatenate([fill["new"], new]),
+                     "plausible": fill["plausible"], "finish_added": int(new.sum())}  # fmt: skip
 
 
 def _self_check(world: np.ndarray, cloud: PointCloud, views: FreeSpace, complete: _Completer, names: list[str],

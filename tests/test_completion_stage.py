@@ -295,3 +295,21 @@ def test_a_mirrored_table_gets_its_underside_facing_down(model_file):
     assert (under & inside).sum() > 0.5 * 1.0 * 0.6 / out.meta["completion"]["spacing"] ** 2  # most of it
     normals = out.normals[len(obj) :]
     assert (normals[under & inside, 2] < -0.9).mean() > 0.95  # out of the slab: down
+
+
+def test_a_finishing_prior_adds_nothing_twice():
+    from dtpipe.stages.complete import _join
+
+    def fill(pred, new):
+        n = len(pred)
+        return {"pred": np.asarray(pred, float), "normals": np.zeros((n, 3)), "idx": np.zeros(n, int),
+                "far": np.ones(n, bool), "new": np.asarray(new), "oriented": np.zeros(n, bool), "plausible": 1.0}  # fmt: skip
+
+    mirrored = fill([[0, 0, 0], [1, 0, 0]], [True, False])
+    levels = fill([[0.01, 0, 0], [1.01, 0, 0], [3, 0, 0]], [True, True, True])
+    out = _join(mirrored, levels, 0.05)
+    # the level's point beside an added one is neither added nor counted as seen; the one beside
+    # a point the mirror does not add (seen) is added; so is the one far from both
+    np.testing.assert_array_equal(out["new"], [True, False, False, True, True])
+    np.testing.assert_array_equal(out["far"] & ~out["new"], [False, True, False, False, False])
+    assert out["finish_added"] == 2 and len(out["pred"]) == 5
