@@ -1,5 +1,4 @@
-"""Complete each segmented object: fill what the scanners could not see, with whichever completion
-the object's own scan vouches for.
+"""Complete each segmented object: fill what the scanners missed, as the object's own scan vouches.
 
 Runs once per object of a segmented collection (items whose meta `kind` is "structure", floor and
 walls, pass through unchanged), with the whole cleaned cloud on the optional `scene` port. The
