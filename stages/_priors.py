@@ -262,9 +262,9 @@ def levels(
     ij = np.clip(np.floor(((pts[:, :2] - c) @ r + h) / cell).astype(int), 0, shape - 1)  # footprint cells
     found = _heights(pts[nz > 0.9, 2], z0, max(2 * spacing, 0.02), LEVEL_AREA / max(spacing, 1e-3) ** 2 / 2)
     found = [z for z in found if z < eye]
-    z = np.sort(pts[:, 2])[::-1]
-    dense = np.flatnonzero(z[:-7] - z[7:] <= band) if len(z) > 8 else []
-    top = float(z[dense[0]]) if len(dense) else z1  # the highest height with 8 points within a band below it
+    down = np.sort(pts[:, 2])[::-1]
+    dense = np.flatnonzero(down[:-7] - down[7:] <= band) if len(down) > 8 else []
+    top = float(down[dense[0]]) if len(dense) else z1  # the highest with 8 points a band below it
     if not found or top - max(found) > band:
         found.append(top)
     centres = np.indices(shape).reshape(2, -1).T + 0.5
@@ -272,6 +272,7 @@ def levels(
     k = max(1, min(round(cell / max(spacing, 1e-3)), int(np.sqrt(MAX_POINTS / shape.prod()))))
     sub = (np.indices((k, k)).reshape(2, -1).T + 0.5) / k
     wall = nz < 0.5
+    gap = max(2 * spacing, 0.02)  # between an edge's points, at most
     out, normals, parts = [], [], []
     for part, height in enumerate(found):
         near = np.abs(pts[:, 2] - height) <= band
@@ -294,11 +295,10 @@ def levels(
         uv = ((at[:, None, :] + sub[None]).reshape(-1, 2)) * cell - h
         region = np.zeros(shape, bool)
         region[at[:, 0], at[:, 1]] = True
-        gap = max(2 * spacing, 0.02)
         bottom = _underside(height, region, pts[:, 2], ij, wall, gap, z0 + band) if height < eye else None
-        for z, up, number in ((height, 1.0, part), (bottom, -1.0, len(found) + part)):
-            if z is not None:
-                out.append(np.c_[uv @ r.T + c, np.full(len(uv), z)])
+        for at_z, up, number in ((height, 1.0, part), (bottom, -1.0, len(found) + part)):
+            if at_z is not None:
+                out.append(np.c_[uv @ r.T + c, np.full(len(uv), at_z)])
                 normals.append(np.broadcast_to([0.0, 0.0, up], (len(uv), 3)))
                 parts.append(np.full(len(uv), number))
     if not out:
