@@ -16,10 +16,15 @@ normals (m, 3), or None where the prior does not know them:
 - `mirror`: the points reflected across the footprint's two vertical mid-planes and turned half
   a turn about its vertical axis; suits symmetric equipment seen from one side;
 - `levels`: every horizontal surface the scan shows below the scanners (table tops, shelf
-  boards) and the object's top, carried across the object at its height (the stage adds them to
-  a mirrored object: what no side shows, no reflection restores). It takes the scanners' lowest
-  height too, and returns, third, each point's level: the stage judges each level on its own
-  and drops those that stand where a scanner saw through.
+  boards) and the object's top, carried across the object at its height, with the undersides of
+  the slabs among them (the stage adds them to a mirrored object: what no side shows, no
+  reflection restores);
+- `undersides`: the undersides of the slabs the scan shows from above, under what it shows of
+  them (the stage adds them to every object).
+
+`levels` and `undersides` take the scanners' lowest height too, and return, third, each point's
+level: the stage judges each level on its own and drops those that stand where a scanner saw
+through.
 """
 
 from __future__ import annotations
@@ -233,77 +238,130 @@ def _underside(height: float, region: np.ndarray, z: np.ndarray, cells: np.ndarr
     return bottom if height - bottom >= gap / 2 else None
 
 
+class _Levels:
+    """What `levels` and `undersides` share for points (n, 3): the footprint grid (cells
+    `cell` wide, `shape`, each point's cell `ij` (n, 2)), the points' normals' vertical share `nz`
+    (n,), and the heights `found` below `eye` where at least `LEVEL_AREA` of horizontal surface
+    shows (normals within 25 degrees of vertical; above the scanners, the bottoms of pipes side by
+    side would look like one)."""
+
+    def __init__(self, points: np.ndarray, spacing: float, eye: float) -> None:
+        from dtpipe.stages import _o3d
+
+        self.pts = pts = points.astype(np.float64)
+        pc = _o3d.cloud(pts)
+        pc.estimate_normals(_o3d.o3d().geometry.KDTreeSearchParamKNN(16))
+        self.nz = np.abs(np.asarray(pc.normals)[:, 2])
+        self.c, self.r, self.h, self.z0, self.z1 = footprint(pts)
+        self.cell = max(2 * spacing, 0.02, float(np.sqrt(4 * self.h.prod() / MAX_POINTS)))
+        self.band = max(3 * spacing, 0.03)
+        self.gap = max(2 * spacing, 0.02)  # between an edge's points, at most
+        self.shape = np.maximum(np.ceil(2 * self.h / self.cell).astype(int), 1)
+        cells = np.floor(((pts[:, :2] - self.c) @ self.r + self.h) / self.cell).astype(int)
+        self.ij = np.clip(cells, 0, self.shape - 1)
+        self.centres = np.indices(self.shape).reshape(2, -1).T + 0.5
+        # points about a spacing apart in each cell, MAX_POINTS a level at most
+        k = max(1, min(round(self.cell / max(spacing, 1e-3)), int(np.sqrt(MAX_POINTS / self.shape.prod()))))
+        self.sub = (np.indices((k, k)).reshape(2, -1).T + 0.5) / k
+        flat = pts[self.nz > 0.9, 2]
+        found = _heights(flat, self.z0, self.gap, LEVEL_AREA / max(spacing, 1e-3) ** 2 / 2)
+        self.found = [z for z in found if z < eye]
+        self.eye = eye
+
+    def underside(self, height: float, region: np.ndarray) -> float | None:
+        """`_underside` of the level at `height` over `region`, below the scanners only."""
+        if height >= self.eye:
+            return None
+        return _underside(
+            height, region, self.pts[:, 2], self.ij, self.nz < 0.5, self.gap, self.z0 + self.band
+        )
+
+    def surface(self, region: np.ndarray, height: float) -> np.ndarray:
+        """Points (m, 3) about a spacing apart over the cells `region` (bool grid) at `height`."""
+        at = np.argwhere(region)
+        uv = ((at[:, None, :] + self.sub[None]).reshape(-1, 2)) * self.cell - self.h
+        return np.c_[uv @ self.r.T + self.c, np.full(len(uv), height)]
+
+
+def _stack(surfaces: list[tuple[np.ndarray, float, int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Surfaces [(points (m, 3), normal's z, part)] as points, normals (0, 0, z) and parts."""
+    if not surfaces:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
+    pts = np.concatenate([p for p, _, _ in surfaces])
+    normals = np.concatenate([np.broadcast_to([0.0, 0.0, up], p.shape) for p, up, _ in surfaces])
+    return pts, normals, np.concatenate([np.full(len(p), part) for p, _, part in surfaces])
+
+
 def levels(
     points: np.ndarray, spacing: float, eye: float = np.inf
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points on every level of `points`: each height below `eye` (the lowest scanner's) where at
-    least `LEVEL_AREA` of horizontal surface shows (normals within 25 degrees of vertical; above
-    the scanners, the bottoms of pipes side by side would look like one), and the top (the
-    highest height with 8 points within 3 spacings below it: stray returns above it do not
-    count). A level covers the convex hull of the object's points within 3 spacings of its
-    height, reflected across the footprint's mid-planes (a board seen at its front edge and posts
-    spans the rack; a top seen on two sides spans the box), less what lies beyond a wall rising
-    from it (points with horizontal normals up to `LEVEL_RISE` above: a desk does not run on into
-    the cabinet behind it). A level below `eye` whose rim shows a slab's edge (`_underside`: a
-    table's top) gets the slab's underside too, the same cells at its bottom. Normals point out
-    of the slab (up, down at an underside); the third array numbers each point's level (an
-    underside is a level of its own)."""
-    from dtpipe.stages import _o3d
+    """Points on every level of `points`: the heights below `eye` (the lowest scanner's) where
+    horizontal surface shows (`_Levels`), and the top (the highest height with 8 points within 3
+    spacings below it: stray returns above it do not count). A level covers the convex hull of
+    the object's points within 3 spacings of its height, reflected across the footprint's
+    mid-planes (a board seen at its front edge and posts spans the rack; a top seen on two sides
+    spans the box), less what lies beyond a wall rising from it (points with horizontal normals up
+    to `LEVEL_RISE` above: a desk does not run on into the cabinet behind it). A level below `eye`
+    whose rim shows a slab's edge (`_underside`: a table's top) gets the slab's underside too, the
+    same cells at its bottom. Normals point out of the slab (up, down at an underside); the third
+    array numbers each point's level (an underside is a level of its own)."""
     from dtpipe.stages._planes import components, convex_hull, in_hull
 
-    pts = points.astype(np.float64)
-    pc = _o3d.cloud(pts)
-    pc.estimate_normals(_o3d.o3d().geometry.KDTreeSearchParamKNN(16))
-    nz = np.abs(np.asarray(pc.normals)[:, 2])
-    c, r, h, z0, z1 = footprint(pts)
-    cell = max(2 * spacing, 0.02, float(np.sqrt(4 * h.prod() / MAX_POINTS)))
-    band = max(3 * spacing, 0.03)
-    shape = np.maximum(np.ceil(2 * h / cell).astype(int), 1)
-    ij = np.clip(np.floor(((pts[:, :2] - c) @ r + h) / cell).astype(int), 0, shape - 1)  # footprint cells
-    found = _heights(pts[nz > 0.9, 2], z0, max(2 * spacing, 0.02), LEVEL_AREA / max(spacing, 1e-3) ** 2 / 2)
-    found = [z for z in found if z < eye]
+    g = _Levels(points, spacing, eye)
+    pts, shape, ij = g.pts, g.shape, g.ij
+    found = list(g.found)
     down = np.sort(pts[:, 2])[::-1]
-    dense = np.flatnonzero(down[:-7] - down[7:] <= band) if len(down) > 8 else []
-    top = float(down[dense[0]]) if len(dense) else z1  # the highest with 8 points a band below it
-    if not found or top - max(found) > band:
+    dense = np.flatnonzero(down[:-7] - down[7:] <= g.band) if len(down) > 8 else []
+    top = float(down[dense[0]]) if len(dense) else g.z1  # the highest with 8 points a band below it
+    if not found or top - max(found) > g.band:
         found.append(top)
-    centres = np.indices(shape).reshape(2, -1).T + 0.5
-    # points about a spacing apart in each cell, MAX_POINTS a level at most
-    k = max(1, min(round(cell / max(spacing, 1e-3)), int(np.sqrt(MAX_POINTS / shape.prod()))))
-    sub = (np.indices((k, k)).reshape(2, -1).T + 0.5) / k
-    wall = nz < 0.5
-    gap = max(2 * spacing, 0.02)  # between an edge's points, at most
-    out, normals, parts = [], [], []
+    wall = g.nz < 0.5
+    surfaces = []
     for part, height in enumerate(found):
-        near = np.abs(pts[:, 2] - height) <= band
-        flat = near & (nz > 0.9)
+        near = np.abs(pts[:, 2] - height) <= g.band
+        flat = near & (g.nz > 0.9)
         if near.sum() < 8:
             continue
         cells = ij[near]
         mirrored = np.concatenate([cells, [shape[0] - 1, 0] + [-1, 1] * cells,
                                    [0, shape[1] - 1] + [1, -1] * cells, shape - 1 - cells])  # fmt: skip
-        free = in_hull(centres, convex_hull(mirrored + 0.5)).reshape(shape)
+        free = in_hull(g.centres, convex_hull(mirrored + 0.5)).reshape(shape)
         free[cells[:, 0], cells[:, 1]] = True
-        rising = wall & (pts[:, 2] > height + band) & (pts[:, 2] < height + LEVEL_RISE)
+        rising = wall & (pts[:, 2] > height + g.band) & (pts[:, 2] < height + LEVEL_RISE)
         free[ij[rising, 0], ij[rising, 1]] = False
         seeds = ij[flat] if flat.sum() >= 8 else cells  # the level's own surface, where it shows
         labels, _ = components(free)
         joined = np.unique(labels[seeds[:, 0], seeds[:, 1]])
-        at = np.argwhere(np.isin(labels, joined[joined >= 0]))
-        if not len(at):
+        region = np.isin(labels, joined[joined >= 0])
+        if not region.any():
             continue
-        uv = ((at[:, None, :] + sub[None]).reshape(-1, 2)) * cell - h
-        region = np.zeros(shape, bool)
-        region[at[:, 0], at[:, 1]] = True
-        bottom = _underside(height, region, pts[:, 2], ij, wall, gap, z0 + band) if height < eye else None
-        for at_z, up, number in ((height, 1.0, part), (bottom, -1.0, len(found) + part)):
-            if at_z is not None:
-                out.append(np.c_[uv @ r.T + c, np.full(len(uv), at_z)])
-                normals.append(np.broadcast_to([0.0, 0.0, up], (len(uv), 3)))
-                parts.append(np.full(len(uv), number))
-    if not out:
-        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
-    return np.concatenate(out), np.concatenate(normals), np.concatenate(parts)
+        surfaces.append((g.surface(region, height), 1.0, part))
+        bottom = g.underside(height, region)
+        if bottom is not None:
+            surfaces.append((g.surface(region, bottom), -1.0, len(found) + part))
+    return _stack(surfaces)
+
+
+def undersides(
+    points: np.ndarray, spacing: float, eye: float = np.inf
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points on the underside of every slab the scan shows from above (a table's or a
+    workbench's top, a shelf board below the scanners): each level of `_Levels` whose own
+    horizontal points' hull has a rim that shows a slab's edge (`_underside`), at the slab's bottom
+    over that hull; nothing the scan does not show is carried further. Normals point down; the
+    third array numbers each slab."""
+    from dtpipe.stages._planes import convex_hull, in_hull
+
+    g = _Levels(points, spacing, eye)
+    surfaces = []
+    for part, height in enumerate(g.found):
+        cells = g.ij[(np.abs(g.pts[:, 2] - height) <= g.band) & (g.nz > 0.9)]
+        region = in_hull(g.centres, convex_hull(cells + 0.5)).reshape(g.shape)
+        region[cells[:, 0], cells[:, 1]] = True
+        bottom = g.underside(height, region)
+        if bottom is not None:
+            surfaces.append((g.surface(region, bottom), -1.0, part))
+    return _stack(surfaces)
 
 
 def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:
@@ -318,4 +376,4 @@ def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:
     return np.concatenate(out), None
 
 
-PRIORS = {"box": box, "cylinder": cylinder, "mirror": mirror, "levels": levels}
+PRIORS = {"box": box, "cylinder": cylinder, "mirror": mirror, "levels": levels, "undersides": undersides}

@@ -15,7 +15,9 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   revolution with the scanned profile, reflections across the footprint's mid-planes). A
   mirrored object also gets its levels (`_priors.levels`, `FINISHED`): the horizontal surfaces
   its scan shows below the scanners, and its top, carried across it, each dropped where a
-  scanner saw through; no reflection restores a top that no side shows.
+  scanner saw through; no reflection restores a top that no side shows. Every object, whatever
+  was chosen, gets the undersides of the slabs its scan shows from above (`_priors.undersides`,
+  `FINISH_ALL`; not with `select: none`): no scanner above a table sees under its top.
 
 The **self-check** (`select: auto`) picks among them from the scan alone. It hides `trials`
 patches of the observed points (the top first, as scanners miss a machine's top; `_patches`), lets
@@ -26,8 +28,9 @@ completion of the whole scan that no scanner saw through (by more than `plausibl
 a face fitted across a shallow recess does not count against it). The score is the F1 of recall
 and precision x plausibility; the best candidate passing `min_score`, `min_precision` and
 `min_plausible` that adds something to the whole scan completes the object, else it is left as
-scanned ("none"; the cloud goes on unchanged, so its mesh is the one without completion). The
-choice and every score are in meta["completion"] (and so in the USD's customData).
+scanned ("none"; the cloud goes on unchanged but for its slabs' undersides). The choice, every
+score and what each finishing prior added (`finishes`) are in meta["completion"] (and so in the
+USD's customData).
 
 The winner's points farther than `fill_distance` from every observed point are added (so
 completion only fills what is missing), unless `free_space` finds that a scanner which saw the
@@ -55,7 +58,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import AssetPath, In, StageConfig
 
-VERSION = 12
+VERSION = 13
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -65,6 +68,7 @@ GIVES = PointCloud
 log = logging.getLogger(__name__)
 PRIOR = 20  # self-check: points of precision 1 every candidate starts with
 FINISHED = {"mirror": "levels"}  # a chosen candidate -> the prior that completes it further
+FINISH_ALL = ("undersides",)  # priors that complete every object, whatever the self-check chose
 Candidate = Literal["fmpnet", "fmpnet_adapted", "box", "cylinder", "mirror"]
 
 
@@ -322,7 +326,7 @@ class _Completer:
         if name.startswith("fmpnet"):
             points, normals, parts = self.fmpnet(world, name), None, []
         else:
-            extra = {"eye": self.eye} if name == "levels" else {}  # the one prior that needs the scanners
+            extra = {"eye": self.eye} if name in ("levels", "undersides") else {}  # they need the scanners
             points, normals, *parts = _priors.PRIORS[name](world, self.spacing, **extra)
         oriented = normals is not None
         if normals is None and len(points):
@@ -490,8 +494,14 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     else:
         chosen = config.select
     fill = fills.get(chosen) or _fill(chosen, world, cloud, views, complete, limit, config)
-    if chosen in FINISHED:  # the levels close what no reflection restores: a top no side shows
-        fill = _join(fill, _fill(FINISHED[chosen], world, cloud, views, complete, limit, config), limit)
+    # the levels close what no reflection restores (a top no side shows); a slab's underside no
+    # scanner above it sees, whatever else completes the object (unless told to add nothing)
+    finishes = {}
+    finishers = [FINISHED[chosen]] if chosen in FINISHED else []
+    finishers += list(FINISH_ALL) if config.select != "none" else []
+    for name in finishers:
+        fill = _join(fill, _fill(name, world, cloud, views, complete, limit, config), limit)
+        finishes[name] = fill["finish_added"]
     far, new = fill["far"], fill["new"]
     nearest = fill["idx"][new]
     inv = np.linalg.inv(cloud.pose)
@@ -504,7 +514,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
         "method": chosen, "scores": scores, "added": int(new.sum()), "observed": len(cloud), "fill_distance": limit,
         "seen_dropped": int((far & ~new).sum()), "spacing": spacing,
         "model": complete.doc["weights_sha256"] if complete.doc else None,
-        **({"finished_by": FINISHED[chosen], "finish_added": fill["finish_added"]} if "finish_added" in fill else {}),
+        "finishes": finishes,
     }}  # fmt: skip
     log.info("%s: %s (self-check %s); %d observed points, %d added, %d dropped as seen", cloud.name, chosen,
              ", ".join(f"{k} {v['score']:.2f}" for k, v in scores.items()) or "not run", len(cloud), int(new.sum()),

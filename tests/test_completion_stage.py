@@ -268,7 +268,7 @@ def test_a_level_that_stands_where_the_scanner_saw_through_is_dropped(model_file
     obj, scene, _ = scanned(parts, res=0.3)
     out = run(obj, scene, model=model_file, select="mirror")
     info = out.meta["completion"]
-    assert info["finished_by"] == "levels" and info["finish_added"] == 0  # the plinth's top was seen
+    assert info["finishes"] == {"levels": 0, "undersides": 0}  # the plinth's top was seen; no slab
     added = out.points[len(obj) :].astype(np.float64)
     high = added[added[:, 2] > 0.8]
     posts = np.array([[1.65, 0.15], [2.35, 0.15], [1.65, -0.15], [2.35, -0.15]])  # and its reflections
@@ -313,3 +313,17 @@ def test_a_finishing_prior_adds_nothing_twice():
     np.testing.assert_array_equal(out["new"], [True, False, False, True, True])
     np.testing.assert_array_equal(out["far"] & ~out["new"], [False, True, False, False, False])
     assert out["finish_added"] == 2 and len(out["pred"]) == 5
+
+
+def test_a_slab_gets_its_underside_whatever_the_self_check_chose(model_file):
+    # the table of the test above, with a candidate that explains nothing of it: it stays as
+    # scanned but for the underside of its top; told to add nothing (select: none), nothing
+    legs = [((0.06, 0.06, 0.69), (3.0 + sx * 0.49, sy * 0.29, 0.345)) for sx in (-1, 1) for sy in (-1, 1)]
+    obj, scene, _ = scanned([((1.2, 0.8, 0.06), (3.0, 0.0, 0.72)), *legs])
+    out = run(obj, scene, model=model_file, candidates=["cylinder"])
+    info = out.meta["completion"]
+    assert info["method"] == "none" and info["finishes"]["undersides"] == info["added"] > 0
+    added = out.points[len(obj) :].astype(np.float64)
+    assert np.abs(added[:, 2] - 0.69).max() < 0.02 and (out.normals[len(obj) :, 2] < -0.9).mean() > 0.95
+    untouched = run(obj, scene, model=model_file, select="none")
+    assert len(untouched) == len(obj) and untouched.meta["completion"]["finishes"] == {}
