@@ -149,9 +149,9 @@ def test_completion_covers_more_hidden_surface_and_never_less(runs, tmp_path):
     """The same run without `complete` (its upstream stages come from the cache), both scored by
     coverage. Measured on 2026-12-18 (2-core CPU): the self-check mirrors cabinet_00 and closes
     its top (its hidden surface within 5 cm 30.7 -> 100 %, seen 92.6 -> 99.7 %) and leaves the
-    other four as scanned, whose meshes are then the same as without completion; hidden surface
-    over the objects 31.5 -> 45.3 %; floor and walls 100 % both ways; the twin's equipment p95
-    3.2 -> 4.2 cm."""
+    other four as scanned, table_00 but for its top's underside (hidden 23 -> 75 %), the others
+    with the very meshes they have without completion; hidden surface over the objects 31.5 ->
+    55.6 %; floor and walls 100 % both ways; the twin's equipment p95 3.2 -> 4.2 cm."""
     import yaml
 
     *_, out, ev = runs
