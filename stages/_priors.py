@@ -211,33 +211,6 @@ def _heights(z: np.ndarray, z0: float, step: float, need: float) -> list[float]:
     return [float(np.median(z[(b >= r[0]) & (b <= r[-1])])) for r in runs]
 
 
-def _underside(height: float, region: np.ndarray, z: np.ndarray, cells: np.ndarray, wall: np.ndarray,
-               gap: float, floor: float) -> float | None:  # fmt: skip
-    """The underside of a slab topped at `height` over `region` (bool grid), from the walls round
-    its rim (the points `wall` (n,) of heights z (n,) in grid `cells` (n, 2) on the cells either
-    side of the region's edge): in each rim cell, followed down from the top, they stop at a gap
-    wider than `gap`, within `SLAB` below the top and above `floor`, or run on (a leg at a corner;
-    a cabinet's sides everywhere). Where at least half the cells (and 3) stop, the lower quartile
-    of where they stop; None where fewer do or the slab shows no thickness (half a `gap`)."""
-    from dtpipe.stages._planes import dilate
-
-    outside = dilate(np.pad(~region, 1, constant_values=True))[1:-1, 1:-1]  # beyond the grid too
-    rim = outside & dilate(region)
-    below = wall & rim[cells[:, 0], cells[:, 1]] & (z < height) & (z > height - SLAB - 2 * gap)
-    key = cells[below, 0] * region.shape[1] + cells[below, 1]
-    cells_seen = np.unique(key)
-    stops = []
-    for k in cells_seen:
-        seq = np.r_[height, np.sort(z[below][key == k])[::-1], -np.inf]
-        last = int(np.flatnonzero(np.diff(seq) < -gap)[0])  # the lowest height before the first gap
-        if last and seq[last] > max(height - SLAB, floor):
-            stops.append(seq[last])
-    if len(stops) < max(3, len(cells_seen) / 2):  # too few cells show an edge that stops
-        return None
-    bottom = float(np.quantile(stops, 0.25))  # a cell's lowest point lies a little above the edge's
-    return bottom if height - bottom >= gap / 2 else None
-
-
 class _Levels:
     """What `levels` and `undersides` share for points (n, 3): the footprint grid (cells
     `cell` wide, `shape`, each point's cell `ij` (n, 2)), the points' normals' vertical share `nz`
@@ -269,12 +242,33 @@ class _Levels:
         self.eye = eye
 
     def underside(self, height: float, region: np.ndarray) -> float | None:
-        """`_underside` of the level at `height` over `region`, below the scanners only."""
+        """The underside of a slab topped at `height` (below `eye`) over `region` (bool grid), from
+        the walls round its rim (points with horizontal normals on the cells either side of the
+        region's edge): in each rim cell, followed down from the top, they stop at a gap wider
+        than `gap`, within `SLAB` below the top and above the object's bottom, or run on (a leg at
+        a corner; a cabinet's sides everywhere). Where at least half the cells (and 3) stop, the
+        lower quartile of where they stop; None where fewer do or the slab shows no thickness
+        (half a `gap`)."""
+        from dtpipe.stages._planes import dilate
+
         if height >= self.eye:
             return None
-        return _underside(
-            height, region, self.pts[:, 2], self.ij, self.nz < 0.5, self.gap, self.z0 + self.band
-        )
+        z, cells, gap = self.pts[:, 2], self.ij, self.gap
+        outside = dilate(np.pad(~region, 1, constant_values=True))[1:-1, 1:-1]  # beyond the grid too
+        rim = outside & dilate(region)
+        below = (self.nz < 0.5) & rim[cells[:, 0], cells[:, 1]] & (z < height) & (z > height - SLAB - 2 * gap)
+        key = cells[below, 0] * region.shape[1] + cells[below, 1]
+        seen = np.unique(key)
+        stops = []
+        for k in seen:
+            seq = np.r_[height, np.sort(z[below][key == k])[::-1], -np.inf]
+            last = int(np.flatnonzero(np.diff(seq) < -gap)[0])  # the lowest height before the first gap
+            if last and seq[last] > max(height - SLAB, self.z0 + self.band):
+                stops.append(seq[last])
+        if len(stops) < max(3, len(seen) / 2):  # too few cells show an edge that stops
+            return None
+        bottom = float(np.quantile(stops, 0.25))  # a cell's lowest point lies a little above the edge's
+        return bottom if height - bottom >= gap / 2 else None
 
     def surface(self, region: np.ndarray, height: float) -> np.ndarray:
         """Points (m, 3) about a spacing apart over the cells `region` (bool grid) at `height`."""
@@ -302,7 +296,7 @@ def levels(
     mid-planes (a board seen at its front edge and posts spans the rack; a top seen on two sides
     spans the box), less what lies beyond a wall rising from it (points with horizontal normals up
     to `LEVEL_RISE` above: a desk does not run on into the cabinet behind it). A level below `eye`
-    whose rim shows a slab's edge (`_underside`: a table's top) gets the slab's underside too, the
+    whose rim shows a slab's edge (`_Levels.underside`: a table's top) gets the slab's underside too, the
     same cells at its bottom. Normals point out of the slab (up, down at an underside); the third
     array numbers each point's level (an underside is a level of its own)."""
     from dtpipe.stages._planes import components, convex_hull, in_hull
@@ -347,7 +341,7 @@ def undersides(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points on the underside of every slab the scan shows from above (a table's or a
     workbench's top, a shelf board below the scanners): each level of `_Levels` whose own
-    horizontal points' hull has a rim that shows a slab's edge (`_underside`), at the slab's bottom
+    horizontal points' hull has a rim that shows a slab's edge (`_Levels.underside`), at the slab's bottom
     over that hull; nothing the scan does not show is carried further. Normals point down; the
     third array numbers each slab."""
     from dtpipe.stages._planes import convex_hull, in_hull

@@ -347,15 +347,21 @@ class _Completer:
         (n, 3) stand where no scanner saw through (`_fill`'s plausibility, part by part) in at least
         `min_plausible` of cases."""
         far = _nearest(points, world)[1] > self.limit
-        inv = np.linalg.inv(self.pose)
-        local, local_normals = points @ inv[:3, :3].T + inv[:3, 3], normals @ inv[:3, :3].T
-        deep = self.views.hidden(local, max(self.limit, self.config.plausible_depth), local_normals)
+        deep = _hidden(self.views, self.pose, points, normals, max(self.limit, self.config.plausible_depth))
         keep = np.ones(len(points), bool)
         for part in np.unique(parts):
             at = (parts == part) & far
             if at.any() and (deep & at).sum() < self.config.min_plausible * at.sum():
                 keep[parts == part] = False
         return keep
+
+
+def _hidden(
+    views: FreeSpace, pose: np.ndarray, points: np.ndarray, normals: np.ndarray, margin: float
+) -> np.ndarray:
+    """`views.hidden` of world points (m, 3) with normals (m, 3), for an object cloud at `pose`."""
+    inv = np.linalg.inv(pose)
+    return views.hidden(points @ inv[:3, :3].T + inv[:3, 3], margin, normals @ inv[:3, :3].T)
 
 
 def _eye(cloud: PointCloud) -> float:
@@ -402,12 +408,9 @@ def _fill(name: str, world: np.ndarray, cloud: PointCloud, views: FreeSpace, com
     `oriented` (m,): whether the normal faces out of the object."""
     pred, normals, oriented = complete(name, world)
     idx, dist = _nearest(pred, world)
-    inv = np.linalg.inv(cloud.pose)
-    local, local_normals = pred @ inv[:3, :3].T + inv[:3, 3], normals @ inv[:3, :3].T
     far = dist > limit
-    hidden = views.hidden(local, limit, local_normals)
-    new = far & hidden if config.free_space else far
-    deep = views.hidden(local, max(limit, config.plausible_depth), local_normals)
+    new = far & _hidden(views, cloud.pose, pred, normals, limit) if config.free_space else far
+    deep = _hidden(views, cloud.pose, pred, normals, max(limit, config.plausible_depth))
     plausible = float((far & deep).sum() / far.sum()) if far.any() else 1.0
     return {"pred": pred, "normals": normals, "idx": idx, "far": far, "new": new, "plausible": plausible,
             "oriented": np.full(len(pred), oriented)}  # fmt: skip
@@ -432,7 +435,6 @@ def _self_check(world: np.ndarray, cloud: PointCloud, views: FreeSpace, complete
     the precision times the plausibility."""
     tol = config.tolerance or max(spacing, 0.015)
     reach = max(3 * tol, 0.1)  # an added point this near the hidden patch is judged by it
-    inv = np.linalg.inv(cloud.pose)
     scores: dict[str, list] = {n: [] for n in names}
     for held in _patches(world, config.trials, np.random.default_rng(config.seed)):
         kept, lost = world[~held], world[held]
@@ -447,8 +449,7 @@ def _self_check(world: np.ndarray, cloud: PointCloud, views: FreeSpace, complete
             # what it adds about the patch, where the whole scan saw, must lie on the scan
             close = _nearest(add, lost)[1] <= reach
             near, normals = add[close], normals[close]
-            local = near @ inv[:3, :3].T + inv[:3, 3]
-            checkable = near[~views.hidden(local, limit, normals @ inv[:3, :3].T)] if len(near) else near
+            checkable = near[~_hidden(views, cloud.pose, near, normals, limit)] if len(near) else near
             on = int((_nearest(checkable, world)[1] <= tol).sum()) if len(checkable) else 0
             precision = (on + PRIOR) / (len(checkable) + PRIOR)  # a few checkable points say little
             scores[name].append((recall, precision))
