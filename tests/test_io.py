@@ -89,19 +89,26 @@ GEO = [
 
 
 @pytest.mark.parametrize(("suffix", "options"), GEO, ids=[s + o.get("data", "") for s, o in GEO])
-def test_georeferenced_coordinates_survive_to_a_millimetre(tmp_path, suffix, options):
-    scan = make_scan(n=1000, offset=(500_000.123, 5_700_000.456, 312.789))
+@pytest.mark.parametrize(
+    "offset",
+    [(500_000.123, 5_700_000.456, 312.789), (-98_123.457, 2_345.678, -61.234)],
+    ids=["utm", "98km"],  # UTM; a local grid 98 km out, where float32 steps are 8 mm
+)
+def test_georeferenced_coordinates_survive_to_half_a_millimetre(tmp_path, suffix, options, offset):
+    scan = make_scan(n=1000, offset=offset)
     path = tmp_path / f"geo{suffix}"
     write_scan(path, scan, **options)
     back = read_one(path)
-    assert np.abs(back.points - scan.points).max() < 1e-3
+    assert np.abs(back.points - scan.points).max() < 5e-4
 
 
 def test_ply_switches_to_double_for_large_coordinates(tmp_path):
     write_scan(tmp_path / "small.ply", make_scan(n=10))
     write_scan(tmp_path / "geo.ply", make_scan(n=10, offset=(5e5, 5.7e6, 0)))
+    write_scan(tmp_path / "near.ply", make_scan(n=10, offset=(-98_000.0, 0, 0)))
     assert b"property float x" in (tmp_path / "small.ply").read_bytes()[:200]
     assert b"property double x" in (tmp_path / "geo.ply").read_bytes()[:200]
+    assert b"property double x" in (tmp_path / "near.ply").read_bytes()[:200]
 
 
 @pytest.mark.parametrize("data", ["ascii", "binary", "binary_compressed"])

@@ -22,6 +22,7 @@ from dtpipe.errors import BadInput, MissingDependency
 __all__ = [
     "SUFFIXES",
     "RawScan",
+    "coordinate_dtype",
     "pose_from_quaternion",
     "pose_or_none",
     "quaternion_from_pose",
@@ -163,6 +164,21 @@ def quaternion_from_pose(pose: np.ndarray | None) -> tuple[np.ndarray, np.ndarra
     q = np.asarray(q, dtype=np.float64)
     q /= np.linalg.norm(q)
     return (q if q[0] >= 0 else -q), np.array(pose, dtype=np.float64)[:3, 3].copy()
+
+
+# The most a coordinate written as float32 may move (metres): float32 keeps it within 0.06 mm up to
+# 1 km from the origin; survey coordinates 98 km out would move up to 4 mm, so they go out as double.
+FLOAT32_TOLERANCE = 1e-4
+
+
+def coordinate_dtype(points: np.ndarray) -> str:
+    """'<f4' when every finite coordinate of `points` survives float32 within FLOAT32_TOLERANCE, else '<f8'."""
+    finite = np.asarray(points, dtype=np.float64)
+    finite = finite[np.isfinite(finite)]
+    if not finite.size:
+        return "<f4"
+    lost = np.abs(finite.astype(np.float32).astype(np.float64) - finite).max()
+    return "<f4" if lost <= FLOAT32_TOLERANCE else "<f8"
 
 
 def pose_or_none(pose: np.ndarray) -> np.ndarray | None:

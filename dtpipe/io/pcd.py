@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from dtpipe.errors import BadInput
-from dtpipe.io import RawScan, lzf, pose_from_quaternion, pose_or_none, quaternion_from_pose
+from dtpipe.io import RawScan, coordinate_dtype, lzf, pose_from_quaternion, pose_or_none, quaternion_from_pose
 
 _DATA_MODES = ("ascii", "binary", "binary_compressed")
 # (TYPE, SIZE) -> numpy dtype; PCD data is little-endian.
@@ -54,7 +54,7 @@ def read_pcd(path: Path) -> RawScan:
 def write_pcd(path: Path, scan: RawScan, data: str = "binary") -> None:
     """Write x y z [intensity] [rgb] as PCD with DATA `data` (ascii | binary | binary_compressed).
 
-    Coordinates are float32, or float64 when any |coordinate| > 1e5 (georeferenced). rgb is packed
+    Coordinates are float32, or float64 where float32 would move them by over 0.1 mm (georeferenced). rgb is packed
     0x00RRGGBB in a float32 field as PCL does (written as the uint32 integer in ascii, like PCL).
     VIEWPOINT comes from `scan.pose` (identity when None); WIDTH/HEIGHT from `scan.grid`.
     """
@@ -62,8 +62,7 @@ def write_pcd(path: Path, scan: RawScan, data: str = "binary") -> None:
         raise ValueError(f"data must be one of {_DATA_MODES}, got {data!r}")
     pts = scan.points
     n = len(pts)
-    finite = pts[np.isfinite(pts)]
-    coord = "<f8" if finite.size and np.abs(finite).max() > 1e5 else "<f4"
+    coord = coordinate_dtype(pts)
     fields = [("x", coord), ("y", coord), ("z", coord)]
     if scan.intensity is not None:
         fields.append(("intensity", "<f4"))

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from dtpipe.errors import BadInput
-from dtpipe.io import RawScan
+from dtpipe.io import RawScan, coordinate_dtype
 
 _TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -71,7 +71,7 @@ def read_ply(path: Path) -> RawScan:
 def write_ply(path: Path, scan: RawScan) -> None:
     """Write a binary_little_endian PLY with x y z [intensity] [red green blue].
 
-    Coordinates are float32, or double when any |coordinate| > 1e5 (georeferenced).
+    Coordinates are float32, or double where float32 would move them (georeferenced; `coordinate_dtype`).
     """
     Path(path).write_bytes(cloud_ply_bytes(scan.points, scan.intensity, scan.colors))
 
@@ -81,7 +81,7 @@ def cloud_ply_bytes(
 ) -> bytes:
     """Binary little-endian PLY of a point cloud.
 
-    points : (n, 3) float; written as float32, or double when any |coordinate| > 1e5
+    points : (n, 3) float; written as float32, or double where float32 would move them by over 0.1 mm
     intensity : (n,) or None, written as float32
     colors : (n, 3) uint8 or None, written as uchar red green blue
     """
@@ -102,7 +102,7 @@ def cloud_ply_bytes(
 def mesh_ply_bytes(vertices: np.ndarray, faces: np.ndarray) -> bytes:
     """Binary little-endian PLY of a triangle mesh.
 
-    vertices : (n, 3) float; float32, or double when any |coordinate| > 1e5
+    vertices : (n, 3) float; float32, or double where float32 would move them by over 0.1 mm
     faces : (m, 3) int, indices into `vertices`, written as `list uchar int vertex_indices`
     """
     fields = _coord_fields(vertices)
@@ -115,8 +115,7 @@ def mesh_ply_bytes(vertices: np.ndarray, faces: np.ndarray) -> bytes:
 
 
 def _coord_fields(points: np.ndarray) -> list[tuple[str, str]]:
-    finite = points[np.isfinite(points)]
-    coord = "<f8" if finite.size and np.abs(finite).max() > 1e5 else "<f4"
+    coord = coordinate_dtype(points)
     return [("x", coord), ("y", coord), ("z", coord)]
 
 
