@@ -5,6 +5,9 @@
    `dtpipe run` process, wall time from process start to exit (imports included).
 2. Engine overhead per stage on a 1M-point cloud: the cache write (persist) and the MCAP record of
    each stage's output, as a fraction of the stage's own compute, from summary.json.
+3. The cost of checking cache entries on read (XXH3-128 of every file read): on the example's
+   fully cached re-run (it reads each entry's record), for everything the example's entries hold,
+   and for loading a 10M-point cloud entry. Files are in the page cache, as on a re-run.
 
 Prints Markdown tables. Options: --repeat N (default 3, medians), --points N (default 1,000,000).
 """
@@ -124,6 +127,68 @@ def overhead(points: int, repeat: int) -> None:
     print(f"of which {drain:.3f} s waiting for the writer after the last stage.\n")
 
 
+def integrity(repeat: int) -> None:
+    import numpy as np
+
+    from dtpipe.artifacts import PointCloud
+    from dtpipe.cache import Cache
+
+    def timed(fn) -> float:
+        times = []
+        for _ in range(repeat):
+            t = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t)
+        return statistics.median(times)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "DTPIPE_CACHE": f"{tmp}/cache"}
+        example_scene(Path(tmp), env)
+        cold = dtpipe("run", f"{tmp}/workshop.yaml", "--output", f"{tmp}/out", env=env)
+        warm = statistics.median(
+            dtpipe("run", f"{tmp}/workshop.yaml", "--output", f"{tmp}/out", env=env) for _ in range(repeat)
+        )
+        store = Cache(f"{tmp}/cache")
+        summary = json.loads(Path(f"{tmp}/out/summary.json").read_text())
+        entries = [store.lookup(s["type"], s["key"]) for s in summary["stages"]]
+        records = [(e, "x-record.bin") for e in entries if "x-record.bin" in e.status["files"]]
+        everything = [(e, f) for e in entries for f in e.status["files"]]
+        rec_bytes = sum(e.status["files"][f][0] for e, f in records)
+        all_bytes = sum(e.status["files"][f][0] for e, f in everything)
+        t_rec = timed(lambda: [store._read(e, f, keep=False) for e, f in records])
+        t_all = timed(lambda: [store._read(e, f, keep=False) for e, f in everything])
+    print("## Checking cache entries on read (XXH3-128), the example workshop\n")
+    print("| what | bytes | check s | share of the cold run |")
+    print("|---|---:|---:|---:|")
+    print(
+        f"| fully cached re-run (each entry's record) | {rec_bytes / 1e6:.1f} MB | {t_rec:.4f} | {100 * t_rec / cold:.2f} % |"
+    )
+    print(
+        f"| every file of the run's entries | {all_bytes / 1e6:.1f} MB | {t_all:.4f} | {100 * t_all / cold:.2f} % |"
+    )
+    print(f"\ncold run {cold:.2f} s, fully cached re-run {warm:.2f} s (wall, `dtpipe run` process)\n")
+
+    n = 10_000_000
+    rng = np.random.default_rng(0)
+    cloud = PointCloud(
+        points=rng.normal(size=(n, 3)).astype(np.float32),
+        normals=rng.normal(size=(n, 3)).astype(np.float32),
+        intensity=rng.random(n, dtype=np.float32),
+        colors=rng.integers(0, 256, (n, 3), dtype=np.uint8),
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Cache(tmp)
+        entry = store.put("bench", "0" * 64, cloud, {}, {})
+        size = entry.size
+        t_load = timed(lambda: np.asarray(store.load(entry).points).sum())
+        t_check = timed(lambda: [store._read(entry, f, keep=False) for f in entry.status["files"]])
+    print(f"## A {n:,}-point cloud entry ({size / 1e6:.0f} MB: points, normals, intensity, colours)\n")
+    print("| what | s |")
+    print("|---|---:|")
+    print(f"| load, checked, and read every point | {t_load:.3f} |")
+    print(f"| of which the check | {t_check:.3f} ({size / t_check / 1e9:.1f} GB/s) |\n")
+
+
 def help_time(repeat: int) -> None:
     times = []
     for _ in range(max(repeat, 5)):
@@ -137,7 +202,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--points", type=int, default=1_000_000)
-    ap.add_argument("--only", choices=["help", "example", "overhead"])
+    ap.add_argument("--only", choices=["help", "example", "overhead", "integrity"])
     a = ap.parse_args()
     if a.only in (None, "help"):
         help_time(a.repeat)
@@ -145,6 +210,8 @@ def main() -> None:
         example(a.repeat)
     if a.only in (None, "overhead"):
         overhead(a.points, a.repeat)
+    if a.only in (None, "integrity"):
+        integrity(a.repeat)
 
 
 if __name__ == "__main__":

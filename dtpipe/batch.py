@@ -359,7 +359,7 @@ class Batch:
                 "counts": self.counts(), "folders": [asdict(o) for o in self.outcomes.values()]}  # fmt: skip
 
     def save(self) -> None:
-        from dtpipe.cache import write_atomic
+        from dtpipe.atomic import write_atomic
 
         path = Path(self.output) / STATE
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -5,10 +5,11 @@
         artifact.json   the artefact's kind, metadata and blob index
         b0000.npy ...   its arrays (.npy) and byte blobs (.bin)
         x-record.bin    extras derived from it (the stage's encoded MCAP messages)
-        status.json     the marker, written last: sizes and SHA-256 of every file above
+        status.json     the marker, written last: size and XXH3-128 digest of every file above, the
+                        artefact's content digest and the content digests of the inputs it was built from
         used            touched on every hit (its mtime is the entry's last use)
     <root>/runs/<time>-<run id>.json   the keys each run used (for `gc --keep-last`)
-    <root>/hashes/<digest>.json        size + mtime of an input file -> its SHA-256 (skip re-hashing)
+    <root>/hashes/<digest>.json        size, mtime, ctime, inode of an input file -> its SHA-256
     <root>/locks/<key>.lock            held while an entry is computed and written
 
 A key is the SHA-256 of canonical JSON holding the stage type, stage version, dtpipe version, the
@@ -17,8 +18,11 @@ and model weights (engine.plan builds it). No absolute path enters a key, so a c
 between machines.
 
 An entry is written under a temporary name, every file fsynced, renamed into place, and only then
-given its status marker. An entry without a marker is never read; `verify` re-hashes entries and
-strips the marker from a corrupt one, so the next run recomputes it.
+given its status marker. An entry without a marker is never read. Every file is checked against
+its digest when it is read (`load`, `extra`; XXH3 reads at about 9 GB/s), and only files the marker
+lists, inside the entry, are read: damage raises CorruptEntry, and the engine then recomputes the
+entry and what was built from it. `verify` re-hashes every entry and strips the marker from a
+corrupt one and from everything built from it, so the next run recomputes them.
 """
 
 from __future__ import annotations
@@ -30,18 +34,19 @@ import json
 import os
 import shutil
 import time
-import uuid
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
+import xxhash
 
 from dtpipe.artifacts import KINDS, Artifact
-from dtpipe.errors import CacheError
+from dtpipe.atomic import fsync_dir, owner_alive, temp_path, write_atomic, write_file
+from dtpipe.errors import CacheError, CorruptEntry
 
-FORMAT = 1
+FORMAT = 2  # of the entries' layout and marker: bump it when either changes
 STATUS = "status.json"
 _CHUNK = 1 << 22
 _STALE_SECONDS = 3600.0
@@ -96,43 +101,55 @@ def human_size(n: float) -> str:
 
 
 class _HashingWriter:
-    """A write-only file wrapper that hashes and counts what passes through."""
+    """A file wrapper that digests (XXH3-128) and counts what is written through it; `f` None
+    digests without writing."""
 
-    def __init__(self, f: BinaryIO) -> None:
-        self.f, self.h, self.n = f, hashlib.sha256(), 0
+    def __init__(self, f: BinaryIO | None = None) -> None:
+        self.f, self.h, self.n = f, xxhash.xxh3_128(), 0
 
     def write(self, b: bytes | memoryview) -> int:
         self.h.update(b)
         self.n += len(b)
-        return self.f.write(b)
+        return self.f.write(b) if self.f is not None else len(b)
+
+    def hexdigest(self) -> str:
+        return self.h.hexdigest()
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+def _serialise(blob: Any, out: _HashingWriter) -> None:
+    """Write a blob as the cache stores it: bytes as they are, an array as .npy."""
+    if isinstance(blob, bytes | bytearray | memoryview):
+        out.write(blob)
+    else:
+        np.lib.format.write_array(out, np.ascontiguousarray(blob), allow_pickle=False)
 
 
-def _write_file(path: Path, writer) -> tuple[int, str]:
-    with open(path, "wb") as f:
-        hw = _HashingWriter(f)
-        writer(hw)
-        f.flush()
-        os.fsync(f.fileno())
-    return hw.n, hw.h.hexdigest()
+def _compose(kind: str, meta: Any, digests: Mapping[str, str]) -> str:
+    return xxhash.xxh3_128(canonical({"kind": kind, "meta": meta, "blobs": dict(digests)})).hexdigest()
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write `data` to `path` so that readers see the old file or the whole new one, never a part."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        _write_file(tmp, lambda w: w.write(data))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    _fsync_dir(path.parent)
+def content_digest(artifact: Artifact) -> str:
+    """A digest of what `artifact` holds (its kind, meta and every blob as stored): equal digests,
+    equal artefacts. The marker of an entry keeps the digest of its artefact, and of its inputs."""
+    blobs, meta = artifact.dump()
+    digests = {}
+    for name, blob in blobs.items():
+        w = _HashingWriter()
+        _serialise(blob, w)
+        digests[name] = w.hexdigest()
+    return _compose(artifact.kind, meta, digests)
+
+
+def _write_file(path: Path, writer: Callable[[_HashingWriter], object]) -> tuple[int, str]:
+    """Create `path` through `writer`; (bytes written, their digest)."""
+    hw = _HashingWriter()
+    write_file(path, lambda f: (setattr(hw, "f", f), writer(hw)))
+    return hw.n, hw.hexdigest()
+
+
+def _plain(name: str) -> bool:
+    """A file name that stays inside its entry folder."""
+    return isinstance(name, str) and name not in ("", ".", "..") and os.path.basename(name) == name
 
 
 @dataclass(frozen=True)
@@ -191,16 +208,18 @@ class Cache:
         except (OSError, ValueError):
             return None
         if (
-            status.get("format") != FORMAT
+            not isinstance(status, dict)
+            or status.get("format") != FORMAT
             or status.get("key") != key
             or not isinstance(status.get("files"), dict)
         ):
             return None
-        for name, (size, _) in status["files"].items():
+        for name, spec in status["files"].items():
             try:
-                if (path / name).stat().st_size != size:
+                size, _ = spec
+                if not _plain(name) or name == STATUS or (path / name).stat().st_size != size:
                     return None
-            except OSError:
+            except (OSError, TypeError, ValueError):
                 return None
         return Entry(stage, key, path, status)
 
@@ -216,32 +235,64 @@ class Cache:
     def components(self, stage: str, key: str) -> dict[str, Any] | None:
         """What `key` was computed from, if its entry (complete or not) kept it."""
         try:
-            return json.loads((self._dir(stage, key) / "key.json").read_text())
+            doc = json.loads((self._dir(stage, key) / "key.json").read_text())
         except (OSError, ValueError):
             return None
+        return doc if isinstance(doc, dict) else None
+
+    def _read(self, entry: Entry, name: str, *, keep: bool = True) -> bytes | None:
+        """The bytes of one file the marker lists, checked against its digest (None if `keep` is
+        False: checked only). Raises CorruptEntry when it is not listed or does not match."""
+        spec = entry.status["files"].get(name) if _plain(name) else None
+        if spec is None:
+            raise CorruptEntry(entry.stage, entry.key, f"{name!r} is not a file of the entry")
+        size, digest = spec
+        h, parts, n = xxhash.xxh3_128(), [], 0
+        try:
+            with open(entry.path / name, "rb") as f:
+                while chunk := f.read(_CHUNK):
+                    h.update(chunk)
+                    n += len(chunk)
+                    if keep:
+                        parts.append(chunk)
+        except OSError as e:
+            raise CorruptEntry(entry.stage, entry.key, f"{name}: {e.strerror}") from None
+        if n != size:
+            raise CorruptEntry(entry.stage, entry.key, f"{name}: {n} bytes, {size} written")
+        if h.hexdigest() != digest:
+            raise CorruptEntry(entry.stage, entry.key, f"{name}: content does not match its digest")
+        return b"".join(parts) if keep else None
 
     def load(self, entry: Entry) -> Artifact:
-        """Read an entry's artefact back (arrays memory-mapped, read-only)."""
-        index = json.loads((entry.path / "artifact.json").read_text())
-        blobs: dict[str, Any] = {}
-        for name, spec in index["blobs"].items():
-            f = entry.path / spec["file"]
-            if spec["type"] == "array":
-                arr = np.load(f, mmap_mode="r", allow_pickle=False)
-                blobs[name] = np.asarray(arr) if arr.size == 0 else arr
-            else:
-                blobs[name] = f.read_bytes()
-        return KINDS[index["kind"]].load(blobs, index["meta"])
+        """Read an entry's artefact back (arrays memory-mapped, read-only), every file checked first.
+
+        Raises CorruptEntry if any file is damaged or missing, or the artefact does not load."""
+        try:
+            index = json.loads(self._read(entry, "artifact.json"))  # type: ignore[arg-type]
+            blobs: dict[str, Any] = {}
+            for name, spec in index["blobs"].items():
+                fname = spec["file"]
+                if spec["type"] == "array":
+                    self._read(entry, fname, keep=False)
+                    arr = np.load(entry.path / fname, mmap_mode="r", allow_pickle=False)
+                    blobs[name] = np.asarray(arr) if arr.size == 0 else arr
+                else:
+                    blobs[name] = self._read(entry, fname)
+            return KINDS[index["kind"]].load(blobs, index["meta"])
+        except CorruptEntry:
+            raise
+        except (OSError, ValueError, KeyError, TypeError, AttributeError, IndexError) as e:
+            raise CorruptEntry(
+                entry.stage, entry.key, f"its artefact does not load ({type(e).__name__}: {e})"
+            ) from None
 
     def extra(self, entry: Entry, name: str) -> bytes | None:
-        """An extra stored with the entry by `put`, or None."""
+        """An extra stored with the entry by `put` (checked), or None if it has none.
+        Raises CorruptEntry if it is damaged."""
         fname = f"x-{name}.bin"
         if fname not in entry.status["files"]:
             return None
-        try:
-            return (entry.path / fname).read_bytes()
-        except OSError:
-            return None
+        return self._read(entry, fname)
 
     def touch(self, entry: Entry) -> None:
         used = entry.path / "used"
@@ -267,7 +318,7 @@ class Cache:
         """
         final = self._dir(stage, key)
         final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = final.parent / f".tmp-{key}-{uuid.uuid4().hex[:8]}"
+        tmp = temp_path(final, "")
         tmp.mkdir()
         old: Path | None = None
         try:
@@ -275,17 +326,11 @@ class Cache:
             files: dict[str, list] = {}
             index: dict[str, dict[str, str]] = {}
             for i, (name, blob) in enumerate(blobs.items()):
-                if isinstance(blob, bytes | bytearray | memoryview):
-                    fname, kind = f"b{i:04d}.bin", "bytes"
-                    size, digest = _write_file(tmp / fname, lambda w, b=blob: w.write(b))
-                else:
-                    fname, kind = f"b{i:04d}.npy", "array"
-                    arr = np.ascontiguousarray(blob)
-                    size, digest = _write_file(
-                        tmp / fname, lambda w, a=arr: np.lib.format.write_array(w, a, allow_pickle=False)
-                    )
-                files[fname] = [size, digest]
-                index[name] = {"file": fname, "type": kind}
+                is_bytes = isinstance(blob, bytes | bytearray | memoryview)
+                fname = f"b{i:04d}.bin" if is_bytes else f"b{i:04d}.npy"
+                files[fname] = list(_write_file(tmp / fname, lambda w, b=blob: _serialise(b, w)))
+                index[name] = {"file": fname, "type": "bytes" if is_bytes else "array"}
+            content = _compose(artifact.kind, meta, {n: files[index[n]["file"]][1] for n in index})
             for name, data in (extras or {}).items():
                 files[f"x-{name}.bin"] = list(
                     _write_file(tmp / f"x-{name}.bin", lambda w, d=data: w.write(d))
@@ -294,16 +339,16 @@ class Cache:
             for fname, obj in (("artifact.json", doc), ("key.json", dict(components))):
                 data = json.dumps(obj, indent=1, sort_keys=True).encode()
                 files[fname] = list(_write_file(tmp / fname, lambda w, d=data: w.write(d)))
-            _fsync_dir(tmp)
+            fsync_dir(tmp)
             if final.exists():
-                old = final.parent / f".old-{key}-{uuid.uuid4().hex[:8]}"
+                old = temp_path(final, "")
                 os.rename(final, old)
             os.rename(tmp, final)
-            _fsync_dir(final.parent)
+            fsync_dir(final.parent)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        clash = {"format", "stage", "key", "created", "files"} & set(info)
+        clash = {"format", "stage", "key", "created", "files", "content"} & set(info)
         if clash:
             raise ValueError(f"Cache.put: info may not set the marker's own keys {sorted(clash)}")
         status = {
@@ -312,6 +357,7 @@ class Cache:
             "stage": stage,
             "key": key,
             "created": time.time(),
+            "content": content,
             "files": files,
         }
         write_atomic(final / STATUS, json.dumps(status, indent=1, sort_keys=True).encode())
@@ -367,23 +413,39 @@ class Cache:
     # ------------------------------------------------------------------ verify / gc
 
     def verify(self, entry: Entry) -> str | None:
-        """Re-hash every file of `entry`; None if all match, else what is wrong."""
-        for name, (size, digest) in entry.status["files"].items():
-            f = entry.path / name
-            try:
-                if f.stat().st_size != size:
-                    return f"{name}: size {f.stat().st_size}, expected {size}"
-                if sha256_file(f) != digest:
-                    return f"{name}: content does not match its SHA-256"
-            except OSError as e:
-                return f"{name}: {e.strerror}"
+        """Re-hash every file of `entry` and load its index; None if all is well, else what is wrong."""
         try:
+            for name in entry.status["files"]:
+                self._read(entry, name, keep=False)
             index = json.loads((entry.path / "artifact.json").read_text())
             if index["kind"] not in KINDS:
                 return f"artifact.json: unknown kind {index['kind']!r}"
-        except (OSError, ValueError, KeyError) as e:
-            return f"artifact.json: {e}"
+            for spec in index["blobs"].values():
+                if spec["file"] not in entry.status["files"] or not _plain(spec["file"]):
+                    return f"artifact.json: blob {spec['file']!r} is not a file of the entry"
+        except CorruptEntry as e:
+            return e.found
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+            return f"artifact.json: {type(e).__name__}: {e}"
         return None
+
+    def downstream(self, keys: Iterable[str]) -> list[Entry]:
+        """Complete entries built, directly or through others, from any entry of `keys`."""
+        children: dict[str, list[Entry]] = {}
+        for e in self.entries():
+            inputs = (self.components(e.stage, e.key) or {}).get("inputs")
+            for k in inputs if isinstance(inputs, list) else []:
+                if isinstance(k, str):
+                    children.setdefault(k, []).append(e)
+        todo = list(keys)
+        seen, out = set(todo), []
+        while todo:
+            for e in children.get(todo.pop(), []):
+                if e.key not in seen:
+                    seen.add(e.key)
+                    out.append(e)
+                    todo.append(e.key)
+        return out
 
     def record_run(self, run_id: str, pipeline: str, keys: list[tuple[str, str]]) -> None:
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
@@ -438,8 +500,9 @@ class Cache:
                     total -= e.size
         now = time.time()
         for d in self.leftovers():
+            alive = owner_alive(d.name)  # None: not a temporary of this host's (invalidated, or a share's)
             try:
-                if now - d.stat().st_mtime > _STALE_SECONDS:
+                if alive is False or (alive is None and now - d.stat().st_mtime > _STALE_SECONDS):
                     shutil.rmtree(d, ignore_errors=True)
             except FileNotFoundError:
                 pass
@@ -448,9 +511,10 @@ class Cache:
     # ------------------------------------------------------------------ input file hashes
 
     def file_hash(self, path: Path) -> str:
-        """SHA-256 of an input file, re-read only when its size, mtime or inode changed."""
+        """SHA-256 of an input file, re-read when its size, mtime, ctime or inode changed. A file
+        rewritten in place with its mtime set back still has a new ctime (which no user can set)."""
         st = path.stat()
-        stamp = [st.st_size, st.st_mtime_ns, st.st_ino]
+        stamp = [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
         memo = (
             self.root / "hashes" / (hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:32] + ".json")
         )

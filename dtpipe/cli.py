@@ -338,7 +338,9 @@ def cache_gc(
 @cache_app.command("verify")
 @guarded
 def cache_verify(cache: CacheOpt = None) -> None:
-    """Re-hash every entry. A corrupt entry is reported and dropped, so the next run recomputes it."""
+    """Re-hash every entry. A corrupt entry is reported and dropped with every entry built from it,
+    so the next run recomputes them."""
+    from rich.markup import escape
     from rich.progress import track
 
     store = _open_cache(cache)
@@ -350,12 +352,18 @@ def cache_verify(cache: CacheOpt = None) -> None:
     ):
         problem = store.verify(e)
         if problem:
-            store.invalidate(e)
-            bad.append((e, problem))
+            bad.append(e)
             con.print(
-                f"[red]corrupt[/] {e.stage}/{e.key[:12]} ({e.status.get('tag', '')}): {problem}; it will be recomputed"
+                f"[red]corrupt[/] {e.stage}/{e.key[:12]} ({e.status.get('tag', '')}): {escape(problem)}; it will be recomputed"
             )
-    con.print(f"{len(entries)} entries checked, {len(bad)} corrupt")
+    built = store.downstream(e.key for e in bad)
+    for e in built:
+        con.print(
+            f"[yellow]dropped[/] {e.stage}/{e.key[:12]} ({e.status.get('tag', '')}): built from a corrupt entry"
+        )
+    for e in bad + built:
+        store.invalidate(e)
+    con.print(f"{len(entries)} entries checked, {len(bad)} corrupt, {len(built)} built from them dropped")
     if bad:
         raise typer.Exit(1)
 

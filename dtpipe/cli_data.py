@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Annotated
 
@@ -335,9 +334,9 @@ def eval_run(
 
 
 def _write_eval(output: Path, result: dict) -> None:
-    tmp = output / ".tmp-eval.json"
-    tmp.write_text(json.dumps(result, indent=1) + "\n")
-    os.replace(tmp, output / "eval.json")
+    from dtpipe.atomic import write_atomic
+
+    write_atomic(output / "eval.json", (json.dumps(result, indent=1) + "\n").encode())
 
 
 def _summary(result: dict) -> dict:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Annotated
 
@@ -291,9 +290,9 @@ def eval_completion(
             for name, k in (("CD-l2", "cd_l2"), ("CD-l1", "cd_l1"), ("UCD-l2", "ucd_l2"))
         ))  # fmt: skip
     if json_out:
-        tmp = json_out.with_name(f".tmp-{json_out.name}")
-        tmp.write_text(json.dumps(result, indent=1) + "\n")
-        os.replace(tmp, json_out)
+        from dtpipe.atomic import write_atomic
+
+        write_atomic(json_out, (json.dumps(result, indent=1) + "\n").encode())
 
 
 def objects_command(

@@ -14,7 +14,6 @@ import contextlib
 import hashlib
 import json
 import logging
-import os
 import struct
 import time
 import uuid
@@ -29,9 +28,10 @@ import yaml
 from dtpipe import __version__, progress
 from dtpipe.artifacts import FORMAT as ARTIFACT_FORMAT
 from dtpipe.artifacts import Artifact, Collection, Files, ScanFile, ScanFiles, type_name, type_of
-from dtpipe.cache import Cache, Entry, canonical, make_key, write_atomic
+from dtpipe.atomic import orphans, write_atomic
+from dtpipe.cache import Cache, Entry, canonical, content_digest, make_key
 from dtpipe.config import Node, Pipeline
-from dtpipe.errors import ConfigError, StageFailed
+from dtpipe.errors import ConfigError, CorruptEntry, StageFailed
 from dtpipe.stage import providing
 
 SUMMARY = "summary.json"
@@ -87,8 +87,12 @@ def _changed(
     diff = [k for k in sorted(set(op) | set(np_)) if op.get(k, "<unset>") != np_.get(k, "<unset>")]
     for k in [k for k in diff if k in assets]:
         diff.remove(k)
-        same_name = isinstance(op.get(k), list) and isinstance(np_.get(k), list) and op[k][0] == np_[k][0]
-        why.append(f"{k} file changed ({np_[k][0]})" if same_name else f"param {k} changed")
+        names = [_asset_names(op.get(k)), _asset_names(np_.get(k))]
+        if names[0] is not None and names[0] == names[1]:
+            changed = [b[0] for a, b in zip(op[k], np_[k], strict=True) if a != b]
+            why.append(f"{k} file changed ({', '.join(changed)})")
+        else:
+            why.append(f"param {k} changed")
     if len(diff) == 1:
         k = diff[0]
         why.append(f"param {k} changed ({_short(op.get(k))} -> {_short(np_.get(k))})")
@@ -101,6 +105,13 @@ def _changed(
     if old.get("dtpipe") != new["dtpipe"] and not why:
         why.append(f"dtpipe version changed ({old.get('dtpipe')} -> {new['dtpipe']})")
     return ", ".join(why) or "key changed"
+
+
+def _asset_names(v: Any) -> list[str] | None:
+    """The file names in an asset parameter's key part ([[name, sha256], ...]), if it is one."""
+    if isinstance(v, list) and all(isinstance(f, list) and len(f) == 2 for f in v):
+        return [f[0] for f in v]
+    return None
 
 
 def _short(v: Any) -> str:
@@ -181,7 +192,10 @@ def plan(
         for name in node.stage.asset_fields:  # a file parameter counts by its content, not its path
             path = getattr(node.config, name)
             if path is not None:
-                comp["params"][name] = [Path(path).name, cache.file_hash(Path(path))]
+                comp["params"][name] = [
+                    [f.name, cache.file_hash(f) if f.is_file() else None]
+                    for f in node.stage.asset_files(name, Path(path))
+                ]
         key = make_key(comp)
         keys[node.tag] = key
         entry = cache.lookup(node.stage.type, key)
@@ -343,6 +357,8 @@ class _Run:
         self.memory: dict[str, Artifact] = {}
         self.payloads: dict[str, Any] = {}  # touched by the writer thread only
         self.results: dict[str, StageResult] = {}
+        self.contents: dict[str, str | None] = {}  # each finished step's content digest
+        self.notes: dict[str, list[str]] = {}  # warnings the engine gives a step before it runs
         self.outputs: dict[str, dict[str, Any]] = {}
         self.previous = {
             o["path"]: o for o in (previous_summary(plan.pipeline.output) or {}).get("outputs", [])
@@ -393,11 +409,40 @@ class _Run:
         if step.entry is not None and step.reason is None:
             try:
                 art = self.cache.load(step.entry)
+            except CorruptEntry as e:
+                self.damaged(step, e)
+            else:
                 self.memory[step.tag] = art
                 return art
-            except (OSError, ValueError, KeyError) as e:
-                step.reason, step.entry = f"cache entry unreadable ({type(e).__name__})", None
         return self.compute(step)
+
+    def damaged(self, step: Step, err: CorruptEntry) -> None:
+        """A cached entry failed its check on load: drop it and every entry built from it, and
+        recompute it and the stages of this run that follow from it."""
+        built = self.cache.downstream([step.key])
+        for e in [step.entry, *built]:
+            self.cache.invalidate(e)  # type: ignore[arg-type]
+        step.reason, step.entry = f"cache entry damaged ({err.found})", None
+        below = self.plan.pipeline.downstream(step.tag)[1:]
+        done = [t for t in below if t in self.results]
+        for s in self.plan.steps:
+            if s.tag in below and s.tag not in self.results and s.reason is None:
+                s.reason, s.entry = f"upstream entry damaged ({step.tag})", None
+        note = f"{err.stage}/{err.key[:12]} is damaged ({err.found}): recomputed"
+        if done:
+            note += f"; {', '.join(done)}, taken from the cache before it was found, will run next time"
+        self.notes.setdefault(step.tag, []).append(note)
+
+    def stale_inputs(self, step: Step, entry: Entry) -> str | None:
+        """Why `entry` no longer follows from its inputs (one of them ran in this run, forced or
+        recomputed, and holds other content than the entry was built from), or None."""
+        built = entry.status.get("inputs_content")
+        for i, tag in enumerate(step.node.inputs):
+            res = self.results.get(tag)
+            if res is not None and res.status == "run":
+                if not isinstance(built, list) or i >= len(built) or built[i] != self.contents.get(tag):
+                    return f"upstream output changed ({tag})"
+        return None
 
     def release(self, step: Step) -> None:
         """Drop outputs from memory once no later stage needs them (queued writes keep their own)."""
@@ -420,7 +465,11 @@ class _Run:
                 a = self.artifact(self.plan.step(tag))
                 args[port] = Collection.of([a], type(a)) if link == "wrap" else a
             inputs = tuple(args)
-        warnings: list[str] = []
+        built_from = [self.contents.get(t) for t in node.inputs]
+        warnings: list[str] = list(self.notes.get(step.tag, []))
+        for note in warnings:
+            self.obs.logged(step, logging.WARNING, note)
+            self.log(node.tag, logging.WARNING, note)
 
         def on_log(record: logging.LogRecord) -> None:
             msg = record.getMessage()
@@ -436,11 +485,12 @@ class _Run:
             # Another process may have finished this entry while we waited for the lock.
             if step.reason is not None and not step.reason.startswith("forced"):
                 entry = self.cache.lookup(node.stage.type, step.key)
-                if entry is not None:
-                    with contextlib.suppress(OSError, ValueError, KeyError):
+                if entry is not None and self.stale_inputs(step, entry) is None:
+                    with contextlib.suppress(CorruptEntry):
                         art = self.cache.load(entry)
                         step.entry, step.reason = entry, None
                         self.memory[step.tag] = art
+                        self.contents[step.tag] = entry.status.get("content")
                         self.results[node.tag] = StageResult(
                             node.tag, node.stage.type, "cached", step.key, None,
                             counts=entry.status.get("counts") or art.counts(),
@@ -488,14 +538,18 @@ class _Run:
             raise
         self.memory[step.tag] = art
         self.results[node.tag] = res
-        if res.seconds >= WRITE_BEHIND_BELOW:
-            self._persist(step, art, res, lock)  # costly to lose: on disk before the next stage starts
-        else:
-            self.later(self._persist, step, art, res, lock)  # cheap to redo: written behind the next stage
+        self.contents[step.tag] = content_digest(art)
+        if res.seconds >= WRITE_BEHIND_BELOW:  # costly to lose: on disk before the next stage starts
+            self._persist(step, art, res, lock, built_from)
+        else:  # cheap to redo: written behind the next stage
+            self.later(self._persist, step, art, res, lock, built_from)
         return art
 
-    def _persist(self, step: Step, art: Artifact, res: StageResult, lock: contextlib.ExitStack) -> None:
-        """(writer thread) Encode the record of `art` and write its cache entry, then release the key."""
+    def _persist(
+        self, step: Step, art: Artifact, res: StageResult, lock: contextlib.ExitStack, built_from: list
+    ) -> None:
+        """(writer thread) Encode the record of `art` and write its cache entry, then release the key.
+        built_from : the content digests of the inputs it was computed from, kept in the marker."""
         from dtpipe.record import encode
 
         with lock:
@@ -505,7 +559,12 @@ class _Run:
                 self.payloads[step.tag] = encode(art, self.max_points)
                 extras["record"] = self.payloads[step.tag].to_bytes()
             t2 = time.perf_counter()
-            info: dict[str, Any] = {"seconds": res.seconds, "counts": res.counts, "tag": step.tag}
+            info: dict[str, Any] = {
+                "seconds": res.seconds,
+                "counts": res.counts,
+                "tag": step.tag,
+                "inputs_content": built_from,
+            }
             if isinstance(art, Files):
                 info["outputs"] = _manifest(art)
             step.entry = self.cache.put(step.node.stage.type, step.key, art, step.components, info, extras)
@@ -545,13 +604,14 @@ class _Run:
             fresh = self.memory.get(step.tag)
             if isinstance(fresh, Files):  # just computed: the writer compares it with OUTPUT
                 files = fresh
-            elif self.stale_outputs(step):  # from the cache: load it only if OUTPUT lacks its files
+            elif self.stale_outputs(step, step.entry, None):  # cached: loaded only if OUTPUT lacks its files
                 files = self.artifact(step)  # type: ignore[assignment]
-        self.later(self._record_step, step, res, files)
+        # The writer gets the entry as it is now: the main thread may yet find it damaged and drop it.
+        self.later(self._record_step, step, step.entry, res, files)
 
-    def stale_outputs(self, step: Step) -> bool:
+    def stale_outputs(self, step: Step, entry: Entry | None, files: Files | None) -> bool:
         """True if some file of a Files step is missing or changed in OUTPUT."""
-        wanted = self._wanted(step)
+        wanted = self._wanted(step, entry, files)
         if wanted is None:
             return True
         out = self.plan.pipeline.output
@@ -568,33 +628,41 @@ class _Run:
                 return True
         return False
 
-    def _wanted(self, step: Step) -> dict[str, list] | None:
-        art = self.memory.get(step.tag)
+    def _wanted(self, step: Step, entry: Entry | None, files: Files | None) -> dict[str, list] | None:
+        """{name: [size, sha256]} of the files a Files step owes OUTPUT: of `files` when given (the
+        output itself), else as its entry lists them."""
+        art = files if files is not None else self.memory.get(step.tag)
         if isinstance(art, Files):
             return _manifest(art)
-        return step.entry.status.get("outputs") if step.entry else None
+        return entry.status.get("outputs") if entry else None
 
-    def _record_step(self, step: Step, res: StageResult, files: Files | None) -> None:
+    def _record_step(self, step: Step, entry: Entry | None, res: StageResult, files: Files | None) -> None:
         """(writer thread) Record a stage's output and write its files under OUTPUT."""
         from dtpipe.record import Payload, encode
 
         t0 = time.perf_counter()
         if self.rec is not None:
             payload = self.payloads.get(step.tag)
-            if payload is None and step.entry is not None:
-                raw = self.cache.extra(step.entry, "record")
-                with contextlib.suppress(ValueError, KeyError, struct.error):
-                    if raw is not None and (p := Payload.from_bytes(raw)).max_points == self.max_points:
-                        payload = p
-            if payload is None:  # an entry recorded with another max_points: encode from the output
-                payload = encode(self.cache.load(step.entry), self.max_points)  # type: ignore[arg-type]
-            self.rec.stage(step.node, payload, res)
+            try:
+                if payload is None and entry is not None:
+                    raw = self.cache.extra(entry, "record")
+                    with contextlib.suppress(ValueError, KeyError, struct.error):
+                        if raw is not None and (p := Payload.from_bytes(raw)).max_points == self.max_points:
+                            payload = p
+                if payload is None and entry is not None:  # recorded with another max_points: encode again
+                    payload = encode(self.cache.load(entry), self.max_points)
+            except CorruptEntry as e:
+                self.rec.log(
+                    logging.WARNING, f"{e.stage}/{e.key[:12]} is damaged ({e.found}): not recorded", step.tag
+                )
+            if payload is not None:
+                self.rec.stage(step.node, payload, res)
         out = self.plan.pipeline.output
-        if files is not None and self.stale_outputs(step):
+        if files is not None and self.stale_outputs(step, entry, files):
             for name, data in sorted(files.files.items()):
                 (out / name).parent.mkdir(parents=True, exist_ok=True)
                 write_atomic(out / name, data)
-        for name, (_, digest) in sorted((self._wanted(step) or {}).items()):
+        for name, (_, digest) in sorted((self._wanted(step, entry, files) or {}).items()):
             st = (out / name).stat()
             self.outputs[name] = {
                 "path": name,
@@ -669,12 +737,15 @@ def execute(
                 obs.finished(step, res)
                 continue
             t0 = time.perf_counter()
+            if step.reason is None and step.tag not in run.results:
+                step.reason = run.stale_inputs(step, step.entry)  # type: ignore[arg-type]
             if step.reason is not None:
                 run.artifact(step)
             elif step.tag not in run.results:  # from the cache; loaded only if a later stage needs it
                 obs.started(step)
                 cache.touch(step.entry)  # type: ignore[arg-type]
                 status = step.entry.status if step.entry else {}
+                run.contents[step.tag] = status.get("content")
                 counts = status.get("counts") or run.artifact(step).counts()
                 run.results[step.tag] = StageResult(
                     node.tag,
@@ -754,12 +825,12 @@ def run(pipeline: Pipeline, cache: Cache | None = None, **kwargs: Any) -> RunRes
 
 
 def cleanup_output(output: Path) -> None:
-    """Remove temporary files a killed run left in its output folder."""
-    if output.is_dir():
-        for f in output.glob(".*.tmp"):
+    """Remove the temporary files that dead dtpipe processes on this host left in `output` (a live
+    run's, another host's and every file of the user's stay)."""
+    for folder in [output, *(d for d in output.rglob("*") if d.is_dir())] if output.is_dir() else []:
+        for f in orphans(folder):
             with contextlib.suppress(OSError):
-                if time.time() - f.stat().st_mtime > 60:
-                    os.unlink(f)
+                f.unlink()
 
 
 __all__ = ["Plan", "Step", "Observer", "StageResult", "RunResult", "plan", "execute", "run"]

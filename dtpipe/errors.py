@@ -104,3 +104,15 @@ class RecordError(DtpipeError):
     """An MCAP file cannot be read back (missing, truncated, not MCAP)."""
 
     exit_code = 2
+
+
+class CorruptEntry(CacheError):
+    """A cache entry's files do not hold what was written (a flipped byte, a truncated or missing
+    file, an index naming a file outside the entry). The engine recomputes such an entry."""
+
+    def __init__(self, stage: str, key: str, found: str) -> None:
+        self.stage, self.key, self.found = stage, key, found
+        super().__init__(
+            f"cache entry {stage}/{key[:12]} is damaged: {found}; "
+            "`dtpipe cache verify` drops it and what was built from it, and the next run recomputes them"
+        )

@@ -30,7 +30,6 @@ import logging
 import os
 import struct
 import time
-import uuid
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +39,7 @@ import numpy as np
 
 from dtpipe import __version__
 from dtpipe.artifacts import Artifact, Collection, Files, Mesh, PointCloud
+from dtpipe.atomic import temp_path
 from dtpipe.errors import RecordError
 from dtpipe.io import quaternion_from_pose
 
@@ -312,7 +312,7 @@ class Recorder:
         into place. For a record that holds only log events (`dtpipe batch`); runs use `start`."""
         from mcap.writer import CompressionType, Writer
 
-        self._tmp = self.path.with_name(f".{self.path.name}.{uuid.uuid4().hex[:8]}.tmp")
+        self._tmp = temp_path(self.path)
         self._stream = open(self._tmp, "wb")
         self._writer = Writer(self._stream, compression=CompressionType.ZSTD, chunk_size=4 << 20)
         self._writer.start(profile="", library=f"dtpipe {__version__}")

@@ -38,13 +38,27 @@ from dtpipe.errors import StageContractError
 
 
 class _Asset:
-    """Marks a config field as a file whose content, not path, enters the cache key."""
+    """Marks a config field as a file whose content, not path, enters the cache key, with the files
+    of the same stem and the suffixes in `beside` (a model's .json description beside its weights)."""
+
+    def __init__(self, beside: tuple[str, ...] = ()) -> None:
+        self.beside = beside
 
     def __repr__(self) -> str:
         return "AssetPath"
 
+    def files(self, path: Path) -> list[Path]:
+        """`path` and the files beside it that count with it, whether they exist or not."""
+        return [path, *(path.with_suffix(s) for s in self.beside if path.with_suffix(s) != path)]
+
 
 AssetPath = Annotated[Path, _Asset()]
+
+
+def asset_path(*beside: str) -> Any:
+    """AssetPath whose key also holds the files beside it with these suffixes, e.g.
+    `asset_path(".safetensors", ".json")` for a model stored as two files."""
+    return Annotated[Path, _Asset(tuple(beside))]
 
 
 _provenance: ContextVar[dict[str, Any] | None] = ContextVar("dtpipe_provenance", default=None)
@@ -121,11 +135,12 @@ class Stage:
     @property
     def asset_fields(self) -> list[str]:
         """Names of the config fields typed AssetPath."""
-        return [
-            n
-            for n, f in self.config.model_fields.items()
-            if any(isinstance(m, _Asset) for m in f.metadata) or _marks_asset(f.annotation)
-        ]
+        return [n for n, f in self.config.model_fields.items() if _asset_of(f) is not None]
+
+    def asset_files(self, name: str, path: Path) -> list[Path]:
+        """The files whose content stands for asset field `name` set to `path`."""
+        marker = _asset_of(self.config.model_fields[name])
+        return marker.files(path) if marker is not None else [path]
 
     def parameters(self) -> list[Param]:
         return [_param(name, f) for name, f in self.config.model_fields.items()]
@@ -183,11 +198,20 @@ class Stage:
         return cls(type_, version, config, takes, gives, run, first.strip(), inspect.cleandoc(rest), name)
 
 
+def _asset_of(f: FieldInfo) -> _Asset | None:
+    return next((m for m in f.metadata if isinstance(m, _Asset)), None) or _asset_marker(f.annotation)
+
+
+def _asset_marker(annotation: Any) -> _Asset | None:
+    """The AssetPath marker of `annotation`, possibly inside a union such as `AssetPath | None`."""
+    if typing.get_origin(annotation) is Annotated:
+        return next((m for m in annotation.__metadata__ if isinstance(m, _Asset)), None)
+    return next(filter(None, map(_asset_marker, typing.get_args(annotation))), None)
+
+
 def _marks_asset(annotation: Any) -> bool:
     """True if `annotation` is AssetPath, possibly inside a union such as `AssetPath | None`."""
-    if typing.get_origin(annotation) is Annotated:
-        return any(isinstance(m, _Asset) for m in annotation.__metadata__)
-    return any(_marks_asset(a) for a in typing.get_args(annotation))
+    return _asset_marker(annotation) is not None
 
 
 def _type_str(annotation: Any) -> str:

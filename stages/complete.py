@@ -56,7 +56,7 @@ from dtpipe.artifacts import PointCloud
 from dtpipe.completion import freespace
 from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
-from dtpipe.stage import AssetPath, In, StageConfig
+from dtpipe.stage import In, StageConfig, asset_path
 
 VERSION = 13
 TAKES = (
@@ -79,7 +79,7 @@ def _shipped() -> Path:
 
 
 class Config(StageConfig):
-    model: AssetPath = Field(
+    model: asset_path(".safetensors", ".json") = Field(  # type: ignore[valid-type]
         default_factory=_shipped,
         json_schema_extra={"shown_default": "shipped"},
         description="FMPNet weights (.safetensors, with its .json beside it); default: the model shipped with dtpipe.",

@@ -6,6 +6,7 @@ when $DTPIPE_TEST_SIGNAL names a file, it creates that file and then waits for $
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import time
@@ -14,7 +15,7 @@ import numpy as np
 from pydantic import Field
 
 from dtpipe.artifacts import Collection, Mesh, PointCloud, ScanFiles
-from dtpipe.stage import AssetPath, In, StageConfig
+from dtpipe.stage import In, StageConfig, asset_path
 
 log = logging.getLogger("dtpipe.stages.toy")
 
@@ -70,7 +71,10 @@ class shift:
         (cloud,) = inputs
         if config.fail:
             raise RuntimeError("shift was asked to fail")
-        return cloud.replace(points=cloud.points + config.offset)
+        # $DTPIPE_TEST_DRIFT stands in for a change of code without a VERSION bump.
+        return cloud.replace(
+            points=cloud.points + config.offset + float(os.environ.get("DTPIPE_TEST_DRIFT", 0))
+        )
 
 
 class sample:
@@ -115,19 +119,25 @@ class slow:
 
 
 class weigh:
-    """Scale a cloud by the number in a 'weights' file (stands in for model weights)."""
+    """Scale a cloud by the number in a 'weights' file (stands in for model weights), times the
+    "gain" in the .json beside it, if there is one (stands in for a model's description)."""
 
     VERSION = 1
     TAKES = (In(PointCloud, "cloud"),)
     GIVES = PointCloud
 
     class Config(StageConfig):
-        weights: AssetPath | None = Field(None, description="A text file holding one number.")
+        weights: asset_path(".json") | None = Field(None, description="A text file holding one number.")
 
     @staticmethod
     def run(inputs, config):
         (cloud,) = inputs
-        factor = float(open(config.weights).read()) if config.weights else 1.0
+        factor = 1.0
+        if config.weights:
+            factor = float(config.weights.read_text())
+            beside = config.weights.with_suffix(".json")
+            if beside.is_file():
+                factor *= json.loads(beside.read_text())["gain"]
         return cloud.replace(points=cloud.points * factor)
 
 

@@ -245,7 +245,7 @@ def write_partials(dest: str | Path, runs: list[tuple[str, list]], *, n_points: 
     only: each object with at least `min_points` points, as `object_frame` puts it, (n_points, 3)
     float32, in `dest`/<label>_<object>.npy; index.json last (atomically), so a folder is never read
     half-written. Returns the index document, with the objects left out under "skipped"."""
-    from dtpipe.cache import write_atomic
+    from dtpipe.atomic import write_atomic
 
     dest = Path(dest)
     dest.mkdir(parents=True, exist_ok=True)
