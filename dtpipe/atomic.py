@@ -64,9 +64,20 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+@contextlib.contextmanager
+def naming(path: Path) -> Iterator[None]:
+    """Give an OSError raised inside that names no file (a write on a full disk) the name `path`."""
+    try:
+        yield
+    except OSError as e:
+        if e.filename is None and e.errno is not None:
+            raise OSError(e.errno, e.strerror, str(path)) from e
+        raise
+
+
 def write_file(path: Path, writer: Callable[[BinaryIO], object]) -> None:
     """Create `path` (it must not exist), let `writer` fill it, then flush it to disk."""
-    with open(path, "xb") as f:
+    with naming(path), open(path, "xb") as f:
         writer(f)
         f.flush()
         os.fsync(f.fileno())
@@ -77,7 +88,9 @@ def write_atomic(path: Path, data: bytes) -> None:
     tmp = temp_path(path)
     try:
         write_file(tmp, lambda f: f.write(data))
-        os.replace(tmp, path)
+        with naming(path):
+            os.replace(tmp, path)
     finally:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
     fsync_dir(path.parent)

@@ -2,8 +2,9 @@
 
 `folders(root)` finds the scan folders; `jobs(...)` turns each into a `Job` (its scans as the
 pipeline's inputs, OUTPUT/<folder> as its output, one cache for all); `run_batch` runs them on an
-`Executor`: in this process (`InProcess`), a pool of local processes (`Processes`), or Dask
-distributed (`Dask`: an existing cluster, or a LocalCluster started for the batch). Every run
+`Executor`: a pool of local worker processes (`Processes`, what `dtpipe batch` uses, so that a
+native crash costs one folder), Dask distributed (`Dask`: an existing cluster, or a LocalCluster
+started for the batch), or this process (`InProcess`, for scripts). Every run
 uses the same cache, which is safe to share (writers of an entry hold its key's lock, and an entry
 counts only once its marker is written, after its files), so work two folders share is done once.
 
@@ -87,7 +88,7 @@ def run_job(job: Job) -> Outcome:
     outcome carries the one-line error and its exit code (2: bad input or configuration)."""
     from dtpipe import engine
     from dtpipe.cache import Cache
-    from dtpipe.errors import DtpipeError, StageFailed
+    from dtpipe.errors import DtpipeError, FileSystemError, StageFailed
 
     t0 = time.perf_counter()
     summary = Path(job.output) / engine.SUMMARY
@@ -99,6 +100,9 @@ def run_job(job: Job) -> Outcome:
     except DtpipeError as e:  # a failed stage as "tag: cause" (a rerun of the batch resumes it)
         error = f"{e.tag}: {e.reason}" if isinstance(e, StageFailed) else str(e)
         return Outcome(job.name, "failed", 1, time.perf_counter() - t0, error=error, exit_code=e.exit_code,
+                       summary=str(summary) if summary.is_file() else None)  # fmt: skip
+    except OSError as e:  # an unreadable scan, a full disk: the file and what to do
+        return Outcome(job.name, "failed", 1, time.perf_counter() - t0, error=str(FileSystemError(e)), exit_code=2,
                        summary=str(summary) if summary.is_file() else None)  # fmt: skip
     except Exception as e:  # a bug or a crash inside a stage's library: still one folder's failure
         return Outcome(job.name, "failed", 1, time.perf_counter() - t0, error=f"{type(e).__name__}: {e}",
@@ -125,7 +129,7 @@ def preview(job: Job) -> Preview:
     and nothing of it would run again now (same configuration and scans, every stage cached)."""
     from dtpipe import engine
     from dtpipe.cache import Cache
-    from dtpipe.errors import DtpipeError
+    from dtpipe.errors import DtpipeError, FileSystemError
 
     if not job.inputs:
         return Preview(job.name, 0, False, why="no scan files in this folder")
@@ -134,6 +138,8 @@ def preview(job: Job) -> Preview:
         plan = engine.plan(pipe, Cache(job.cache))
     except DtpipeError as e:
         return Preview(job.name, len(job.inputs), False, why=str(e))
+    except OSError as e:  # an unreadable scan: the run will say so, by name
+        return Preview(job.name, len(job.inputs), False, why=str(FileSystemError(e)))
     previous = engine.previous_summary(Path(job.output))
     todo = plan.to_run
     if todo:
@@ -194,9 +200,13 @@ def jobs(root: Path, pipeline: Path, output: Path, cache: Path, *, pattern: str 
     if not found:
         what = f"no folder matches --pattern {pattern!r}" if pattern else "no folder holds scan files"
         raise ConfigError(f"{what}; check ROOT and --pattern", file=root)
+    from dtpipe.errors import shown
+
     out = []
     for d in found:
-        name = d.relative_to(root).as_posix() if d != root else d.name
+        # As text for batch.json, the table and OUTPUT/<name>; the scans keep their own bytes, and a
+        # folder that is not UTF-8 fails as its run refuses the file names.
+        name = shown(d.relative_to(root).as_posix() if d != root else d.name)
         scans = tuple(str(p) for p in scans_in(d))
         out.append(
             Job(

@@ -44,9 +44,13 @@ import xxhash
 
 from dtpipe.artifacts import KINDS, Artifact
 from dtpipe.atomic import fsync_dir, owner_alive, temp_path, write_atomic, write_file
-from dtpipe.errors import CacheError, CorruptEntry
+from dtpipe.errors import CacheError, CorruptEntry, FileSystemError
 
 FORMAT = 2  # of the entries' layout and marker: bump it when either changes
+# Types of the marker's other fields (each may be absent): a marker of another shape is no entry.
+_NUMBER = (int, float)
+_SHAPE = {"created": _NUMBER, "content": str, "counts": dict, "seconds": _NUMBER, "outputs": dict,
+          "inputs_content": list, "tag": str}  # fmt: skip
 STATUS = "status.json"
 _CHUNK = 1 << 22
 _STALE_SECONDS = 3600.0
@@ -187,9 +191,7 @@ class Cache:
             try:
                 (self.root / sub).mkdir(parents=True, exist_ok=True)
             except OSError as e:
-                raise CacheError(
-                    f"{self.root}: cannot create the cache folder ({e.strerror}); pass --cache DIR"
-                ) from None
+                raise FileSystemError(e, self.root, "create the cache folder") from None
         if not os.access(self.root / "entries", os.W_OK):
             raise CacheError(
                 f"{self.root}: the cache folder is not writable; pass --cache DIR or set DTPIPE_CACHE"
@@ -212,6 +214,7 @@ class Cache:
             or status.get("format") != FORMAT
             or status.get("key") != key
             or not isinstance(status.get("files"), dict)
+            or not all(k not in status or isinstance(status[k], t) for k, t in _SHAPE.items())
         ):
             return None
         for name, spec in status["files"].items():
@@ -316,6 +319,15 @@ class Cache:
         extras : named byte strings derived from the artefact (its encoded record), read with `extra`.
         Callers that may race with other processes hold `lock(key)` around compute and put.
         """
+        try:
+            return self._put(stage, key, artifact, components, info, extras)
+        except OSError as e:  # a full or read-only cache: name the folder, not a temporary in it
+            where = Path(e.filename) if isinstance(e.filename, str) else self.root
+            while ".dtpipe-" in where.name:
+                where = where.parent
+            raise FileSystemError(e, where, f"write the cache entry of {stage}") from None
+
+    def _put(self, stage, key, artifact, components, info, extras) -> Entry:
         final = self._dir(stage, key)
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = temp_path(final, "")
@@ -457,9 +469,16 @@ class Cache:
         out = []
         for f in (self.root / "runs").glob("*.json"):
             try:
-                out.append(json.loads(f.read_text()) | {"_file": f})
+                doc = json.loads(f.read_text())
             except (OSError, ValueError):
                 continue
+            if (
+                isinstance(doc, dict)
+                and isinstance(doc.get("time"), int | float)
+                and isinstance(doc.get("keys"), list)
+                and all(isinstance(k, list) and len(k) == 2 for k in doc["keys"])
+            ):  # a damaged or foreign file is not a run
+                out.append(doc | {"_file": f})
         return sorted(out, key=lambda r: r["time"], reverse=True)
 
     def remove(self, entry: Entry) -> bool:

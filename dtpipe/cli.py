@@ -48,7 +48,7 @@ def guarded(fn):
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from dtpipe.errors import DtpipeError
+        from dtpipe.errors import DtpipeError, FileSystemError
 
         try:
             return fn(*args, **kwargs)
@@ -58,6 +58,10 @@ def guarded(fn):
             if _state["debug"]:
                 raise
             raise _fail(str(e), e.exit_code) from None
+        except OSError as e:  # permissions, a full or read-only disk: the file and what to do
+            if _state["debug"]:
+                raise
+            raise _fail(str(FileSystemError(e)), FileSystemError.exit_code) from None
         except KeyboardInterrupt:
             raise _fail("interrupted; finished stages are cached", 130) from None
         except Exception as e:

@@ -40,7 +40,7 @@ def batch(
             "--jobs",
             "-j",
             min=1,
-            help="Folders run at once: 1 in this process, more in worker processes (with --scheduler local: its workers).",
+            help="Folders run at once, each in a worker process, so a crash costs that folder only (with --scheduler local: its workers).",
         ),
     ] = 1,
     scheduler: Annotated[
@@ -104,8 +104,8 @@ def batch(
         executor: b.Executor = b.Dask(scheduler, jobs, gpu=b.needs_gpu(pipe))
         kind = f"Dask {scheduler} ({executor.slots} worker threads)"
     else:
-        executor = b.InProcess() if jobs == 1 else b.Processes(jobs)
-        kind = "in-process" if jobs == 1 else f"{jobs} processes"
+        executor = b.Processes(jobs)  # never this process: a native crash must not end the batch
+        kind = f"{jobs} process{'es' if jobs > 1 else ''}"
     state = b.Batch(str(pipeline.resolve()), str(root.resolve()), str(output.resolve()), kind)
     con.print(f"[bold]{pipe.name}[/] · {len(todo)} folder(s) · {kind} · output {output} · cache {store.root}",
               soft_wrap=True)  # fmt: skip

@@ -31,7 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from dtpipe import registry
 from dtpipe.artifacts import ArtifactType, Collection, Files, connection, is_collection, type_name
-from dtpipe.errors import ConfigError
+from dtpipe.errors import ConfigError, shown
 from dtpipe.stage import Stage, StageConfig
 
 Units = Literal["mm", "cm", "m", "in", "ft"]
@@ -192,10 +192,59 @@ class _Lines:
         return 1
 
 
+# A pipeline is a few hundred YAML nodes. Aliases may share blocks, but never expand past this
+# (a 400-byte "billion laughs" file would otherwise take gigabytes before its first message).
+MAX_NODES = 100_000
+MAX_BYTES = 1 << 20  # of a pipeline file
+
+
+def _expanded_size(node: yaml.Node, file: str) -> int:
+    """How many nodes `node` stands for with every alias expanded; linear in the file, not the
+    expansion. Raises ConfigError for an alias inside itself or past MAX_NODES."""
+    sizes: dict[int, int] = {}
+    open_: set[int] = set()
+
+    def size(n: yaml.Node) -> int:
+        if id(n) in sizes:
+            return sizes[id(n)]
+        if id(n) in open_:
+            raise ConfigError("an alias refers to the node it is inside (a recursive alias)", file=file,
+                              line=n.start_mark.line + 1)  # fmt: skip
+        open_.add(id(n))
+        if isinstance(n, yaml.MappingNode):
+            total = 1 + sum(size(k) + size(v) for k, v in n.value)
+        elif isinstance(n, yaml.SequenceNode):
+            total = 1 + sum(size(v) for v in n.value)
+        else:
+            total = 1
+        open_.discard(id(n))
+        if total > MAX_NODES:
+            raise ConfigError(f"aliases expand this file past {MAX_NODES:,} values; a pipeline needs a few "
+                              "hundred (write the blocks out, or share fewer)", file=file,
+                              line=n.start_mark.line + 1)  # fmt: skip
+        sizes[id(n)] = total
+        return total
+
+    import sys
+
+    limit = sys.getrecursionlimit()
+    sys.setrecursionlimit(max(limit, 10_000))
+    try:
+        return size(node)
+    except RecursionError:
+        raise ConfigError("nested too deeply to be a pipeline", file=file) from None
+    finally:
+        sys.setrecursionlimit(limit)
+
+
 def _load_yaml(text: str, file: str) -> tuple[Any, _Lines]:
     try:
-        data = yaml.safe_load(text)
         node = yaml.compose(text, Loader=yaml.SafeLoader)
+        if node is not None:
+            _expanded_size(node, file)
+        data = yaml.safe_load(text)
+    except RecursionError:
+        raise ConfigError("nested too deeply to be a pipeline", file=file) from None
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
         problem = getattr(e, "problem", None) or str(e).splitlines()[0]
@@ -261,6 +310,8 @@ def _message(err: Mapping[str, Any], valid_keys: Sequence[str]) -> str:
         return f"'{key}' must have {'at least' if kind == 'too_short' else 'at most'} {n} item(s), got {_fmt(found)}"
     if kind == "int_from_float":
         return f"'{key}' must be an integer, got {_fmt(found)}"
+    if kind == "string_pattern_mismatch":
+        return f"'{key}' must match {ctx.get('pattern')} (a plain name: letters, digits, _ . -), got {_fmt(found)}"
     base = kind.split("_")[0]
     if base in _KIND:
         return f"'{key}' must be {_KIND[base]}, got {_fmt(found)}"
@@ -309,6 +360,9 @@ def _apply_overrides(data: dict, overrides: Sequence[str]) -> dict[tuple, str]:
                 "expected tag.param=value, for example denoise.radius=0.05", file=f"--set {text}"
             )
         try:
+            node = yaml.compose(rhs, Loader=yaml.SafeLoader) if rhs.strip() else None
+            if node is not None:
+                _expanded_size(node, f"--set {text}")
             value = yaml.safe_load(rhs) if rhs.strip() else ""
         except yaml.YAMLError:
             value = rhs
@@ -354,11 +408,20 @@ def load(
     path = Path(path)
     file = str(path)
     try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise ConfigError("no such pipeline file", file=file) from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"cannot read pipeline file: {e}", file=file) from None
+        if not path.is_file():
+            what = "a folder" if path.is_dir() else _special(path) if path.exists() else None
+            raise ConfigError(f"is {what}; give the pipeline's YAML file" if what else "no such pipeline file",
+                              file=file)  # fmt: skip
+        if path.stat().st_size > MAX_BYTES:
+            raise ConfigError(f"{path.stat().st_size:,} bytes; a pipeline file is a few KB (at most "
+                              f"{MAX_BYTES:,})", file=file)  # fmt: skip
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"not UTF-8 text (byte {e.start}); save the pipeline as UTF-8", file=file) from None
+    except OSError as e:
+        raise ConfigError(
+            f"cannot read the pipeline file ({e.strerror}); check its permissions", file=file
+        ) from None
     data, lines = _load_yaml(text, file)
     if lines.duplicates:
         p, line = lines.duplicates[0]
@@ -413,6 +476,21 @@ def _where(path: tuple, data: Any) -> str:
     return ".".join(str(p) for p in path)
 
 
+def _special(p: Path) -> str:
+    """What kind of file system entry `p` is, when it is not a regular file or folder."""
+    import stat
+
+    try:
+        mode = p.stat().st_mode
+    except OSError as e:
+        return f"unreadable ({e.strerror})" if p.is_symlink() or p.exists() else "a dangling link"
+    for test, name in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):  # fmt: skip
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
 def _display(p: Path, base: Path) -> str:
     try:
         return p.relative_to(base).as_posix()
@@ -426,7 +504,8 @@ def _resolve_inputs(
     found: dict[Path, None] = {}
     for i, pat in enumerate(patterns):
         full = os.path.join(base, os.path.expanduser(pat))
-        matches = sorted(Path(m).resolve() for m in glob.glob(full, recursive=True))
+        named = {Path(m).resolve(): Path(m) for m in sorted(glob.glob(full, recursive=True))}
+        matches = sorted(named)
         where = f"inputs[{i}]"
         if not matches:
             raise src.error(f"'{pat}' matches no file (looked in {base})", ("inputs", i), where)
@@ -437,6 +516,18 @@ def _resolve_inputs(
                 raise src.error(
                     f"'{pat}' is a folder; name its scans, for example '{pat}/*.e57'", ("inputs", i), where
                 )
+            if not m.is_file():  # a FIFO, device or socket would hang or never end; a dangling link
+                raise src.error(
+                    f"'{_display(named[m].absolute(), base)}' is {_special(m)}, not a scan file; "
+                    "dtpipe reads regular files only",
+                    ("inputs", i),
+                    where,
+                )
+            try:
+                str(m).encode("utf-8")
+            except UnicodeEncodeError:  # summary.json, the record and the USD must name it
+                name = shown(_display(named[m].absolute(), base))
+                raise src.error(f"'{name}': the file name is not UTF-8; rename it", ("inputs", i), where) from None
             found[m] = None
         if not any(m.is_file() for m in matches):
             raise src.error(f"'{pat}' matches only folders, no scan file", ("inputs", i), where)

@@ -31,7 +31,7 @@ from dtpipe.artifacts import Artifact, Collection, Files, ScanFile, ScanFiles, t
 from dtpipe.atomic import orphans, write_atomic
 from dtpipe.cache import Cache, Entry, canonical, content_digest, make_key
 from dtpipe.config import Node, Pipeline
-from dtpipe.errors import ConfigError, CorruptEntry, StageFailed
+from dtpipe.errors import ConfigError, CorruptEntry, DtpipeError, FileSystemError, StageFailed
 from dtpipe.stage import providing
 
 SUMMARY = "summary.json"
@@ -136,10 +136,19 @@ def _file_diff(old: dict[str, Any], new: dict[str, Any]) -> str:
 
 
 def previous_summary(output: Path) -> dict[str, Any] | None:
+    """The last run's summary.json in `output`, or None; entries of the wrong shape (a damaged or
+    foreign file) are left out, so that nothing later trips on them."""
     try:
-        return json.loads((output / SUMMARY).read_text())
+        doc = json.loads((output / SUMMARY).read_text())
     except (OSError, ValueError):
         return None
+    if not isinstance(doc, dict):
+        return None
+    lists = {"stages": ("tag", "key"), "outputs": ("path", "sha256", "size", "mtime_ns")}
+    for name, fields in lists.items():
+        items = doc.get(name) if isinstance(doc.get(name), list) else []
+        doc[name] = [it for it in items if isinstance(it, dict) and all(f in it for f in fields)]
+    return doc
 
 
 def plan(
@@ -381,11 +390,15 @@ class _Run:
     # -- the writer thread
 
     def later(self, fn: Callable[..., Any], *args: Any) -> None:
-        """Queue `fn(*args)` on the writer thread; re-raise any earlier failure of it here."""
+        """Queue `fn(*args)` on the writer thread (its failure is raised by `check_writes`)."""
+        self.pending.append(self.writer.submit(fn, *args))
+
+    def check_writes(self) -> None:
+        """Raise the first failure of a finished write (a full disk), between stages: never inside one,
+        where it would pass for the stage's own."""
         for f in [f for f in self.pending if f.done()]:
             self.pending.remove(f)
             f.result()
-        self.pending.append(self.writer.submit(fn, *args))
 
     def drain(self) -> None:
         """Wait for every queued write; raise the first failure."""
@@ -710,9 +723,7 @@ def execute(
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise ConfigError(
-            f"cannot create the output folder ({e.strerror}); pass --output DIR", file=str(out)
-        ) from None
+        raise FileSystemError(e, out, "create the output folder") from None
     cleanup_output(out)
     run_id = uuid.uuid4().hex[:12]
     command = command or f"dtpipe run {pipe.file}"
@@ -760,61 +771,86 @@ def execute(
             run.finish_step(step, res)
             obs.finished(step, res)
             run.release(step)
+            run.check_writes()
             res.engine = time.perf_counter() - t0 - (res.seconds if res.status == "run" else 0.0)
     except StageFailed as e:
         error = e
         run.log(e.tag, logging.ERROR, str(e))
     except BaseException as e:  # an engine or record failure, or Ctrl-C: still leave a true summary
-        crash = f"{type(e).__name__}: {e}"
+        crash = _why(e)
         raise
     finally:
         t_drain = time.perf_counter()
+        late: list[Exception] = []  # what failed after the stages (a full disk): the first is raised
         try:
             run.drain()
         except Exception as e:  # a write failed (disk full, ...): the run failed, say why
-            crash = crash or f"{type(e).__name__}: {e}"
-            if error is None:
-                error_to_raise: BaseException | None = e
-            else:
-                error_to_raise = None
-        else:
-            error_to_raise = None
+            late.append(e)
         results = [run.results[s.tag] for s in plan.steps if s.tag in run.results]
-        summary = {
-            "pipeline": pipe.name,
-            "file": str(pipe.file),
-            "run_id": run_id,
-            "dtpipe": __version__,
-            "status": "failed" if (error or crash) else "ok",
-            "error": str(error) if error else crash,
-            "started": started,
-            "seconds": round(time.time() - started, 3),
-            "drain_seconds": round(time.perf_counter() - t_drain, 4),  # waiting for the writer at the end
-            "cache": str(cache.root),
-            "config_hash": chash,
-            "inputs": [{"name": f.name, "sha256": f.sha256, "size": f.size} for f in plan.scans.files],
-            "stages": [r.as_json() for r in results],
-            "outputs": sorted(run.outputs.values(), key=lambda o: o["path"]),
-        }
+        summary = _summary(pipe, plan, cache, run, results, run_id, chash, started, t_drain)
+        _failed(summary, error, crash, late)
         if recorder is not None:
             try:
                 recorder.finish(results, summary)
                 summary["outputs"].append({"path": RECORD, "stage": None})
-            except Exception:
+            except Exception as e:
                 recorder.abort()
-                if crash is None and error is None:
-                    raise
-        write_atomic(out / SUMMARY, json.dumps(summary, indent=1).encode())
+                late.append(e)
+                _failed(summary, error, crash, late)
         header = f"# Resolved by dtpipe {__version__}, run {run_id}. Every default is filled in.\n"
-        write_atomic(out / RESOLVED, (header + yaml.safe_dump(pipe.resolved(), sort_keys=False)).encode())
-        cache.record_run(
-            run_id, pipe.name, [(s.node.stage.type, s.key) for s in plan.steps if s.tag in run.results]
-        )
-        if error_to_raise is not None:
-            raise error_to_raise
+        for write in (
+            lambda: write_atomic(out / SUMMARY, json.dumps(summary, indent=1).encode()),
+            lambda: write_atomic(
+                out / RESOLVED, (header + yaml.safe_dump(pipe.resolved(), sort_keys=False)).encode()
+            ),
+            lambda: cache.record_run(
+                run_id, pipe.name, [(s.node.stage.type, s.key) for s in plan.steps if s.tag in run.results]
+            ),
+        ):
+            try:
+                write()
+            except Exception as e:  # still try the others: each says what it can
+                late.append(e)
+        if late and error is None and crash is None:
+            raise late[0]
     if error is not None:
         raise error
     return RunResult(summary, out, results)
+
+
+def _summary(pipe: Pipeline, plan: Plan, cache: Cache, run: _Run, results: list[StageResult], run_id: str,
+             chash: str, started: float, t_drain: float) -> dict[str, Any]:  # fmt: skip
+    """OUTPUT/summary.json of a run that ended (its status is set by `_failed`)."""
+    return {
+        "pipeline": pipe.name,
+        "file": str(pipe.file),
+        "run_id": run_id,
+        "dtpipe": __version__,
+        "status": "ok",
+        "error": None,
+        "started": started,
+        "seconds": round(time.time() - started, 3),
+        "drain_seconds": round(time.perf_counter() - t_drain, 4),  # waiting for the writer at the end
+        "cache": str(cache.root),
+        "config_hash": chash,
+        "inputs": [{"name": f.name, "sha256": f.sha256, "size": f.size} for f in plan.scans.files],
+        "stages": [r.as_json() for r in results],
+        "outputs": sorted(run.outputs.values(), key=lambda o: o["path"]),
+    }
+
+
+def _why(e: BaseException) -> str:
+    """An exception as summary.json's error: dtpipe's own message as it is, others with their type."""
+    return str(e) if isinstance(e, DtpipeError) else f"{type(e).__name__}: {e}"
+
+
+def _failed(
+    summary: dict[str, Any], error: StageFailed | None, crash: str | None, late: list[Exception]
+) -> None:
+    """Mark `summary` failed with the first thing that went wrong, if anything did."""
+    why = str(error) if error else crash or (_why(late[0]) if late else None)
+    if why is not None:
+        summary["status"], summary["error"] = "failed", why
 
 
 def run(pipeline: Pipeline, cache: Cache | None = None, **kwargs: Any) -> RunResult:

@@ -6,6 +6,8 @@ The library raises these and never prints or exits; `dtpipe.cli` maps them to ex
 
 from __future__ import annotations
 
+import errno
+import os
 from pathlib import Path
 
 
@@ -77,6 +79,50 @@ class StageContractError(DtpipeError):
     exit_code = 2
 
 
+_FULL = "free space (`dtpipe cache gc --max-size 20G` trims the cache) or use a folder on another disk"
+# What to do about an operating-system error, by errno; the message also names the file and the error.
+_OS_FIXES = {
+    errno.ENOSPC: _FULL,
+    errno.EDQUOT: _FULL,
+    errno.EFBIG: "the file is larger than this file system or `ulimit -f` allows; use another disk",
+    errno.EROFS: "use a writable folder (--output DIR, --cache DIR)",
+    errno.EACCES: "check the permissions of the file and its folders (or use others: --output DIR, --cache DIR)",
+    errno.EPERM: "check the permissions of the file and its folders (or use others: --output DIR, --cache DIR)",
+    errno.EEXIST: "a file stands where a folder must be; move it or choose another path",
+    errno.ENOENT: "check the path",
+    errno.EISDIR: "it is a folder; name a file",
+    errno.ENOTDIR: "a part of the path is a file, not a folder; check the path",
+    errno.ELOOP: "check the symbolic links on the path",
+    errno.ENAMETOOLONG: "use a shorter path",
+    errno.EIO: "the disk or network share failed; check it, then run again",
+    errno.EMFILE: "raise the open-file limit (`ulimit -n 4096`)",
+    errno.ENFILE: "raise the open-file limit (`ulimit -n 4096`)",
+    errno.ENXIO: "dtpipe reads regular files only",
+}
+
+
+def shown(path: str | bytes | os.PathLike) -> str:
+    """A path as text, its undecodable bytes as \\xNN (a file name that is not UTF-8)."""
+    raw = os.fsencode(path)
+    return raw.decode("utf-8", "backslashreplace")
+
+
+class FileSystemError(DtpipeError):
+    """The operating system refused a file operation (permissions, a full or read-only disk, a
+    missing file). Rendered as the file, the system's words and what to do; exit code 2."""
+
+    exit_code = 2
+
+    def __init__(self, err: OSError, path: str | os.PathLike | None = None, doing: str | None = None) -> None:
+        self.err = err
+        path = path if path is not None else err.filename
+        self.path = shown(path) if path is not None else None
+        what = err.strerror or str(err) or type(err).__name__
+        what = f"cannot {doing} ({what})" if doing else what
+        fix = _OS_FIXES.get(err.errno or -1, "check the file and the disk, then run again")
+        super().__init__(f"{self.path}: {what}; {fix}" if self.path else f"{what}; {fix}")
+
+
 class StageFailed(DtpipeError):
     """A stage raised while running. Finished stages are cached; the message says how to resume."""
 
@@ -88,6 +134,8 @@ class StageFailed(DtpipeError):
             cause,
             resume,
         )
+        if isinstance(cause, OSError):  # the stage's files or disk, not its code
+            cause = FileSystemError(cause)
         self.exit_code = cause.exit_code if isinstance(cause, DtpipeError) else 1
         self.reason = str(cause) if isinstance(cause, DtpipeError) else f"{type(cause).__name__}: {cause}"
         src = ", ".join(inputs) if inputs else "the pipeline inputs"

@@ -24,6 +24,7 @@ under a temporary name and renamed when complete, so a reader never opens half a
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib.metadata
 import json
 import logging
@@ -39,7 +40,7 @@ import numpy as np
 
 from dtpipe import __version__
 from dtpipe.artifacts import Artifact, Collection, Files, Mesh, PointCloud
-from dtpipe.atomic import temp_path
+from dtpipe.atomic import naming, temp_path
 from dtpipe.errors import RecordError
 from dtpipe.io import quaternion_from_pose
 
@@ -295,6 +296,17 @@ def _message_class(schema: str):
     return getattr(importlib.import_module(f"foxglove_schemas_protobuf.{name}_pb2"), name)
 
 
+def _naming_the_record(method):
+    """Make an OSError of a Recorder method (a full disk) name the record's file."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        with naming(self.path):
+            return method(self, *args, **kwargs)
+
+    return wrapper
+
+
 @dataclass
 class Recorder:
     """Writes one run's record. Use start(), then stage()/log() as the run goes, then finish()."""
@@ -307,6 +319,7 @@ class Recorder:
     _channels: dict[str, int] = field(init=False, default_factory=dict)
     _stream: Any = field(init=False, default=None)
 
+    @_naming_the_record
     def open(self, name: str, meta: dict[str, str]) -> None:
         """Start the file (a temporary one beside `path`) with one metadata record; `close` renames it
         into place. For a record that holds only log events (`dtpipe batch`); runs use `start`."""
@@ -318,6 +331,7 @@ class Recorder:
         self._writer.start(profile="", library=f"dtpipe {__version__}")
         self._writer.add_metadata(name, meta)
 
+    @_naming_the_record
     def close(self) -> None:
         """Finish the file and move it into place (readers never see half of one)."""
         self._writer.finish()
@@ -326,6 +340,7 @@ class Recorder:
         self._stream.close()
         os.replace(self._tmp, self.path)
 
+    @_naming_the_record
     def start(self, *, run_id: str, pipeline: Any, plan: Any, config_hash: str) -> None:
         import yaml
 
@@ -358,6 +373,7 @@ class Recorder:
             self._channels[topic], log_time=ns, data=msg.SerializeToString(), publish_time=ns
         )
 
+    @_naming_the_record
     def log(self, level: int, message: str, name: str) -> None:
         from foxglove_schemas_protobuf.Log_pb2 import Log
 
@@ -365,6 +381,7 @@ class Recorder:
         ns = time.time_ns()
         self._write(LOG_TOPIC, Log(timestamp=_timestamp(ns), level=lv, message=message, name=name), ns)
 
+    @_naming_the_record
     def stage(self, node: Any, payload: Payload, result: Any) -> None:
         """Record a stage's output (run or cached) and its metadata, stamped with the current time."""
         tag = node.tag
@@ -404,6 +421,7 @@ class Recorder:
             meta["meta"] = json.dumps(payload.meta)
         self._writer.add_metadata(f"stage/{tag}", meta)
 
+    @_naming_the_record
     def finish(self, results: list[Any], summary: dict[str, Any]) -> None:
         status = summary["status"]
         self.log(

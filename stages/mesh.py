@@ -139,6 +139,13 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
             fix="check the upstream filters or lower min_points",
         )
     pts = cloud.points.astype(np.float64)
+    spread = float(np.ptp(pts, axis=0).max())
+    if not spread > 1e-6:  # open3d's Poisson divides by the bounding box and dies on a point-sized one
+        raise BadInput(
+            cloud.name,
+            f"all {len(cloud):,} points lie within {spread:.1e} m of each other, nothing to mesh",
+            fix="check the upstream filters and the scan",
+        )
     pc = _o3d.cloud(pts, cloud.normals)
     if cloud.normals is None:
         pc.estimate_normals(

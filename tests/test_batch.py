@@ -73,7 +73,7 @@ def test_folders_are_the_shallowest_ones_holding_scans(tmp_path):
 
 
 EXECUTORS = {
-    "in-process": ["--jobs", "1"],
+    "one-worker": ["--jobs", "1"],
     "processes": ["--jobs", "2"],
     "dask": ["--scheduler", "local", "--jobs", "2"],
 }

@@ -159,4 +159,24 @@ class lift:
         return cloud.replace(points=cloud.points + [0.0, 0.0, dz])
 
 
-STAGES = ("source", "merge", "shift", "sample", "slow", "weigh", "lift")
+class crash:
+    """Die as a native library would (a segfault) on a cloud of exactly `crash_at` points."""
+
+    VERSION = 1
+    TAKES = (In(PointCloud, "cloud"),)
+    GIVES = PointCloud
+
+    class Config(StageConfig):
+        crash_at: int = Field(-1, description="The point count that kills the process.")
+
+    @staticmethod
+    def run(inputs, config):
+        (cloud,) = inputs
+        if len(cloud) == config.crash_at:
+            import ctypes
+
+            ctypes.string_at(0)  # reads address 0: SIGSEGV
+        return cloud
+
+
+STAGES = ("source", "merge", "shift", "sample", "slow", "weigh", "lift", "crash")

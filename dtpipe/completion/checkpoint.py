@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import torch
@@ -19,6 +18,7 @@ from dtpipe.completion.model import FMPNet, FMPNetConfig
 from dtpipe.errors import BadInput
 
 FORMAT = 1
+MAX_WEIGHTS_BYTES = 4 << 30  # read whole into memory to be checked
 
 
 def paths(stem: str | Path) -> tuple[Path, Path]:
@@ -30,12 +30,9 @@ def paths(stem: str | Path) -> tuple[Path, Path]:
 
 
 def _replace(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".tmp-{path.name}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    from dtpipe.atomic import write_atomic
+
+    write_atomic(path, data)
 
 
 def save(stem: str | Path, model: FMPNet, info: dict | None = None) -> Path:
@@ -66,6 +63,8 @@ def describe(stem: str | Path) -> dict:
         doc = json.loads(desc.read_text())
     except ValueError as err:
         raise BadInput(str(desc), f"not JSON: {err}") from None
+    if not isinstance(doc, dict):
+        raise BadInput(str(desc), f"not a dtpipe model description (a JSON {type(doc).__name__})")
     if doc.get("format") != FORMAT or "model" not in doc:
         raise BadInput(str(desc), f"not a dtpipe model description (format {doc.get('format')})",
                        expected=f"format {FORMAT} with a 'model' config")  # fmt: skip
@@ -80,17 +79,31 @@ def load(stem: str | Path, device: str | torch.device = "cpu") -> tuple[FMPNet, 
     doc = describe(stem)
     if not weights.is_file():
         raise BadInput(str(weights), "no weights file next to the description", fix="copy both files")
+    if weights.stat().st_size > MAX_WEIGHTS_BYTES:
+        raise BadInput(str(weights), f"{weights.stat().st_size:,} bytes; dtpipe reads models up to "
+                       f"{MAX_WEIGHTS_BYTES:,} (the shipped one is 12 MB)")  # fmt: skip
     blob = weights.read_bytes()
     if hashlib.sha256(blob).hexdigest() != doc.get("weights_sha256"):
         raise BadInput(str(weights), "weights do not match the SHA-256 in their description",
                        fix="the files are from different models or damaged; save them again")  # fmt: skip
     try:
         config = FMPNetConfig.from_dict(doc["model"])
-    except (TypeError, ValueError) as err:
+    except (TypeError, ValueError, AttributeError) as err:
         raise BadInput(str(desc), f"bad model config: {err}") from None
+    try:
+        tensors = load_tensors(blob)
+    except Exception as err:  # safetensors' own error type, for a truncated or foreign file
+        raise BadInput(str(weights), f"not a safetensors file ({str(err).splitlines()[0]})",
+                       fix="pass the .safetensors file `dtpipe train` wrote") from None  # fmt: skip
+    stored = sum(t.numel() for t in tensors.values())
+    with torch.device("meta"):  # sizes only: a config asking for billions of parameters allocates nothing
+        wanted = sum(p.numel() for p in FMPNet(config).state_dict().values())
+    if wanted != stored:
+        raise BadInput(str(desc), f"the config describes a network of {wanted:,} values, the weights hold {stored:,}",
+                       fix="the description does not belong to these weights; save the model again")  # fmt: skip
     model = FMPNet(config)
     try:
-        model.load_state_dict(load_tensors(blob), strict=True)
+        model.load_state_dict(tensors, strict=True)
     except RuntimeError as err:
         raise BadInput(
             str(weights), f"weights do not fit the described network: {str(err).splitlines()[0]}"

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib
 import struct
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -97,7 +98,9 @@ def read_scans(path: str | Path) -> list[RawScan]:
     if path.stat().st_size == 0:
         raise BadInput(str(path), "empty file (0 bytes)")
     try:
-        with np.errstate(invalid="ignore", over="ignore"):  # NaN pixels, signalling NaNs in damaged data
+        # NaN pixels, signalling NaNs in damaged data; numpy's "no data" warnings: the reader says more
+        with np.errstate(invalid="ignore", over="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
             out = reader(path)
     except BadInput:
         raise

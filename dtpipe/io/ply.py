@@ -149,6 +149,8 @@ def _parse_header(raw: bytes, src: str):
                 if fmt not in _FORMATS:
                     raise BadInput(src, f"unknown PLY format '{fmt}'", expected=", ".join(_FORMATS))
             elif words[0] == "element":
+                if int(words[2]) < 0:
+                    raise ValueError
                 elements.append((words[1], int(words[2]), []))
             elif words[0] == "property" and words[1] == "list":
                 elements[-1][2].append((words[4], None, (_TYPES[words[2]], _TYPES[words[3]])))
