@@ -147,7 +147,12 @@ def content_digest(artifact: Artifact) -> str:
 def _write_file(path: Path, writer: Callable[[_HashingWriter], object]) -> tuple[int, str]:
     """Create `path` through `writer`; (bytes written, their digest)."""
     hw = _HashingWriter()
-    write_file(path, lambda f: (setattr(hw, "f", f), writer(hw)))
+
+    def fill(f: BinaryIO) -> None:
+        hw.f = f
+        writer(hw)
+
+    write_file(path, fill)
     return hw.n, hw.hexdigest()
 
 

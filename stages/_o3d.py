@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
+import tempfile
+from collections.abc import Iterator
 from functools import cache
 from typing import Any
 
@@ -14,6 +19,25 @@ def o3d() -> Any:
 
     open3d.utility.set_verbosity_level(open3d.utility.VerbosityLevel.Error)
     return open3d
+
+
+@contextlib.contextmanager
+def native_stderr() -> Iterator[list[str]]:
+    """Hold what native code writes to stderr inside (PoissonRecon prints its warnings there, past
+    open3d's verbosity), so that a run's stderr keeps to dtpipe's one line. Yields a list that holds
+    the text afterwards, for the stage to log."""
+    held: list[str] = []
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield held
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            held.append(tmp.read().decode("utf-8", "replace"))
 
 
 def cloud(points: np.ndarray, normals: np.ndarray | None = None) -> Any:

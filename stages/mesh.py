@@ -163,9 +163,12 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
         pc.orient_normals_consistent_tangent_plane(config.orient_neighbors)
         how = "by tangent-plane consistency (no scanner positions known)"
     progress.report(0.2, f"Poisson depth {config.depth}")
-    mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-        pc, depth=config.depth, n_threads=config.threads
-    )
+    with _o3d.native_stderr() as said:
+        mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+            pc, depth=config.depth, n_threads=config.threads
+        )
+    if said[0].strip():
+        log.debug("%s: PoissonRecon said: %s", cloud.name, " ".join(said[0].split())[:500])
     progress.report(0.85, "trimming")
     density = np.asarray(density)
     n_raw = len(mesh.triangles)

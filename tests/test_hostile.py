@@ -103,6 +103,7 @@ def assert_one_line(r: subprocess.CompletedProcess, code: int, *needles: str) ->
     assert r.returncode == code, (r.returncode, r.stdout[-2000:], r.stderr[-2000:])
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     if code == 0:
+        assert not lines, r.stderr[-2000:]  # a run that went well says nothing on stderr
         return ""
     assert len(lines) == 1, r.stderr
     for n in needles:
@@ -334,6 +335,34 @@ def _(tmp):
     t = np.linspace(0, 1, 3000)
     write_scan(tmp / "scans" / "line.ply", scan(np.c_[t, 2 * t, 3 * t]))
     r = p.dtpipe("run", "p.yaml")
+    assert_one_line(r, r.returncode if r.returncode in (0, 2) else 2, "stage '")
+
+
+def _workshop(tmp: Path, points: np.ndarray) -> subprocess.CompletedProcess:
+    from conftest import REPO
+
+    p = project(tmp, (REPO / "pipelines" / "workshop.yaml").read_text())
+    (tmp / "scans" / "good.ply").unlink()
+    write_scan(tmp / "scans" / "s.ply", scan(points))
+    return p.dtpipe("run", "p.yaml", "--input", "scans/*", timeout=300)
+
+
+@case("collinear-points-through-the-workshop-pipeline", slow=True)
+def _(tmp):
+    t = np.random.default_rng(0).random(5000)  # on one ray from the scanner: its depth maps had 1e12 cells
+    r = _workshop(tmp, np.c_[t, 2 * t, 3 * t])
+    assert_one_line(r, r.returncode if r.returncode in (0, 2) else 2, "stage '")
+
+
+@case("identical-points-through-the-workshop-pipeline", slow=True)
+def _(tmp):
+    assert_one_line(_workshop(tmp, np.ones((5000, 3))), 2, "stage '")
+
+
+@case("a-flat-patch-through-the-workshop-pipeline", slow=True)
+def _(tmp):
+    rng = np.random.default_rng(0)
+    r = _workshop(tmp, np.c_[rng.random((5000, 2)) * 3, np.zeros(5000)])
     assert_one_line(r, r.returncode if r.returncode in (0, 2) else 2, "stage '")
 
 
@@ -999,6 +1028,22 @@ QUICK = {"ply-negative-vertex-count", "a-fifo-matched-by-the-glob", "a-symlink-t
          "a-users-old-dot-tmp-file-in-the-output-survives"}  # fmt: skip
 
 
+@pytest.mark.skipif(ROOT and not CAPSH, reason="root without capsh reads anything")
+def test_batch_goes_on_past_a_folder_with_an_unreadable_scan(tmp_path):
+    for name in ("site_a", "site_b"):
+        (tmp_path / "archive" / name).mkdir(parents=True)
+        write_scan(tmp_path / "archive" / name / "s.ply", scan(good_points(500)))
+    (tmp_path / "archive" / "site_b" / "s.ply").chmod(0)
+    (tmp_path / "p.yaml").write_text(LIGHT)
+    r = Project(tmp_path).dtpipe("batch", "archive", "-p", "p.yaml", "-o", "twins", unprivileged=True)
+    assert r.returncode == 3 and "Traceback" not in r.stderr, (r.stdout, r.stderr)
+    doc = json.loads((tmp_path / "twins" / "batch.json").read_text())
+    status = {f["name"]: (f["status"], f["error"], f["exit_code"]) for f in doc["folders"]}
+    assert status["site_a"] == ("ok", None, 0)
+    assert status["site_b"][0] == "failed" and status["site_b"][2] == 2
+    assert "site_b/s.ply" in status["site_b"][1] and "Permission denied" in status["site_b"][1]
+
+
 @pytest.mark.parametrize(
     "c",
     [
@@ -1013,5 +1058,7 @@ def test_case(tmp_path, c):
 
 
 def test_the_catalogue_holds_at_least_120_cases():
-    n = len(FORMAT_CASES) + len(CASES) + 7 + 3 + 1 + 1 + 1  # disks, kills, a batch killed, a crash, a name
+    n = (
+        len(FORMAT_CASES) + len(CASES) + 7 + 3 + 1 + 1 + 1 + 1
+    )  # disks, kills, a batch killed, a crash, 2 folders
     assert n >= 120, n

@@ -13,6 +13,7 @@ import numpy as np
 
 from dtpipe.artifacts import PointCloud
 
+MAX_CELLS = 4_000_000  # of one scanner's depth map (32 MB)
 WINDOW = 0.3  # m: the depth maps reach at least this far beyond an object's box
 GRAZING = 75.0  # degrees: a predicted surface met more steeply than this may return nothing
 FILL = 3.0  # point spacings: a completion adds only points farther than this from the scan
@@ -68,7 +69,6 @@ class FreeSpace:
             _, d2 = ops.knn(torch.from_numpy(np.pad(sub, ((0, 0), (0, 1))).astype(np.float32))[None],
                             torch.from_numpy(np.pad(ang, ((0, 0), (0, 1))).astype(np.float32))[None], 2)  # fmt: skip
             cell = 2 * max(float(np.median(np.sqrt(d2[0, :, 1].numpy()))), 1e-6)
-            ij = np.floor(ang / cell).astype(np.int64)
             # the window: the object's box grown by a quarter of its size (at least WINDOW metres), where
             # completions may stand
             grow = np.maximum(0.25 * (hi - lo_xyz), WINDOW)
@@ -77,7 +77,12 @@ class FreeSpace:
                 .reshape(3, -1)
                 .T
             )
-            box_ij = np.floor(self.polar(corners, origin, towards)[0] / cell).astype(np.int64)
+            box = self.polar(corners, origin, towards)[0]
+            span = np.maximum(ang.max(0), box.max(0)) - np.minimum(ang.min(0), box.min(0))
+            # returns bunched on a few rays (a degenerate scan) would make the cells tiny: bound the map
+            cell = max(cell, float(np.sqrt(np.prod(span + cell) / MAX_CELLS)))
+            ij = np.floor(ang / cell).astype(np.int64)
+            box_ij = np.floor(box / cell).astype(np.int64)
             lo = np.minimum(ij.min(0), box_ij.min(0)) - 2
             shape = np.maximum(ij.max(0), box_ij.max(0)) - lo + 3
             if scene is not None:  # the whole scene's returns in the window: other objects occlude too
