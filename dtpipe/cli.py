@@ -198,6 +198,8 @@ def run(
       dtpipe run workshop.yaml --from mesh --output /tmp/twin
       dtpipe run pipelines/scan-to-mesh.yaml --input 'site/*.e57' --output site/twin
     """
+    from rich.markup import escape
+
     from dtpipe import config, engine
     from dtpipe.display import Display, dry_run_table, summary_table
 
@@ -231,8 +233,8 @@ def run(
         result = engine.execute(p, store, observer=display, record=not no_record, command=command)
     if not quiet:
         con.print(summary_table(result.summary))
-    names = ", ".join(o["path"] for o in result.summary["outputs"])
-    con.print(f"Outputs in [bold]{result.output}[/]: {names}", soft_wrap=True)
+    names = ", ".join([*(o["path"] for o in result.summary["outputs"]), engine.SUMMARY, engine.RESOLVED])
+    con.print(f"Outputs in [bold]{escape(str(result.output))}[/]: {escape(names)}", soft_wrap=True)
 
 
 @app.command()

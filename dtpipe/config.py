@@ -132,16 +132,21 @@ class Pipeline:
                 need.update(n.inputs)
         return [t for t in self.tags if t in need]
 
-    def resolved(self) -> dict[str, Any]:
-        """The pipeline with every default filled in, as written to OUTPUT/config.resolved.yaml."""
+    def resolved(self, *, portable: bool = False) -> dict[str, Any]:
+        """The pipeline with every default filled in, as written to OUTPUT/config.resolved.yaml.
+        portable: with no absolute path, as the record keeps it (no output folder; a file a stage
+        parameter names, such as a model, by its file name: the cache key holds its content)."""
         stages = []
         for n in self.nodes:
             entry: dict[str, Any] = {"type": n.stage.type, "tag": n.tag}
             if n.inputs:
                 entry["inputs"] = list(n.inputs)
             entry.update(n.config.model_dump(mode="json"))
+            for name in n.stage.asset_fields if portable else ():
+                if entry.get(name) is not None:
+                    entry[name] = Path(entry[name]).name
             stages.append(entry)
-        return {
+        doc = {
             "name": self.name,
             "description": self.description,
             "inputs": list(self.input_names),
@@ -150,6 +155,9 @@ class Pipeline:
             "record": self.record.model_dump(mode="json"),
             "stages": stages,
         }
+        if portable:
+            del doc["output"]
+        return doc
 
 
 # --------------------------------------------------------------------------- YAML with line numbers

@@ -201,12 +201,15 @@ def dry_run_table(plan: Plan) -> Table:
 
 def stage_table(stage: Any, *, full: bool = False) -> Table:
     """A stage's parameters as `dtpipe stages` shows them (the same facts as docs/pipeline-reference.md)."""
+    from rich.markup import escape
+    from rich.text import Text
+
     from dtpipe.reference import default_text
 
-    t = Table(
-        title=f"[bold]{stage.type}[/] v{stage.version}  [dim]{stage.signature()}[/]\n{stage.doc}",
+    t = Table(  # the stage's own words are text, not markup: "[0.1, 10]" and "[...]" stay as written
+        title=f"[bold]{stage.type}[/] v{stage.version}  [dim]{escape(stage.signature())}[/]\n{escape(stage.doc)}",
         title_justify="left",
-        caption=unwrap(stage.details) if full and stage.details else None,
+        caption=Text(unwrap(stage.details)) if full and stage.details else None,
         caption_justify="left",
         expand=True,
     )
@@ -215,7 +218,8 @@ def stage_table(stage: Any, *, full: bool = False) -> Table:
     t.add_column("default", no_wrap=True)
     t.add_column("description", ratio=3)
     for p in stage.parameters():
-        t.add_row(p.name, p.type + (f" ({p.bounds})" if p.bounds else ""), default_text(p.default), p.doc)
+        t.add_row(p.name, Text(p.type + (f" ({p.bounds})" if p.bounds else "")), Text(default_text(p.default)),
+                  Text(p.doc))  # fmt: skip
     return t
 
 

@@ -25,9 +25,9 @@ from typing import Any
 
 import yaml
 
-from dtpipe import __version__, progress
+from dtpipe import __version__, meshes, progress
 from dtpipe.artifacts import FORMAT as ARTIFACT_FORMAT
-from dtpipe.artifacts import Artifact, Collection, Files, ScanFile, ScanFiles, type_name, type_of
+from dtpipe.artifacts import Artifact, Collection, Files, Mesh, ScanFile, ScanFiles, type_name, type_of
 from dtpipe.atomic import orphans, write_atomic
 from dtpipe.cache import Cache, Entry, canonical, content_digest, make_key
 from dtpipe.config import Node, Pipeline
@@ -360,6 +360,7 @@ class _Run:
         max_points: int,
         command: str,
         run_id: str,
+        config_hash: str = "",
     ) -> None:
         self.plan, self.cache, self.obs, self.rec, self.command = plan, cache, observer, recorder, command
         self.max_points = max_points
@@ -375,6 +376,7 @@ class _Run:
         self.writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dtpipe-writer")
         self.provenance: dict[str, Any] = {
             "run_id": run_id,
+            "config_hash": config_hash,
             "pipeline": plan.pipeline.name,
             "dtpipe": __version__,
             "sources": [[f.name, f.sha256] for f in plan.scans.files],
@@ -695,6 +697,13 @@ def _check_output(node: Node, out: Any, gives: Any) -> None:
     found = type_name(type_of(out)) if isinstance(out, Artifact) else type(out).__name__
     if found != type_name(gives):
         raise TypeError(f"stage returned {found}, but declares GIVES = {type_name(gives)}")
+    for m in out.items if isinstance(out, Collection) else (out,):
+        if isinstance(m, Mesh):  # what is exported and recorded must pass a validator: say so here
+            wrong = meshes.problems(m.vertices, m.faces, m.vertex_normals)
+            if wrong:
+                raise ValueError(
+                    f"stage returned mesh {m.name!r} with {', '.join(wrong)} (dtpipe.meshes.clean repairs them)"
+                )
 
 
 def config_hash(pipeline: Pipeline) -> str:
@@ -735,7 +744,7 @@ def execute(
 
         recorder = Recorder(out / RECORD, max_points=pipe.record.max_points)
         recorder.start(run_id=run_id, pipeline=pipe, plan=plan, config_hash=chash)
-    run = _Run(plan, cache, obs, recorder, pipe.record.max_points, command, run_id)
+    run = _Run(plan, cache, obs, recorder, pipe.record.max_points, command, run_id, chash)
     obs.planned(plan)
     error: StageFailed | None = None
     crash: str | None = None

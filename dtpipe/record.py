@@ -47,7 +47,7 @@ from dtpipe.io import quaternion_from_pose
 LOG_TOPIC = "/dtpipe/log"
 # Version of what `encode` makes. A payload kept in a cache entry with another version is not
 # replayed: the stage's output is encoded again (so a change here never needs a cache wipe).
-PAYLOAD_FORMAT = 3
+PAYLOAD_FORMAT = 4
 WORLD = "world"
 _LIBS = ("numpy", "open3d", "torch", "usd-core", "kiss-icp", "trimesh", "fast-simplification", "mcap")
 
@@ -134,7 +134,7 @@ def scene_message(meshes: Iterable[Mesh]):
             pose=_pose_msg(np.eye(4)),
             scale=Vector3(x=1, y=1, z=1),
             color=Color(r=0.75, g=0.75, b=0.78, a=1),
-            override_color=m.vertex_colors is None,
+            override_color=False,  # the GLB's own material: a colour per role and per object
             media_type="model/gltf-binary",
             data=glb_bytes([m]),
         )
@@ -349,7 +349,7 @@ class Recorder:
             "pipeline": pipeline.name,
             "dtpipe": __version__,
             "config_hash": config_hash,
-            "config": yaml.safe_dump(pipeline.resolved(), sort_keys=False),
+            "config": yaml.safe_dump(pipeline.resolved(portable=True), sort_keys=False),  # no absolute path
             "keys": json.dumps({s.tag: s.key for s in plan.steps}),
             "inputs": json.dumps([f.name for f in plan.scans.files]),
             "versions": json.dumps(_versions()),

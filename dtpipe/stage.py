@@ -66,8 +66,9 @@ _provenance: ContextVar[dict[str, Any] | None] = ContextVar("dtpipe_provenance",
 
 def provenance() -> dict[str, Any]:
     """Where the running stage's output comes from, for stages that write it into files (export):
-    run_id (the run that computes it), pipeline, key (its cache key: the hash of every config and
-    input upstream), dtpipe version and sources ([file name, sha256] of the scans). Empty outside a run.
+    run_id (the run that computes it), config_hash (that run's, as in its summary.json), pipeline,
+    key (its cache key: the hash of every config and input upstream), dtpipe version and sources
+    ([file name, sha256] of the scans). Empty outside a run.
     """
     return dict(_provenance.get() or {})
 

@@ -53,5 +53,19 @@ if ! "${PIP[@]}" install -q -e ".[dev,dask,lzf]"; then
     say "python-lzf did not build (no C compiler?): PCD binary_compressed will use dtpipe's Python LZF"
     "${PIP[@]}" install -q -e ".[dev,dask]"
 fi
+
+# The Khronos glTF-Validator (npm), which the tests run on every GLB dtpipe writes; into the venv,
+# so nothing outside it changes. Without Node.js the tests that need it say so and skip.
+GLTF_VALIDATOR=gltf-validator@2.0.0-dev.3.10
+if ! command -v npm >/dev/null && [ "$SUDO" != false ]; then
+    say "installing Node.js and npm (for the glTF validator the tests run)"
+    $SUDO apt-get install -y -q nodejs npm >/dev/null 2>&1 || { $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q nodejs npm >/dev/null 2>&1; } || true
+fi
+if command -v npm >/dev/null; then
+    say "installing $GLTF_VALIDATOR into $VENV/node"
+    npm install -s --prefix "$VENV/node" --no-audit --no-fund "$GLTF_VALIDATOR" >/dev/null
+else
+    say "no npm: the glTF validator tests will skip"
+fi
 "$VENV/bin/dtpipe" --version
 touch "$VENV/.dtpipe-setup"

@@ -11,10 +11,11 @@ import logging
 import numpy as np
 from pydantic import Field
 
+from dtpipe import meshes
 from dtpipe.artifacts import Mesh
 from dtpipe.stage import In, StageConfig
 
-VERSION = 1
+VERSION = 2
 TAKES = (In(Mesh, "mesh"),)
 GIVES = Mesh
 
@@ -32,17 +33,6 @@ class Config(StageConfig):
     aggressiveness: float = Field(
         7.0, ge=0, le=10, description="Higher is faster and coarser; low values may miss the target."
     )
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (n, 3) float32 of a triangle mesh."""
-    v = vertices.astype(np.float64)
-    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-    vn = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], fn)
-    norm = np.linalg.norm(vn, axis=1, keepdims=True)
-    return (vn / np.where(norm > 0, norm, 1)).astype(np.float32)
 
 
 def run(inputs: tuple[Mesh], config: Config) -> Mesh:
@@ -76,4 +66,5 @@ def run(inputs: tuple[Mesh], config: Config) -> Mesh:
         log.warning("%s: %d -> %d triangles, short of the target %d%s", mesh.name, m, len(f), target, why)
     else:
         log.info("%s: %d -> %d triangles", mesh.name, m, len(f))
-    return mesh.replace(vertices=v, faces=f, vertex_normals=vertex_normals(v, f), vertex_colors=None)
+    v, f, _ = meshes.clean(v, f)  # quadric collapse leaves slivers and back-to-back twins
+    return mesh.replace(vertices=v, faces=f, vertex_normals=meshes.vertex_normals(v, f), vertex_colors=None)

@@ -1,13 +1,16 @@
-"""Write the twin's files: USD (usda/usdc/usdz), GLB (one node per object, via trimesh), OBJ and PLY.
+"""Write the twin's files: USD (usda/usdc/usdz), GLB (one node per object, with its material and meta), OBJ and PLY.
 
 USD (`dtpipe.io.usd`) is Z-up, 1 m per unit, `defaultPrim = /World`: each object an Xform of kind
 component under /World/Workshop (floors and walls, meta kind "structure", under /World/Structure),
 holding a Mesh with normals and extent; the cleaned cloud, when given and `usd_points` is on, as
 Points under /World/Scan; provenance (run id, config hash, source scans) in the root layer's
 customLayerData. With `restore_origin` the georeferenced origin is a double-precision translate on
-/World. GLB follows glTF (Y-up; each mesh a node) and keeps local coordinates (float32 in any viewer),
-with the origin in the scene's `extras.dtpipe.origin`; PLY and OBJ get the origin added back in
-float64 when `restore_origin` is on. A cloud input is also written as `<name>_cloud.ply`, and the
+/World. GLB follows glTF (Y-up; each mesh a node named after it, its meta in the node's extras) and
+keeps local coordinates (float32 in any viewer), with the origin and the run's provenance in the
+scene's `extras.dtpipe`; PLY and OBJ get the origin added back in float64 when `restore_origin` is
+on. The OBJ says its units and axes (Z-up, as dtpipe's world) in a header, has normals and a
+`.mtl` beside it. Every mesh gets one colour in every format (`dtpipe.meshes.color`: by role,
+else a hue per object): a PBR material in the GLB, a bound UsdPreviewSurface in the USD, the .mtl. A cloud input is also written as `<name>_cloud.ply`, and the
 scanner poses it carries (and registration's report) as `<name>_poses.json`; a cloud alone, without
 meshes, exports just those (a registration-only pipeline). Inputs wire by type, in any order. FBX is not offered: ASCII FBX via assimp could be added; binary FBX from Debian's
 assimp 5.2.5 does not read back.
@@ -25,7 +28,7 @@ from dtpipe.artifacts import Collection, Files, Mesh, PointCloud
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, provenance
 
-VERSION = 4
+VERSION = 5
 TAKES = (
     In(Collection[Mesh], "meshes", optional=True, doc="the models, one per object"),
     In(PointCloud, "cloud", optional=True, doc="the cleaned scan, written beside the models"),
@@ -56,15 +59,51 @@ def _world(vertices: np.ndarray, pose: np.ndarray, origin: np.ndarray | None) ->
     return v + origin if origin is not None else v
 
 
-def obj(meshes: list[Mesh], restore: bool) -> bytes:
-    lines, base = ["# dtpipe"], 1
+def obj(meshes: list[Mesh], restore: bool, mtl: str) -> bytes:
+    """Wavefront OBJ: a header saying units and axes, `o` and `usemtl` per mesh, v, vn and f v//vn."""
+    from dtpipe import __version__
+
+    lines = [
+        f"# dtpipe {__version__}: units metres, Z up (dtpipe's world frame; the GLB is Y-up, as glTF asks)",
+        f"# origin {'added back' if restore else 'not added'}: {' '.join(f'{x:.3f}' for x in meshes[0].origin)}",
+        f"mtllib {mtl}",
+    ]
+    base = 1
     for m in meshes:
         v = _world(m.vertices, m.pose, m.origin if restore else None)
-        lines.append(f"o {m.name}")
+        lines += [f"o {m.name}", f"usemtl {_material_name(m)}"]
         lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in v]
-        lines += [f"f {a} {b} {c}" for a, b, c in (m.faces + base)]
+        if m.vertex_normals is not None:
+            n = m.vertex_normals.astype(np.float64) @ m.pose[:3, :3].T  # rotated with the mesh
+            lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in n]
+            lines += [f"f {a}//{a} {b}//{b} {c}//{c}" for a, b, c in (m.faces + base)]
+        else:
+            lines += [f"f {a} {b} {c}" for a, b, c in (m.faces + base)]
         base += len(v)
     return ("\n".join(lines) + "\n").encode()
+
+
+def _material_name(m: Mesh) -> str:
+    return str(m.meta.get("role") or m.name).replace(" ", "_")
+
+
+def mtl(meshes: list[Mesh]) -> bytes:
+    """The OBJ's materials: one per role and per object, in the colours of the GLB and the USD."""
+    from dtpipe import meshes as looks
+
+    def srgb(c: float) -> float:
+        return 12.92 * c if c <= 0.0031308 else 1.055 * c ** (1 / 2.4) - 0.055
+
+    lines, done = ["# dtpipe materials (Kd in sRGB)"], set()
+    for m in meshes:
+        name = _material_name(m)
+        if name in done:
+            continue
+        done.add(name)
+        r, g, b = (srgb(c) for c in looks.color(m.name, m.meta))
+        lines += [f"newmtl {name}", f"Kd {r:.4f} {g:.4f} {b:.4f}", "Ka 0 0 0", "Ks 0.1 0.1 0.1", "Ns 30",
+                  "d 1", "illum 2", ""]  # fmt: skip
+    return "\n".join(lines).encode()
 
 
 def poses_json(cloud: PointCloud, restore: bool) -> bytes:
@@ -100,9 +139,8 @@ def run(inputs: tuple[Collection[Mesh] | None, PointCloud | None], config: Confi
         raise BadInput("meshes", "nothing to export", fix="check the mesh stage's output")
     out: dict[str, bytes] = {}
     if items and "glb" in config.formats:
-        out[f"{config.name}.glb"] = glb_bytes(
-            items, {"dtpipe": {"origin": items[0].origin.tolist(), "units": "m"}}
-        )
+        info = {"origin": items[0].origin.tolist(), "units": "m", "up": "+Y", **provenance()}
+        out[f"{config.name}.glb"] = glb_bytes(items, {"dtpipe": info})
     usd = [f for f in config.formats if f in FORMATS]
     if items and usd:
         written = usd_bytes(
@@ -115,7 +153,8 @@ def run(inputs: tuple[Collection[Mesh] | None, PointCloud | None], config: Confi
         )
         out.update({f"{config.name}.{fmt}": data for fmt, data in written.items()})
     if items and "obj" in config.formats:
-        out[f"{config.name}.obj"] = obj(items, config.restore_origin)
+        out[f"{config.name}.obj"] = obj(items, config.restore_origin, f"{config.name}.mtl")
+        out[f"{config.name}.mtl"] = mtl(items)
     if items and "ply" in config.formats:
         for m in items:
             fname = f"{config.name}.ply" if len(items) == 1 else f"{config.name}_{m.name}.ply"

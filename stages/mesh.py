@@ -24,13 +24,13 @@ import logging
 import numpy as np
 from pydantic import Field
 
-from dtpipe import progress
+from dtpipe import meshes, progress
 from dtpipe.artifacts import Mesh, PointCloud
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig
 from dtpipe.stages import _o3d
 
-VERSION = 5
+VERSION = 6
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = Mesh
 
@@ -97,13 +97,12 @@ def _flat(cloud: PointCloud) -> Mesh:
     # the mesh is in the world frame (segment worked there); bring it into the cloud's
     inv = np.linalg.inv(cloud.pose)
     v = v @ inv[:3, :3].T + inv[:3, 3]
-    from dtpipe.stages.decimate import vertex_normals
-
     meta = {k: x for k, x in cloud.meta.items() if k != "extent"}
     meta["extent"] = {k: ext[k] for k in ("filled_m2", "observed_m2", "openings")}
     log.info("%s: flat mesh of %d triangles over %.1f m2 (%.1f m2 observed)", cloud.name, len(f), ext["filled_m2"],
              ext["observed_m2"])  # fmt: skip
-    return Mesh(vertices=v, faces=f, vertex_normals=vertex_normals(v, f), pose=cloud.pose, origin=cloud.origin,
+    v, f, _ = meshes.clean(v, f)
+    return Mesh(vertices=v, faces=f, vertex_normals=meshes.vertex_normals(v, f), pose=cloud.pose, origin=cloud.origin,
                 name=cloud.name, meta=meta)  # fmt: skip
 
 
@@ -191,9 +190,8 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
     if config.gap_fill is not None and spacing > 0:
         progress.report(0.9, "ball pivoting what Poisson left out")
         mesh, pivoted = _fill_gaps(mesh, pc, max(spacing, cell), config.gap_fill)
-    mesh.remove_degenerate_triangles()
-    mesh.compute_vertex_normals()
-    if len(mesh.triangles) == 0:
+    v, f, _ = meshes.clean(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+    if len(f) == 0:
         raise BadInput(
             cloud.name, "trimming removed the whole surface", fix="lower density_trim or raise max_distance"
         )
@@ -204,15 +202,15 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
         how,
         config.depth,
         n_raw,
-        len(mesh.triangles),
+        len(f),
         config.density_trim,
         limit,
         pivoted,
     )
     return Mesh(
-        vertices=np.asarray(mesh.vertices),
-        faces=np.asarray(mesh.triangles),
-        vertex_normals=np.asarray(mesh.vertex_normals),
+        vertices=v,
+        faces=f,
+        vertex_normals=meshes.vertex_normals(v, f),
         pose=cloud.pose,
         origin=cloud.origin,
         name=cloud.name,

@@ -53,6 +53,12 @@ def test_stages_lists_every_parameter_with_type_default_and_help():
     assert bad.returncode == 2 and "did you mean 'denoise'?" in bad.stderr
 
 
+def test_stages_keeps_the_text_in_square_brackets():
+    wide = {"COLUMNS": "300"}
+    assert "16 numbers (row-major 4x4) or [x, y, z, yaw_deg]" in dtpipe("stages", "register", env=wide).stdout
+    assert "[glb, usdc]" in dtpipe("stages", "export", env=wide).stdout  # the default, not rich markup
+
+
 def test_run_dry_run_and_cache_commands(toy_pipeline, tmp_path):
     p = toy_pipeline(TOY_CHAIN)
     dry = dtpipe("run", str(p), "--dry-run")
@@ -60,7 +66,11 @@ def test_run_dry_run_and_cache_commands(toy_pipeline, tmp_path):
     assert not (p.parent / "out").exists()
     ok = dtpipe("run", str(p))
     assert ok.returncode == 0, ok.stderr
-    assert "Outputs in" in ok.stdout
+    assert "Outputs in" in ok.stdout and "run.mcap, summary.json, config.resolved.yaml" in ok.stdout
+    from dtpipe.record import read_info
+
+    meta = read_info(p.parent / "out" / "run.mcap").metadata["dtpipe"]
+    assert str(tmp_path) not in meta["config"] and "output:" not in meta["config"]  # no absolute path
     dry = dtpipe("run", str(p), "--dry-run", "--set", "toy_shift.offset=4")
     assert "will run because param offset changed (1.0 -> 4.0)" in dry.stdout
     assert dry.stdout.count("cached") == 2 and dry.stdout.count("upstream changed") == 2

@@ -58,7 +58,7 @@ def test_example_runs_end_to_end_and_writes_the_twin(runs):
     assert first["status"] == "ok"
     assert [s["status"] for s in first["stages"]] == ["run"] * 9
     assert {o["path"] for o in first["outputs"]} == {
-        "twin.usdc", "twin.glb", "twin.obj", "twin_cloud.ply", "twin_poses.json", "run.mcap"
+        "twin.usdc", "twin.glb", "twin.obj", "twin.mtl", "twin_cloud.ply", "twin_poses.json", "run.mcap"
     }  # fmt: skip
     scene = trimesh.load(io.BytesIO((out / "twin.glb").read_bytes()), file_type="glb")
     decimated = next(s for s in first["stages"] if s["tag"] == "decimate")["counts"]["triangles"]

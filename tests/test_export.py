@@ -18,6 +18,7 @@ from dtpipe.stage import providing
 ORIGIN = np.array([500123.25, 5700456.5, 210.0])
 PROVENANCE = {
     "run_id": "20250101-120000-abcd",
+    "config_hash": "30af0da8c1d2e3f4",
     "pipeline": "workshop",
     "key": "f" * 64,
     "dtpipe": "0.1.0",
@@ -125,7 +126,7 @@ def test_usd_reopens_with_the_same_objects_kinds_and_counts(tmp_path, fmt):
         assert geom["type"] == "Mesh"
         assert (geom["points"], geom["faces"]) == (len(m.vertices), len(m.faces))
         assert geom["normals"] == (m.vertex_normals is not None)
-        assert geom["displayColor"] == (m.vertex_colors is not None)
+        assert geom["displayColor"]  # its vertex colours, else its material colour
         np.testing.assert_allclose(np.array(geom["extent"]), [m.vertices.min(0), m.vertices.max(0)])
         data = xf.GetCustomData()["dtpipe"]
         assert data["name"] == m.name and data["class"] == m.meta["class"]
@@ -146,7 +147,8 @@ def test_usd_reopens_with_the_same_objects_kinds_and_counts(tmp_path, fmt):
 def test_usd_layer_data_holds_provenance_and_the_origin(tmp_path, fmt):
     stage, _, _ = export_usd(tmp_path, fmt)
     info = stage.GetRootLayer().customLayerData["dtpipe"]
-    assert info["runId"] == PROVENANCE["run_id"] and info["configHash"] == PROVENANCE["key"]
+    assert info["runId"] == PROVENANCE["run_id"] and info["configHash"] == PROVENANCE["config_hash"]
+    assert info["cacheKey"] == PROVENANCE["key"]
     assert info["pipeline"] == "workshop" and info["dtpipeVersion"] == "0.1.0"
     assert list(info["sources"]) == [f"scans/a.ply {'a' * 64}", f"scans/b.e57 {'b' * 64}"]
     assert tuple(info["origin"]) == tuple(ORIGIN) and info["originApplied"] is True
@@ -178,6 +180,31 @@ def test_usd_passes_every_registered_validator(tmp_path, fmt):
     found = usd.validate(stage)
     assert [e for e in found if e[0] == "Error"] == []
     assert found == []  # no warnings either, today
+
+
+def test_usd_binds_each_mesh_a_preview_surface_in_the_glb_colour(tmp_path):
+    from pxr import UsdGeom, UsdShade
+    from validators import gltf_json
+
+    from dtpipe import meshes as looks
+    from dtpipe.io.gltf import glb_bytes
+
+    stage, meshes, _ = export_usd(tmp_path, "usda")
+    glb = gltf_json(glb_bytes(meshes))
+    factor = {n["name"]: glb["materials"][glb["meshes"][n["mesh"]]["primitives"][0]["material"]]
+              ["pbrMetallicRoughness"]["baseColorFactor"][:3] for n in glb["nodes"]}  # fmt: skip
+    by_name = {p.GetParent().GetCustomData()["dtpipe"]["name"]: p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)}
+    seen = set()
+    for m in meshes:
+        material, _ = UsdShade.MaterialBindingAPI(by_name[m.name]).ComputeBoundMaterial()
+        shader = UsdShade.Shader(stage.GetPrimAtPath(material.GetPath().AppendChild("Surface")))
+        assert shader.GetIdAttr().Get() == "UsdPreviewSurface"
+        rgb = tuple(round(c, 4) for c in shader.GetInput("diffuseColor").Get())
+        assert rgb == looks.color(m.name, m.meta)
+        # the GLB: the same colour, or white under the mesh's own vertex colours
+        assert tuple(factor[m.name]) == ((1.0, 1.0, 1.0) if m.vertex_colors is not None else rgb)
+        seen.add(rgb)
+    assert len(seen) == len(meshes)  # two objects and a floor: three colours
 
 
 def test_usd_validation_does_catch_a_broken_stage():

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from validators import assert_valid_glb, gltf_json, record_glbs
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -72,6 +73,20 @@ def test_workshop_pipeline_segments_meshes_and_exports_valid_usd_and_glb(site):
     faces = mesh["counts"]["triangles"]
     glb = trimesh.load(io.BytesIO((out / "twin.glb").read_bytes()), file_type="glb")
     assert sum(len(g.faces) for g in glb.geometry.values()) == faces
+    # the Khronos glTF-Validator: 0 errors, 0 warnings on the twin and on every GLB in the record
+    assert_valid_glb((out / "twin.glb").read_bytes(), "twin.glb")
+    embedded = record_glbs(out / "run.mcap")
+    assert len(embedded) >= 2 * seg["counts"]["items"]  # mesh's and decimate's models
+    for what, data in embedded:
+        assert_valid_glb(data, what)
+    # each object its node, named, with its material and what it is in the node's extras
+    doc = gltf_json((out / "twin.glb").read_bytes())
+    names = [n["name"] for n in doc["nodes"]]
+    assert len(names) == seg["counts"]["items"] and len(set(names)) == len(names)
+    assert {n["extras"]["kind"] for n in doc["nodes"]} == {"object", "structure"}
+    colours = {tuple(doc["materials"][p["material"]]["pbrMetallicRoughness"]["baseColorFactor"])
+               for m in doc["meshes"] for p in m["primitives"]}  # fmt: skip
+    assert len(colours) >= len(truth["objects"]) + 1  # a hue per object, one per structure role
     # the record shows the segmented objects as boxes and every cloud on Foxglove schemas
     topics = {t.topic: t.schema for t in read_info(out / "run.mcap").topics}
     assert topics["/dtpipe/segment/boxes"] == "foxglove.SceneUpdate"

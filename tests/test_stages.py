@@ -7,7 +7,7 @@ import logging
 import numpy as np
 import pytest
 
-from dtpipe import registry
+from dtpipe import meshes, registry
 from dtpipe.artifacts import Collection, Files, Mesh, PointCloud
 from dtpipe.config import validated
 from dtpipe.errors import BadInput, ConfigError
@@ -179,6 +179,8 @@ def test_decimate_reaches_the_target_and_stays_on_the_surface():
     assert np.percentile(np.abs(np.linalg.norm(d.vertices, axis=1) - 1), 95) < 0.03
     t = call("decimate", m, target_triangles=500, preserve_border=False)
     assert 450 <= len(t.faces) <= 550 and t.vertex_normals.shape == t.vertices.shape
+    for out in (m, d, t):  # what validators and renderers need: no slivers or twins, unit normals
+        assert meshes.problems(out.vertices, out.faces, out.vertex_normals) == []
 
 
 def test_decimate_preserve_border_keeps_an_open_outline():
@@ -206,7 +208,8 @@ def test_export_writes_glb_obj_ply_with_the_origin_restored():
     cloud = sphere_cloud(n=100).replace(origin=m.origin)
     files = call("export", Collection.of([m], Mesh), cloud, formats=["glb", "obj", "ply"], name="site")
     assert isinstance(files, Files)
-    assert sorted(files.files) == ["site.glb", "site.obj", "site.ply", "site_cloud.ply", "site_poses.json"]
+    names = ["site.glb", "site.mtl", "site.obj", "site.ply", "site_cloud.ply", "site_poses.json"]
+    assert sorted(files.files) == names
     import io
 
     scene = trimesh.load(io.BytesIO(files.files["site.glb"]), file_type="glb")
@@ -214,6 +217,16 @@ def test_export_writes_glb_obj_ply_with_the_origin_restored():
     obj = files.files["site.obj"].decode().splitlines()
     first_v = next(line for line in obj if line.startswith("v "))
     assert float(first_v.split()[1]) > 499990
+    # says its units and up axis, names its object and material, and carries unit normals
+    assert "units metres, Z up" in obj[0] and "mtllib site.mtl" in obj
+    assert "o ball" in obj and "usemtl ball" in obj
+    vn = np.array([[float(x) for x in line.split()[1:]] for line in obj if line.startswith("vn ")])
+    assert len(vn) == len(m.vertices)
+    np.testing.assert_allclose(np.linalg.norm(vn, axis=1), 1.0, atol=1e-5)
+    assert next(line for line in obj if line.startswith("f ")).count("//") == 3
+    assert "newmtl ball\nKd " in files.files["site.mtl"].decode()
+    loaded = trimesh.load(io.BytesIO(files.files["site.obj"]), file_type="obj", process=False)
+    assert len(loaded.faces) == len(m.faces)
 
 
 def scan_files(tmp_path, scans, units="m", suffix=".ply"):
@@ -257,7 +270,7 @@ def test_ingest_recentres_georeferenced_scans_on_one_origin_and_export_restores_
     np.testing.assert_allclose(merged.world_points()[:500] + merged.origin, a.points, atol=1e-3)
     mesh = Mesh(vertices=merged.points[:3], faces=[[0, 1, 2]], origin=merged.origin, name="tri")
     obj = call("export", Collection.of([mesh], Mesh), formats=["obj"]).files["twin.obj"].decode()
-    first = [float(x) for x in obj.splitlines()[2].split()[1:]]
+    first = [float(x) for x in next(ln for ln in obj.splitlines() if ln.startswith("v ")).split()[1:]]
     np.testing.assert_allclose(first, a.points[0], atol=1e-3)
 
 

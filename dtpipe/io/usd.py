@@ -5,7 +5,9 @@ The stage is Z-up with `metersPerUnit = 1` and `defaultPrim = /World`:
     /World              Xform, kind assembly; the georeferenced origin as a double `xformOp:translate`
       Workshop          Xform, kind group
         <name>          Xform, kind component, the mesh's pose as a double `xformOp:transform`
-          Geom          Mesh: points (float3), triangles, vertex normals, extent, displayColor
+          Geom          Mesh: points (float3), triangles, vertex normals, extent, displayColor,
+                        bound to Look
+          Look          Material: a UsdPreviewSurface in the mesh's colour (as in the GLB)
       Structure         Xform, kind group: the floors and walls (meta kind "structure")
         <name>          as above
       Scan              Xform, kind component, the cloud's pose
@@ -20,8 +22,9 @@ Prim names are USD identifiers (ASCII letters, digits, `_`, not starting with a 
 a changed name keeps the original as the prim's `displayName` and in `customData.dtpipe.name`.
 A mesh's `meta` (class, bbox, source scan, ...) goes into the prim's `customData` under one `dtpipe`
 dictionary with plain keys (a `:` in a `SetCustomDataByKey` key path would nest dictionaries).
-Provenance and the origin go into the root layer's `customLayerData.dtpipe`. Colours are taken as
-sRGB and written linear, as `displayColor` is.
+Provenance (run id, the run's configHash as in summary.json, the export's cacheKey, the scans) and
+the origin go into the root layer's `customLayerData.dtpipe`. Colours are taken as sRGB and written
+linear, as `displayColor` is.
 
 pxr cannot serialise `.usdc` or `.usdz` to memory, so `usd_bytes` writes them into a
 `tempfile.TemporaryDirectory()` and reads the bytes back (`.usda` comes from
@@ -84,7 +87,7 @@ def usd_bytes(
     cloud : dtpipe.artifacts.PointCloud or None, written as /World/Scan/Points
     name : the root layer's file name inside a `.usdz` (`<name>.usdc`)
     restore_origin : put the first mesh's origin on /World as a double translate
-    provenance : what `dtpipe.stage.provenance()` returns (run_id, key, pipeline, dtpipe, sources)
+    provenance : what `dtpipe.stage.provenance()` returns (run_id, config_hash, key, pipeline, dtpipe, sources)
     """
     from pxr import Sdf, UsdUtils
 
@@ -142,6 +145,7 @@ def build_stage(
         for m, ident in zip(items, unique_identifiers([m.name for m in items]), strict=True):
             xf = _model(stage, f"/World/{group}/{ident}", m, origin)
             _mesh(stage, f"{xf.GetPath()}/Geom", m)
+            _look(stage, f"{xf.GetPath()}/Look", f"{xf.GetPath()}/Geom", m)
 
     if cloud is not None:
         _model(stage, "/World/Scan", cloud, origin, named=False)
@@ -150,7 +154,13 @@ def build_stage(
     applied = bool(restore_origin and np.any(origin != 0))
     info: dict[str, Any] = {"units": "m", "origin": Gf.Vec3d(*origin.tolist()), "originApplied": applied}
     prov = dict(provenance or {})
-    for key, src in (("runId", "run_id"), ("configHash", "key"), ("pipeline", "pipeline")):
+    names = (
+        ("runId", "run_id"),
+        ("configHash", "config_hash"),
+        ("cacheKey", "key"),
+        ("pipeline", "pipeline"),
+    )
+    for key, src in names:
         if prov.get(src) is not None:
             info[key] = str(prov[src])
     if prov.get("dtpipe") is not None:
@@ -198,6 +208,28 @@ def _mesh(stage, path: str, m: Any) -> None:
         mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
     if m.vertex_colors is not None:
         _display_color(mesh, _linear(m.vertex_colors))
+
+
+def _look(stage, path: str, geom: str, m: Any) -> None:
+    """A UsdPreviewSurface in the mesh's colour (`dtpipe.meshes.color`, as in the GLB), bound to it;
+    its displayColor too, for viewers that draw no materials. Vertex colours, when the mesh has
+    them, stay its displayColor."""
+    from pxr import Gf, Sdf, UsdGeom, UsdShade
+
+    from dtpipe import meshes
+
+    rgb = Gf.Vec3f(*meshes.color(m.name, m.meta))
+    material = UsdShade.Material.Define(stage, path)
+    shader = UsdShade.Shader.Define(stage, f"{path}/Surface")
+    shader.CreateIdAttr("UsdPreviewSurface")
+    shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(rgb)
+    shader.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.7)
+    shader.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(0.1)
+    material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(geom))
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
+    if m.vertex_colors is None:
+        mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set([rgb])
 
 
 def _points(stage, path: str, cloud: Any) -> None:
