@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from validators import assert_valid_glb
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "workshop.yaml"
@@ -61,6 +62,7 @@ def test_example_runs_end_to_end_and_writes_the_twin(runs):
         "twin.usdc", "twin.glb", "twin.obj", "twin.mtl", "twin_cloud.ply", "twin_poses.json", "run.mcap"
     }  # fmt: skip
     scene = trimesh.load(io.BytesIO((out / "twin.glb").read_bytes()), file_type="glb")
+    assert_valid_glb((out / "twin.glb").read_bytes(), "the example's twin.glb")  # Khronos glTF-Validator
     decimated = next(s for s in first["stages"] if s["tag"] == "decimate")["counts"]["triangles"]
     assert sum(len(g.faces) for g in scene.geometry.values()) == decimated > 10_000
     # glTF is Y-up: the floor (world z = 0) is at y = 0 and the room extends upwards in y.
