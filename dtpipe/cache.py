@@ -178,6 +178,12 @@ class Entry:
     def created(self) -> float:
         return float(self.status["created"])
 
+    def as_json(self) -> dict[str, Any]:
+        """The entry as `dtpipe cache ls --json` prints it (docs/cli-json.md)."""
+        return {"stage": self.stage, "key": self.key, "tag": self.status.get("tag"), "bytes": self.size,
+                "created": self.created, "last_used": self.last_used, "seconds": self.status.get("seconds"),
+                "counts": self.status.get("counts", {}), "content": self.status.get("content")}  # fmt: skip
+
     @property
     def last_used(self) -> float:
         try:

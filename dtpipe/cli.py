@@ -43,6 +43,13 @@ def _fail(message: str, code: int) -> typer.Exit:
     return typer.Exit(code)
 
 
+def _json(doc: Any) -> None:
+    """Print `doc` as JSON on stdout, for scripts: nothing else goes there."""
+    import json
+
+    typer.echo(json.dumps(doc, indent=1))
+
+
 def guarded(fn):
     """Turn dtpipe errors into one line on stderr and an exit code; --debug shows the traceback."""
 
@@ -125,6 +132,9 @@ SetOpt = Annotated[
     typer.Option(
         "--set", "-s", help="Override a parameter: TAG.PARAM=VALUE (repeatable).", show_default=False
     ),
+]
+JsonOpt = Annotated[
+    bool, typer.Option("--json", help="Print JSON for scripts instead of tables (schemas: docs/cli-json.md).")
 ]
 CacheOpt = Annotated[
     Path | None,
@@ -260,6 +270,7 @@ def stages(
         bool,
         typer.Option("--markdown", help="Print the pipeline-file reference (docs/pipeline-reference.md)."),
     ] = False,
+    as_json: JsonOpt = False,
 ) -> None:
     """Every stage with every parameter: type, default, bounds and help."""
     from dtpipe import reference, registry
@@ -275,14 +286,18 @@ def stages(
         raise ConfigError(
             f"unknown stage type '{name}'{did_you_mean(name, registry.names())}; stage types are: {', '.join(registry.names())}"
         )
+    types = [name] if name else registry.names()
+    if as_json:
+        _json({"stages": [reference.stage_json(registry.get(t)) for t in types]})
+        return
     con = _console()
-    for t in [name] if name else registry.names():
+    for t in types:
         con.print(stage_table(registry.get(t), full=name is not None))
 
 
 @cache_app.command("ls")
 @guarded
-def cache_ls(cache: CacheOpt = None) -> None:
+def cache_ls(cache: CacheOpt = None, as_json: JsonOpt = False) -> None:
     """List cache entries: stage, key, size, created and last use."""
     import time
 
@@ -292,6 +307,15 @@ def cache_ls(cache: CacheOpt = None) -> None:
 
     store = _open_cache(cache)
     entries = sorted(store.entries(), key=lambda e: e.last_used, reverse=True)
+    if as_json:
+        _json(
+            {
+                "root": str(store.root),
+                "bytes": sum(e.size for e in entries),
+                "entries": [e.as_json() for e in entries],
+            }
+        )
+        return
     t = Table(
         title=f"{store.root}: {len(entries)} entries, {human_size(sum(e.size for e in entries))}",
         title_justify="left",
@@ -378,6 +402,7 @@ def cache_verify(cache: CacheOpt = None) -> None:
 @guarded
 def inspect(
     record: Annotated[Path, typer.Argument(help="An MCAP record, e.g. out/run.mcap.", show_default=False)],
+    as_json: JsonOpt = False,
 ) -> None:
     """Topics, message counts, schemas and stage timings of a run record (a cached stage shows the
     time it took when it ran)."""
@@ -388,6 +413,9 @@ def inspect(
     from dtpipe.record import read_info
 
     info = read_info(record)
+    if as_json:
+        _json(info.as_json())
+        return
     con = _console()
     meta = info.metadata.get("dtpipe", {})
     if meta:

@@ -218,8 +218,8 @@ def stage_table(stage: Any, *, full: bool = False) -> Table:
     t.add_column("default", no_wrap=True)
     t.add_column("description", ratio=3)
     for p in stage.parameters():
-        t.add_row(p.name, Text(p.type + (f" ({p.bounds})" if p.bounds else "")), Text(default_text(p.default)),
-                  Text(p.doc))  # fmt: skip
+        t.add_row(p.name, Text(p.type + (f" ({p.bounds})" if p.bounds else "")),
+                  Text("required" if p.required else default_text(p.default)), Text(p.doc))  # fmt: skip
     return t
 
 

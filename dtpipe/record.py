@@ -472,6 +472,42 @@ class RecordInfo:
     def stages(self) -> list[tuple[str, dict[str, str]]]:
         return [(k.removeprefix("stage/"), v) for k, v in self.metadata.items() if k.startswith("stage/")]
 
+    def as_json(self) -> dict[str, Any]:
+        """The record as `dtpipe inspect --json` prints it (docs/cli-json.md)."""
+        return {
+            "path": str(self.path),
+            "start_ns": self.start_ns,
+            "end_ns": self.end_ns,
+            "topics": [{"topic": t.topic, "schema": t.schema, "messages": t.messages} for t in self.topics],
+            "run": _typed(self.metadata.get("dtpipe", {})),
+            "stages": [{"tag": tag, **_typed(m)} for tag, m in self.stages],
+            "summary": _typed(self.metadata["summary"]) if "summary" in self.metadata else None,
+        }
+
+
+def _typed(meta: dict[str, str]) -> dict[str, Any]:
+    """MCAP metadata (text only) with its numbers, flags and JSON as values again."""
+    out: dict[str, Any] = {}
+    for k, v in meta.items():
+        if v in ("true", "false"):
+            out[k] = v == "true"
+        elif v[:1] in "[{":
+            try:
+                out[k] = json.loads(v)
+            except ValueError:
+                out[k] = v
+        elif k in _COUNTS or k.endswith("seconds"):  # only these: a run id may be all digits
+            try:
+                out[k] = int(v) if k in _COUNTS else float(v)
+            except ValueError:
+                out[k] = v
+        else:
+            out[k] = v
+    return out
+
+
+_COUNTS = {"recorded_points", "total_points", "max_points"}
+
 
 def read_info(path: Path | str) -> RecordInfo:
     """Topics, message counts, schema names and metadata of an MCAP file."""

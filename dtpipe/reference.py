@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from dtpipe import registry
+from dtpipe.artifacts import type_name
 from dtpipe.config import PipelineFile, RecordOptions
 from dtpipe.stage import _param
 
@@ -81,3 +82,36 @@ def markdown() -> str:
             out += ["", st.details]
         out += ["", *_params_table(st.parameters()), ""]
     return "\n".join(out)
+
+
+def stage_json(stage: Any) -> dict[str, Any]:
+    """A stage as `dtpipe stages --json` prints it (docs/cli-json.md)."""
+    return {
+        "type": stage.type,
+        "version": stage.version,
+        "doc": stage.doc,
+        "details": stage.details,
+        "takes": [{"name": t.name, "type": type_name(t.type), "optional": t.optional} for t in stage.takes],
+        "gives": type_name(stage.gives),
+        "parameters": [
+            {
+                "name": q.name,
+                "type": q.type,
+                "default": None if q.required else _jsonable(q.default),
+                "bounds": q.bounds or None,
+                "required": q.required,
+                "doc": q.doc,
+            }
+            for q in stage.parameters()
+        ],  # fmt: skip
+    }
+
+
+def _jsonable(v: Any) -> Any:
+    import json
+
+    try:
+        json.dumps(v)
+        return v
+    except TypeError:
+        return str(v)

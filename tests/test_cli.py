@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -99,3 +100,35 @@ def test_input_flag_replaces_the_file_inputs(toy_pipeline):
     assert r.returncode == 0, r.stderr
     bad = dtpipe("run", str(p), "--input", "nothing/*.pcd", cwd=p.parent)
     assert bad.returncode == 2 and "--input: inputs[0]: 'nothing/*.pcd' matches no file" in bad.stderr
+
+
+def test_json_for_scripts_follows_docs_cli_json(toy_pipeline, tmp_path):
+    stages = json.loads(dtpipe("stages", "--json").stdout)["stages"]
+    denoise = next(st for st in stages if st["type"] == "denoise")
+    assert set(denoise) == {"type", "version", "doc", "details", "takes", "gives", "parameters"}
+    radius = next(q for q in denoise["parameters"] if q["name"] == "radius")
+    assert radius == {**radius, "type": "float", "default": 0.05, "bounds": "> 0", "required": False}
+    assert denoise["takes"] == [{"name": "cloud", "type": "PointCloud", "optional": False}]
+    assert [st["type"] for st in json.loads(dtpipe("stages", "mesh", "--json").stdout)["stages"]] == ["mesh"]
+    p = toy_pipeline(TOY_CHAIN)
+    assert dtpipe("run", str(p)).returncode == 0
+    ls = json.loads(dtpipe("cache", "ls", "--json").stdout)
+    assert len(ls["entries"]) == 5 and ls["bytes"] == sum(e["bytes"] for e in ls["entries"])
+    assert {e["tag"] for e in ls["entries"]} == {
+        "toy_source",
+        "toy_merge",
+        "toy_shift",
+        "toy_sample",
+        "toy_slow",
+    }
+    assert all(len(e["key"]) == 64 and len(e["content"]) == 32 for e in ls["entries"])
+    info = json.loads(dtpipe("inspect", str(p.parent / "out" / "run.mcap"), "--json").stdout)
+    assert info["summary"]["status"] == "ok" and info["summary"]["ran"] == ls_tags(info)
+    first = info["stages"][0]
+    assert first["tag"] == "toy_source" and first["status"] == "run" and isinstance(first["counts"], dict)
+    assert isinstance(first["compute_seconds"], float) and isinstance(info["run"]["keys"], dict)
+    assert all({"topic", "schema", "messages"} == set(t) for t in info["topics"])
+
+
+def ls_tags(info: dict) -> list[str]:
+    return [st["tag"] for st in info["stages"] if st["status"] == "run"]
