@@ -23,7 +23,7 @@ app = typer.Typer(
     rich_markup_mode="rich",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
-    add_completion=False,
+    add_completion=True,  # --install-completion, --show-completion (bash, zsh, fish, PowerShell)
     context_settings={"help_option_names": ["-h", "--help"]},
 )
 cache_app = typer.Typer(help="Inspect and trim the artefact cache.", no_args_is_help=True)
@@ -464,7 +464,7 @@ def main() -> None:
     if "--debug" in sys.argv[1:]:
         _state["debug"] = True
         sys.argv = [a for a in sys.argv if a != "--debug"]
-    app()
+    app(prog_name="dtpipe")  # also under `python -m dtpipe`: help, errors and completion say dtpipe
 
 
 if __name__ == "__main__":

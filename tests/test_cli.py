@@ -35,6 +35,13 @@ def test_help_lists_the_commands():
         assert cmd in r.stdout
 
 
+def test_shell_completion_completes_commands():
+    script = dtpipe("--show-completion", "bash")
+    assert script.returncode == 0 and "_dtpipe_completion" in script.stdout
+    env = {"_DTPIPE_COMPLETE": "complete_bash", "COMP_WORDS": "dtpipe cac", "COMP_CWORD": "1"}
+    assert dtpipe(env=env).stdout.split() == ["cache"]
+
+
 def test_version_checks_the_native_parts():
     r = dtpipe("--version")
     assert r.returncode == 0, r.stdout + r.stderr
