@@ -36,10 +36,17 @@ def test_help_lists_the_commands():
 
 
 def test_shell_completion_completes_commands():
-    script = dtpipe("--show-completion", "bash")
-    assert script.returncode == 0 and "_dtpipe_completion" in script.stdout
-    env = {"_DTPIPE_COMPLETE": "complete_bash", "COMP_WORDS": "dtpipe cac", "COMP_CWORD": "1"}
+    # what the script `dtpipe --install-completion` installs asks (the shell itself is detected
+    # there, so a test without an interactive shell asks the same way)
+    env = {
+        "_DTPIPE_COMPLETE": "complete_bash",
+        "COMP_WORDS": "dtpipe cac",
+        "COMP_CWORD": "1",
+        "SHELL": "/bin/sh",
+    }
     assert dtpipe(env=env).stdout.split() == ["cache"]
+    env["COMP_WORDS"], env["COMP_CWORD"] = "dtpipe cache v", "2"
+    assert dtpipe(env=env).stdout.split() == ["verify"]
 
 
 def test_version_checks_the_native_parts():
