@@ -48,10 +48,10 @@ def owner_alive(name: str) -> bool | None:
     return True
 
 
-def orphans(folder: Path, pattern: str = ".*.dtpipe-*") -> Iterator[Path]:
-    """Temporaries in `folder` whose owner on this host has died."""
+def orphans(folder: Path) -> Iterator[Path]:
+    """Temporaries in `folder` and below whose owner on this host has died."""
     with contextlib.suppress(OSError):
-        for p in folder.glob(pattern):
+        for p in folder.rglob(".*.dtpipe-*"):
             if owner_alive(p.name) is False:
                 yield p
 

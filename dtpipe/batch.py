@@ -33,7 +33,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
-from dtpipe.errors import ConfigError, MissingDependency
+from dtpipe.errors import ConfigError, MissingDependency, shown
 
 if TYPE_CHECKING:
     from dtpipe.config import Pipeline
@@ -95,18 +95,18 @@ def run_job(job: Job) -> Outcome:
     if not job.inputs:  # never fall back to the pipeline file's own inputs
         return Outcome(job.name, "failed", 1, error=f"{job.name}: no scan files in this folder; check --pattern",
                        exit_code=2)  # fmt: skip
+    def failed(error: str, code: int) -> Outcome:
+        return Outcome(job.name, "failed", 1, time.perf_counter() - t0, error=error, exit_code=code,
+                       summary=str(summary) if summary.is_file() else None)  # fmt: skip
+
     try:
         result = engine.run(load(job), Cache(job.cache), command=job.command)
     except DtpipeError as e:  # a failed stage as "tag: cause" (a rerun of the batch resumes it)
-        error = f"{e.tag}: {e.reason}" if isinstance(e, StageFailed) else str(e)
-        return Outcome(job.name, "failed", 1, time.perf_counter() - t0, error=error, exit_code=e.exit_code,
-                       summary=str(summary) if summary.is_file() else None)  # fmt: skip
+        return failed(f"{e.tag}: {e.reason}" if isinstance(e, StageFailed) else str(e), e.exit_code)
     except OSError as e:  # an unreadable scan, a full disk: the file and what to do
-        return Outcome(job.name, "failed", 1, time.perf_counter() - t0, error=str(FileSystemError(e)), exit_code=2,
-                       summary=str(summary) if summary.is_file() else None)  # fmt: skip
+        return failed(str(FileSystemError(e)), FileSystemError.exit_code)
     except Exception as e:  # a bug or a crash inside a stage's library: still one folder's failure
-        return Outcome(job.name, "failed", 1, time.perf_counter() - t0, error=f"{type(e).__name__}: {e}",
-                       exit_code=1, summary=str(summary) if summary.is_file() else None)  # fmt: skip
+        return failed(f"{type(e).__name__}: {e}", 1)
     ran = sum(st["status"] == "run" for st in result.summary["stages"])
     return Outcome(job.name, "ok", 1, time.perf_counter() - t0, stages_run=ran, summary=str(summary))
 
@@ -200,8 +200,6 @@ def jobs(root: Path, pipeline: Path, output: Path, cache: Path, *, pattern: str 
     if not found:
         what = f"no folder matches --pattern {pattern!r}" if pattern else "no folder holds scan files"
         raise ConfigError(f"{what}; check ROOT and --pattern", file=root)
-    from dtpipe.errors import shown
-
     out = []
     for d in found:
         # As text for batch.json, the table and OUTPUT/<name>; the scans keep their own bytes, and a

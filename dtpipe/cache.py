@@ -439,8 +439,9 @@ class Cache:
         """Re-hash every file of `entry` and load its index; None if all is well, else what is wrong."""
         try:
             for name in entry.status["files"]:
-                self._read(entry, name, keep=False)
-            index = json.loads((entry.path / "artifact.json").read_text())
+                if name != "artifact.json":
+                    self._read(entry, name, keep=False)
+            index = json.loads(self._read(entry, "artifact.json"))  # type: ignore[arg-type]
             if index["kind"] not in KINDS:
                 return f"artifact.json: unknown kind {index['kind']!r}"
             for spec in index["blobs"].values():

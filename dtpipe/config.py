@@ -21,6 +21,7 @@ import difflib
 import glob
 import os
 import re
+import sys
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -232,8 +233,6 @@ def _expanded_size(node: yaml.Node, file: str) -> int:
                               line=n.start_mark.line + 1)  # fmt: skip
         sizes[id(n)] = total
         return total
-
-    import sys
 
     limit = sys.getrecursionlimit()
     sys.setrecursionlimit(max(limit, 10_000))

@@ -872,10 +872,9 @@ def run(pipeline: Pipeline, cache: Cache | None = None, **kwargs: Any) -> RunRes
 def cleanup_output(output: Path) -> None:
     """Remove the temporary files that dead dtpipe processes on this host left in `output` (a live
     run's, another host's and every file of the user's stay)."""
-    for folder in [output, *(d for d in output.rglob("*") if d.is_dir())] if output.is_dir() else []:
-        for f in orphans(folder):
-            with contextlib.suppress(OSError):
-                f.unlink()
+    for f in list(orphans(output)) if output.is_dir() else []:
+        with contextlib.suppress(OSError):
+            f.unlink()
 
 
 __all__ = ["Plan", "Step", "Observer", "StageResult", "RunResult", "plan", "execute", "run"]

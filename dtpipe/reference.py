@@ -6,6 +6,7 @@ module turns those fields into the reference, and `dtpipe stages` shows the same
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 from dtpipe import registry
@@ -108,8 +109,6 @@ def stage_json(stage: Any) -> dict[str, Any]:
 
 
 def _jsonable(v: Any) -> Any:
-    import json
-
     try:
         json.dumps(v)
         return v

@@ -795,15 +795,6 @@ def _(tmp):
 # -- disks: read-only, full, not ours
 
 
-def _mount(tmp: Path, name: str, *options: str) -> Path:
-    where = tmp / name
-    where.mkdir()
-    r = subprocess.run(["mount", *options, str(where)], capture_output=True)
-    if r.returncode:
-        pytest.skip(f"cannot mount here: {r.stderr.decode().strip()}")
-    return where
-
-
 @pytest.fixture
 def mounts():
     made: list[Path] = []
@@ -812,10 +803,9 @@ def mounts():
         subprocess.run(["umount", "-l", str(m)], capture_output=True)
 
 
-def _readonly(tmp: Path, name: str, mounts: list) -> Path:
-    where = tmp / name
-    where.mkdir(exist_ok=True)
-    (where / "x").mkdir(exist_ok=True)
+def _readonly(where: Path, mounts: list) -> Path:
+    """`where` (made if missing) bind-mounted read-only onto itself."""
+    where.mkdir(parents=True, exist_ok=True)
     for opts in (["--bind", str(where), str(where)], ["-o", "remount,bind,ro", str(where)]):
         r = subprocess.run(["mount", *opts], capture_output=True)
         if r.returncode:
@@ -837,35 +827,27 @@ def _tmpfs(tmp: Path, name: str, size: str, mounts: list) -> Path:
     return where
 
 
-DISK_CASES: list[str] = []
+DISKS = ["output-read-only", "cache-read-only", "output-disk-full", "cache-disk-full", "cache-partly-read-only",
+         "output-permission-denied", "cache-permission-denied"]  # fmt: skip
 
 
-@pytest.mark.parametrize(
-    "which",
-    [
-        "output-read-only",
-        "cache-read-only",
-        "output-disk-full",
-        "cache-disk-full",
-        "cache-partly-read-only",
-        "output-permission-denied",
-        "cache-permission-denied",
-    ],  # fmt: skip
-)
+@pytest.mark.parametrize("which", DISKS)
 def test_disks(tmp_path, mounts, which):
     p = project(tmp_path, n=60_000)
     if which == "output-read-only":
-        ro = _readonly(tmp_path, "ro", mounts)
+        (tmp_path / "ro" / "x").mkdir(parents=True)
+        _readonly(tmp_path / "ro", mounts)
         assert_one_line(
             p.dtpipe("run", "p.yaml", "--output", "ro/x/out"), 2, "ro/x/out", "Read-only", "--output"
         )
     elif which == "cache-read-only":
-        ro = _readonly(tmp_path, "ro", mounts)
+        (tmp_path / "ro" / "x").mkdir(parents=True)
+        ro = _readonly(tmp_path / "ro", mounts)
         assert_one_line(
             p.dtpipe("run", "p.yaml", "--cache", str(ro / "x")), 2, "ro/x", "Read-only", "--cache"
         )
     elif which == "output-disk-full":
-        full = _tmpfs(tmp_path, "full", "600k", mounts)
+        _tmpfs(tmp_path, "full", "600k", mounts)
         line = assert_one_line(p.dtpipe("run", "p.yaml", "--output", "full/out"), 2, "full/out", "No space")
         assert "free space" in line
         # what finished is in the cache: a run with room takes it from there
@@ -879,15 +861,7 @@ def test_disks(tmp_path, mounts, which):
         assert summary(p)["status"] == "failed"
     elif which == "cache-partly-read-only":
         p.dtpipe("run", "p.yaml", "--set", "downsample.ratio=0.4")
-        mounts_dir = p.cache / "entries" / "downsample"
-        for opts in (
-            ["--bind", str(mounts_dir), str(mounts_dir)],
-            ["-o", "remount,bind,ro", str(mounts_dir)],
-        ):
-            if subprocess.run(["mount", *opts], capture_output=True).returncode:
-                pytest.skip("cannot mount here")
-            if opts[0] == "--bind":
-                mounts.append(mounts_dir)
+        _readonly(p.cache / "entries" / "downsample", mounts)  # another user's part of a shared cache
         assert_one_line(p.dtpipe("run", "p.yaml"), 2, "entries/downsample", "Read-only")
     else:
         if not (CAPSH or not ROOT):
@@ -926,8 +900,11 @@ stages:
 """
 
 
+KILLS = ["in-the-slow-stage", "right-after-it", "while-the-record-closes"]
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("when", ["in-the-slow-stage", "right-after-it", "while-the-record-closes"])
+@pytest.mark.parametrize("when", KILLS)
 def test_kill_9_then_a_run_finishes_with_the_same_result(tmp_path, toy, when):
     (tmp_path / "scans").mkdir()
     (tmp_path / "scans" / "a.txt").write_text("\n".join(f"{i} {i * 2} {i * 3}" for i in range(200)))
@@ -1058,7 +1035,8 @@ def test_case(tmp_path, c):
 
 
 def test_the_catalogue_holds_at_least_120_cases():
-    n = (
-        len(FORMAT_CASES) + len(CASES) + 7 + 3 + 1 + 1 + 1 + 1
-    )  # disks, kills, a batch killed, a crash, 2 folders
+    alone = [test_kill_9_of_a_batch_then_a_rerun_finishes_it, test_a_native_crash_costs_its_folder_only,
+             test_batch_goes_on_past_a_folder_with_a_name_that_is_not_utf8,
+             test_batch_goes_on_past_a_folder_with_an_unreadable_scan]  # fmt: skip
+    n = len(FORMAT_CASES) + len(CASES) + len(DISKS) + len(KILLS) + len(alone)
     assert n >= 120, n

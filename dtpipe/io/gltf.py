@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from dtpipe import __version__
 from dtpipe import meshes as _meshes
 
 # (x, y, z) Z-up -> (x, z, -y) Y-up: a rotation of -90 degrees about x.
@@ -64,9 +65,7 @@ class _Buffer:
         return data + b"\0" * ((-len(data)) % 4)
 
 
-def glb_bytes(
-    meshes: Sequence[Any], extras: Mapping[str, Any] | None = None, generator: str = "dtpipe"
-) -> bytes:
+def glb_bytes(meshes: Sequence[Any], extras: Mapping[str, Any] | None = None) -> bytes:
     """A GLB holding `meshes` (dtpipe.artifacts.Mesh), one named node each, each with its material
     and its meta as node extras; `extras` go into the scene's extras."""
     buf = _Buffer()
@@ -106,7 +105,7 @@ def glb_bytes(
                                                           "material": len(materials) - 1, "mode": 4}]})  # fmt: skip
     binary = buf.bytes()
     doc: dict[str, Any] = {
-        "asset": {"version": "2.0", "generator": generator},
+        "asset": {"version": "2.0", "generator": f"dtpipe {__version__}"},
         "scene": 0,
         "scenes": [{"nodes": list(range(len(nodes)))}],
         "nodes": nodes,
