@@ -17,12 +17,14 @@ say() { printf '\033[1m[setup]\033[0m %s\n' "$*"; }
 
 if [ "$(id -u)" = 0 ]; then SUDO=""; elif command -v sudo >/dev/null; then SUDO="sudo"; else SUDO="false"; fi
 export DEBIAN_FRONTEND=noninteractive
+# apt waits for a lock another apt holds (an unattended upgrade, a second set-up) instead of failing.
+apt_install() { $SUDO apt-get -o DPkg::Lock::Timeout=600 install -y -q "$@" >/dev/null 2>&1 || { $SUDO apt-get -o DPkg::Lock::Timeout=600 update -q >/dev/null && $SUDO apt-get -o DPkg::Lock::Timeout=600 install -y -q "$@" >/dev/null; }; }
 
 # open3d links against libusb-1.0 at import time.
 if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
     say "installing the system library libusb-1.0-0 (needed by open3d)"
     [ "$SUDO" = false ] && { echo "libusb-1.0-0 is missing and there is no sudo: ask an admin to run 'apt-get install libusb-1.0-0'" >&2; exit 1; }
-    $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || { $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null; }
+    apt_install libusb-1.0-0
 fi
 
 "$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "dtpipe needs Python >= 3.11; set PYTHON=..." >&2; exit 1; }
@@ -32,7 +34,7 @@ if [ ! -x "$VENV/bin/python" ]; then
         rm -rf "$VENV"
         v=$("$PYTHON" -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]}")')
         say "installing python$v-venv"
-        $SUDO apt-get install -y -q "python$v-venv" >/dev/null || { $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q "python$v-venv" >/dev/null; }
+        apt_install "python$v-venv"
         "$PYTHON" -m venv "$VENV"
     fi
 fi
@@ -59,7 +61,7 @@ fi
 GLTF_VALIDATOR=gltf-validator@2.0.0-dev.3.10
 if ! command -v npm >/dev/null && [ "$SUDO" != false ]; then
     say "installing Node.js and npm (for the glTF validator the tests run)"
-    $SUDO apt-get install -y -q nodejs npm >/dev/null 2>&1 || { $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q nodejs npm >/dev/null 2>&1; } || true
+    apt_install nodejs npm || true
 fi
 if command -v npm >/dev/null; then
     say "installing $GLTF_VALIDATOR into $VENV/node"

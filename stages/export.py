@@ -28,7 +28,7 @@ from dtpipe.artifacts import Collection, Files, Mesh, PointCloud
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, provenance
 
-VERSION = 5
+VERSION = 6
 TAKES = (
     In(Collection[Mesh], "meshes", optional=True, doc="the models, one per object"),
     In(PointCloud, "cloud", optional=True, doc="the cleaned scan, written beside the models"),

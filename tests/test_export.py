@@ -193,7 +193,9 @@ def test_usd_binds_each_mesh_a_preview_surface_in_the_glb_colour(tmp_path):
     glb = gltf_json(glb_bytes(meshes))
     factor = {n["name"]: glb["materials"][glb["meshes"][n["mesh"]]["primitives"][0]["material"]]
               ["pbrMetallicRoughness"]["baseColorFactor"][:3] for n in glb["nodes"]}  # fmt: skip
-    by_name = {p.GetParent().GetCustomData()["dtpipe"]["name"]: p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)}
+    by_name = {
+        p.GetParent().GetCustomData()["dtpipe"]["name"]: p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)
+    }
     seen = set()
     for m in meshes:
         material, _ = UsdShade.MaterialBindingAPI(by_name[m.name]).ComputeBoundMaterial()
@@ -205,6 +207,47 @@ def test_usd_binds_each_mesh_a_preview_surface_in_the_glb_colour(tmp_path):
         assert tuple(factor[m.name]) == ((1.0, 1.0, 1.0) if m.vertex_colors is not None else rgb)
         seen.add(rgb)
     assert len(seen) == len(meshes)  # two objects and a floor: three colours
+
+
+def test_usd_scanners_and_registration_are_typed_attributes_in_world_frame(tmp_path):
+    from pxr import Sdf
+
+    meshes, cloud = scene()
+    stations = np.stack([rz(90, [1.0, 2.0, 1.5]), rz(-45, [-3.0, 0.5, 1.6])])
+    report = {
+        "method": "tls",
+        "requested": "auto",
+        "poses": {"s1": stations[0].tolist(), "s2": stations[1].tolist()},
+        "pairs": [{"a": "s1", "b": "s2", "fitness": 0.8, "rmse": 0.02, "used": True}],
+        "refinement": [],
+        "dropped": ["s3"],
+    }
+    cloud = cloud.replace(
+        pose=rz(10, [0.5, 0, 0]), sensors=stations, sensor_names=("s1", "s2"), meta={"registration": report}
+    )
+    files = call("export", meshes, cloud, formats=["usda"])
+    with usd.opened(files.files["twin.usda"], "usda") as stage:
+        assert usd.validate(stage) == []
+        scan = stage.GetPrimAtPath("/World/Scan")
+        attr = scan.GetAttribute
+        assert "registration" not in scan.GetCustomData()["dtpipe"]  # typed, not a JSON string
+        assert attr("dtpipe:scanners:poses").GetTypeName() == Sdf.ValueTypeNames.Matrix4dArray
+        assert attr("dtpipe:scanners:positions").GetTypeName() == Sdf.ValueTypeNames.Point3dArray
+        assert list(attr("dtpipe:scanners:names").Get()) == ["s1", "s2"]
+        poses = np.array([np.array(m).T for m in attr("dtpipe:scanners:poses").Get()])
+        want = np.stack([cloud.pose @ S for S in stations])  # /World's frame: the cloud's pose applied
+        np.testing.assert_allclose(poses, want, atol=1e-12)
+        np.testing.assert_allclose(
+            np.array(attr("dtpipe:scanners:positions").Get()), want[:, :3, 3], atol=1e-12
+        )
+        assert attr("dtpipe:registration:method").Get() == "tls"
+        assert list(attr("dtpipe:registration:dropped").Get()) == ["s3"]
+        assert list(attr("dtpipe:registration:poses:names").Get()) == ["s1", "s2"]
+        reg = np.array([np.array(m).T for m in attr("dtpipe:registration:poses:poses").Get()])
+        np.testing.assert_allclose(reg, want, atol=1e-12)  # registered scan -> /World
+        assert list(attr("dtpipe:registration:pairs:fitness").Get()) == [0.8]
+        assert list(attr("dtpipe:registration:pairs:used").Get()) == [True]
+        assert list(attr("dtpipe:registration:pairs:b").Get()) == ["s2"]
 
 
 def test_usd_validation_does_catch_a_broken_stage():

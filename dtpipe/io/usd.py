@@ -10,7 +10,8 @@ The stage is Z-up with `metersPerUnit = 1` and `defaultPrim = /World`:
           Look          Material: a UsdPreviewSurface in the mesh's colour (as in the GLB)
       Structure         Xform, kind group: the floors and walls (meta kind "structure")
         <name>          as above
-      Scan              Xform, kind component, the cloud's pose
+      Scan              Xform, kind component, the cloud's pose; the scanners and the registration
+                        report as typed attributes (below)
         Points          Points: widths and displayColor (from colours, else intensity)
 
 Structure meshes are `component` models, not `subcomponent`: a subcomponent marks an important prim
@@ -22,6 +23,15 @@ Prim names are USD identifiers (ASCII letters, digits, `_`, not starting with a 
 a changed name keeps the original as the prim's `displayName` and in `customData.dtpipe.name`.
 A mesh's `meta` (class, bbox, source scan, ...) goes into the prim's `customData` under one `dtpipe`
 dictionary with plain keys (a `:` in a `SetCustomDataByKey` key path would nest dictionaries).
+On /World/Scan, typed `dtpipe:` attributes say where each scanner stood and how registration went,
+all in /World's frame (USD's row-vector matrices, the transpose of dtpipe's 4 x 4):
+
+    dtpipe:scanners:names, :poses, :positions          string[], matrix4d[], point3d[]
+    dtpipe:registration:method, :requested, :dropped   string, string, string[]
+    dtpipe:registration:poses:names, :poses            string[], matrix4d[] (each scan -> /World)
+    dtpipe:registration:pairs:<column>                 one array per column (a, b: string[];
+    dtpipe:registration:refinement:<column>            fitness, rmse: double[]; used: bool[])
+
 Provenance (run id, the run's configHash as in summary.json, the export's cacheKey, the scans) and
 the origin go into the root layer's `customLayerData.dtpipe`. Colours are taken as sRGB and written
 linear, as `displayColor` is.
@@ -148,8 +158,9 @@ def build_stage(
             _look(stage, f"{xf.GetPath()}/Look", f"{xf.GetPath()}/Geom", m)
 
     if cloud is not None:
-        _model(stage, "/World/Scan", cloud, origin, named=False)
+        scan = _model(stage, "/World/Scan", cloud, origin, named=False)
         _points(stage, "/World/Scan/Points", cloud)
+        _scanners(scan.GetPrim(), cloud, origin)
 
     applied = bool(restore_origin and np.any(origin != 0))
     info: dict[str, Any] = {"units": "m", "origin": Gf.Vec3d(*origin.tolist()), "originApplied": applied}
@@ -185,11 +196,73 @@ def _model(stage, path: str, item: Any, origin: np.ndarray, named: bool = True):
     pose[:3, 3] += np.asarray(item.origin, np.float64) - origin  # items on another origin stay in place
     # USD multiplies row vectors: its matrix is the transpose of dtpipe's column-vector pose.
     xf.AddTransformOp(UsdGeom.XformOp.PrecisionDouble).Set(Gf.Matrix4d(pose.T.tolist()))
-    data = {**{k: _value(v) for k, v in dict(item.meta).items() if v is not None}, "name": item.name}
+    meta = {k: v for k, v in dict(item.meta).items() if v is not None and k not in _TYPED}
+    data = {**{k: _value(v) for k, v in meta.items()}, "name": item.name}
     prim.SetCustomDataByKey("dtpipe", data)
     if named and prim.GetName() != item.name:
         prim.SetDisplayName(item.name)
     return xf
+
+
+_TYPED = ("registration",)  # meta written as typed attributes (_scanners), not as customData
+
+
+def _scanners(prim, cloud: Any, origin: np.ndarray) -> None:
+    """The scanners' poses and the registration report as typed attributes on `prim` (/World/Scan),
+    in /World's frame: the cloud's pose applied, its origin's offset from `origin` added."""
+    from pxr import Gf, Sdf, Vt
+
+    shift = np.asarray(cloud.origin, np.float64) - origin
+
+    def world(T: Any) -> np.ndarray:
+        W = np.asarray(T, np.float64).copy()
+        W[:3, 3] += shift
+        return W
+
+    def matrices(Ts: Sequence[np.ndarray]):
+        return Vt.Matrix4dArray([Gf.Matrix4d(T.T.tolist()) for T in Ts])  # USD: row vectors
+
+    def put(name: str, kind, value) -> None:
+        prim.CreateAttribute(f"dtpipe:{name}", kind, custom=True, variability=Sdf.VariabilityUniform).Set(
+            value
+        )
+
+    T = Sdf.ValueTypeNames
+    if len(cloud.sensors):
+        poses = [world(cloud.pose @ S) for S in cloud.sensors]
+        put("scanners:names", T.StringArray, Vt.StringArray(list(cloud.sensor_names)))
+        put("scanners:poses", T.Matrix4dArray, matrices(poses))
+        put(
+            "scanners:positions", T.Point3dArray, Vt.Vec3dArray([Gf.Vec3d(*P[:3, 3].tolist()) for P in poses])
+        )
+    report = cloud.meta.get("registration")
+    if not isinstance(report, dict):
+        return
+    for key in ("method", "requested"):
+        if isinstance(report.get(key), str):
+            put(f"registration:{key}", T.String, report[key])
+    put("registration:dropped", T.StringArray, Vt.StringArray([str(x) for x in report.get("dropped") or []]))
+    scans = report.get("poses") or {}
+    put("registration:poses:names", T.StringArray, Vt.StringArray(list(scans)))
+    put(
+        "registration:poses:poses",
+        T.Matrix4dArray,
+        matrices([world(cloud.pose @ np.asarray(P)) for P in scans.values()]),
+    )
+    for table in ("pairs", "refinement"):
+        rows = [r for r in report.get(table) or [] if isinstance(r, dict)]
+        for column in dict.fromkeys(k for r in rows for k in r):
+            values = [r.get(column) for r in rows]
+            if all(isinstance(v, bool) for v in values):
+                put(f"registration:{table}:{column}", T.BoolArray, Vt.BoolArray(values))
+            elif all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
+                put(
+                    f"registration:{table}:{column}",
+                    T.DoubleArray,
+                    Vt.DoubleArray([float(v) for v in values]),
+                )
+            else:
+                put(f"registration:{table}:{column}", T.StringArray, Vt.StringArray([str(v) for v in values]))
 
 
 def _mesh(stage, path: str, m: Any) -> None:
