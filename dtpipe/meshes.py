@@ -92,15 +92,31 @@ def problems(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None
     if len(vertices) and not np.isfinite(vertices).all():
         out.append(f"{int((~np.isfinite(vertices)).any(axis=1).sum())} vertices not finite")
     if len(faces):
-        if (deg := int(_degenerate(vertices, faces).sum())):
+        if deg := int(_degenerate(vertices, faces).sum()):
             out.append(f"{deg} degenerate faces")
-        if (dup := int(_duplicates(faces).sum())):
+        if dup := int(_duplicates(faces).sum()):
             out.append(f"{dup} duplicate faces")
     if normals is not None and len(normals):
         off = np.abs(np.linalg.norm(normals.astype(np.float64), axis=1) - 1.0) > UNIT
         if off.any():
             out.append(f"{int(off.sum())} normals not of unit length")
     return out
+
+
+def scan_colors(
+    colors: np.ndarray | None, intensity: np.ndarray | None, limits: Any = None
+) -> np.ndarray | None:
+    """What a scan looks like at each point, (n, 3) uint8 sRGB: its colour, else its intensity as grey
+    (`limits` (lo, hi) map to black and white, by default the 1st and 99th percentiles); None when
+    the scan has neither."""
+    if colors is not None:
+        return np.asarray(colors, np.uint8)
+    if intensity is None or not len(intensity):
+        return None
+    i = np.nan_to_num(np.asarray(intensity, np.float64))
+    lo, hi = (float(x) for x in limits) if limits is not None else np.percentile(i, [1, 99])
+    grey = np.clip((i - lo) / (hi - lo if hi > lo else 1.0), 0.0, 1.0)
+    return np.repeat(np.rint(255 * grey).astype(np.uint8)[:, None], 3, axis=1)
 
 
 ROLE_COLORS = {  # linear RGB: what a plant engineer expects of each surface

@@ -47,3 +47,14 @@ def cloud(points: np.ndarray, normals: np.ndarray | None = None) -> Any:
     if normals is not None:
         pc.normals = o.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
     return pc
+
+
+def nearest(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """points : (n, 3), n >= 1; queries : (q, 3) -> (q,) int64, the index of each query's nearest point."""
+    o = o3d()
+    if not len(queries):
+        return np.zeros(0, np.int64)
+    nns = o.core.nns.NearestNeighborSearch(o.core.Tensor(np.ascontiguousarray(points, np.float32)))
+    nns.knn_index()
+    index, _ = nns.knn_search(o.core.Tensor(np.ascontiguousarray(queries, np.float32)), 1)
+    return index.numpy()[:, 0].astype(np.int64)

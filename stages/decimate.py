@@ -2,6 +2,7 @@
 
 Give `target_reduction` (the fraction of triangles to remove) or `target_triangles`. Scan meshes are
 open, and collapsing border edges lets their outline shrink, so `preserve_border` is on by default.
+Vertex colours follow: each kept vertex takes the colour of the nearest vertex of the input.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from dtpipe import meshes
 from dtpipe.artifacts import Mesh
 from dtpipe.stage import In, StageConfig
 
-VERSION = 2
+VERSION = 3
 TAKES = (In(Mesh, "mesh"),)
 GIVES = Mesh
 
@@ -67,4 +68,9 @@ def run(inputs: tuple[Mesh], config: Config) -> Mesh:
     else:
         log.info("%s: %d -> %d triangles", mesh.name, m, len(f))
     v, f, _ = meshes.clean(v, f)  # quadric collapse leaves slivers and back-to-back twins
-    return mesh.replace(vertices=v, faces=f, vertex_normals=meshes.vertex_normals(v, f), vertex_colors=None)
+    colors = None
+    if mesh.vertex_colors is not None and len(v):
+        from dtpipe.stages import _o3d
+
+        colors = mesh.vertex_colors[_o3d.nearest(mesh.vertices, v)]
+    return mesh.replace(vertices=v, faces=f, vertex_normals=meshes.vertex_normals(v, f), vertex_colors=colors)

@@ -28,7 +28,7 @@ from dtpipe.artifacts import Collection, Files, Mesh, PointCloud
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, provenance
 
-VERSION = 6
+VERSION = 7
 TAKES = (
     In(Collection[Mesh], "meshes", optional=True, doc="the models, one per object"),
     In(PointCloud, "cloud", optional=True, doc="the cleaned scan, written beside the models"),
@@ -52,6 +52,10 @@ class Config(StageConfig):
     usd_points: bool = Field(
         True, description="Write the cloud input into the USD files as Points under /World/Scan."
     )
+    colors: Literal["object", "scan"] = Field(
+        "object",
+        description="Mesh colours: object, one per object (floors and walls by role); scan, the scan's colour at each vertex (intensity as grey where it has none), for meshes that carry it.",
+    )
 
 
 def _world(vertices: np.ndarray, pose: np.ndarray, origin: np.ndarray | None) -> np.ndarray:
@@ -60,7 +64,8 @@ def _world(vertices: np.ndarray, pose: np.ndarray, origin: np.ndarray | None) ->
 
 
 def obj(meshes: list[Mesh], restore: bool, mtl: str) -> bytes:
-    """Wavefront OBJ: a header saying units and axes, `o` and `usemtl` per mesh, v, vn and f v//vn."""
+    """Wavefront OBJ: a header saying units and axes, `o` and `usemtl` per mesh, v (with r g b where the
+    mesh has vertex colours), vn and f v//vn. Every mesh must have normals."""
     from dtpipe import __version__
 
     lines = [
@@ -72,13 +77,17 @@ def obj(meshes: list[Mesh], restore: bool, mtl: str) -> bytes:
     for m in meshes:
         v = _world(m.vertices, m.pose, m.origin if restore else None)
         lines += [f"o {m.name}", f"usemtl {_material_name(m)}"]
-        lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in v]
-        if m.vertex_normals is not None:
-            n = m.vertex_normals.astype(np.float64) @ m.pose[:3, :3].T  # rotated with the mesh
-            lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in n]
-            lines += [f"f {a}//{a} {b}//{b} {c}//{c}" for a, b, c in (m.faces + base)]
+        if m.vertex_colors is not None:  # the common `v x y z r g b` extension (MeshLab, Blender)
+            rgb = m.vertex_colors / 255.0
+            lines += [
+                f"v {x:.6f} {y:.6f} {z:.6f} {r:.4f} {g:.4f} {b:.4f}"
+                for (x, y, z), (r, g, b) in zip(v, rgb, strict=True)
+            ]
         else:
-            lines += [f"f {a} {b} {c}" for a, b, c in (m.faces + base)]
+            lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in v]
+        n = m.vertex_normals.astype(np.float64) @ m.pose[:3, :3].T  # rotated with the mesh
+        lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in n]
+        lines += [f"f {a}//{a} {b}//{b} {c}//{c}" for a, b, c in (m.faces + base)]
         base += len(v)
     return ("\n".join(lines) + "\n").encode()
 
@@ -129,6 +138,7 @@ def poses_json(cloud: PointCloud, restore: bool) -> bytes:
 
 
 def run(inputs: tuple[Collection[Mesh] | None, PointCloud | None], config: Config) -> Files:
+    from dtpipe import meshes as looks
     from dtpipe.io.gltf import glb_bytes
     from dtpipe.io.ply import cloud_ply_bytes, mesh_ply_bytes
     from dtpipe.io.usd import FORMATS, usd_bytes
@@ -137,6 +147,10 @@ def run(inputs: tuple[Collection[Mesh] | None, PointCloud | None], config: Confi
     items = list(meshes) if meshes is not None else []
     if meshes is not None and not items:
         raise BadInput("meshes", "nothing to export", fix="check the mesh stage's output")
+    if config.colors == "object":
+        items = [m.replace(vertex_colors=None) if m.vertex_colors is not None else m for m in items]
+    items = [m if m.vertex_normals is not None else  # every format gets unit normals
+             m.replace(vertex_normals=looks.vertex_normals(m.vertices, m.faces)) for m in items]  # fmt: skip
     out: dict[str, bytes] = {}
     if items and "glb" in config.formats:
         info = {"origin": items[0].origin.tolist(), "units": "m", "up": "+Y", **provenance()}
@@ -158,9 +172,9 @@ def run(inputs: tuple[Collection[Mesh] | None, PointCloud | None], config: Confi
     if items and "ply" in config.formats:
         for m in items:
             fname = f"{config.name}.ply" if len(items) == 1 else f"{config.name}_{m.name}.ply"
-            out[fname] = mesh_ply_bytes(
-                _world(m.vertices, m.pose, m.origin if config.restore_origin else None), m.faces
-            )
+            normals = m.vertex_normals @ m.pose[:3, :3].T.astype(np.float32)
+            v = _world(m.vertices, m.pose, m.origin if config.restore_origin else None)
+            out[fname] = mesh_ply_bytes(v, m.faces, normals, m.vertex_colors)
     if cloud is not None:
         pts = _world(cloud.points, cloud.pose, cloud.origin if config.restore_origin else None)
         out[f"{config.name}_cloud.ply"] = cloud_ply_bytes(pts, cloud.intensity, cloud.colors)

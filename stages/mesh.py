@@ -15,6 +15,10 @@ cells), and join the mesh.
 A floor, wall or ceiling whose extent `segment` found (meta "extent", `fill_structure`) is meshed
 flat instead, to that extent (`_planes.plane_mesh`): its blind spots and shadows filled, its
 openings kept, meeting its neighbours along their junction.
+
+Each vertex takes the scan's look at its nearest point (`dtpipe.meshes.scan_colors`: the colour, or
+the intensity as grey on the scene's `intensity_range`) when the cloud has colour or intensity;
+export writes it where `export.colors` is "scan".
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig
 from dtpipe.stages import _o3d
 
-VERSION = 6
+VERSION = 7
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = Mesh
 
@@ -102,8 +106,16 @@ def _flat(cloud: PointCloud) -> Mesh:
     log.info("%s: flat mesh of %d triangles over %.1f m2 (%.1f m2 observed)", cloud.name, len(f), ext["filled_m2"],
              ext["observed_m2"])  # fmt: skip
     v, f, _ = meshes.clean(v, f)
-    return Mesh(vertices=v, faces=f, vertex_normals=meshes.vertex_normals(v, f), pose=cloud.pose, origin=cloud.origin,
-                name=cloud.name, meta=meta)  # fmt: skip
+    return Mesh(vertices=v, faces=f, vertex_normals=meshes.vertex_normals(v, f), vertex_colors=_looks(cloud, v),
+                pose=cloud.pose, origin=cloud.origin, name=cloud.name, meta=meta)  # fmt: skip
+
+
+def _looks(cloud: PointCloud, vertices: np.ndarray) -> np.ndarray | None:
+    """(n, 3) uint8: the scan's colour (or intensity as grey) at each vertex's nearest point, or None."""
+    rgb = meshes.scan_colors(cloud.colors, cloud.intensity, cloud.meta.get("intensity_range"))
+    if rgb is None or not len(cloud):
+        return None
+    return rgb[_o3d.nearest(cloud.points, vertices)]
 
 
 def _fill_gaps(mesh, pc, spacing: float, reach: float):
@@ -211,6 +223,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
         vertices=v,
         faces=f,
         vertex_normals=meshes.vertex_normals(v, f),
+        vertex_colors=_looks(cloud, v),
         pose=cloud.pose,
         origin=cloud.origin,
         name=cloud.name,

@@ -13,8 +13,9 @@ than `min_object_points` (dust, mixed pixels, stray returns) are dropped, unless
 size, place and reason, and listed in the collection's meta["dropped"]. Planes are searched and
 clusters built on a `voxel` grid, so both stay fast on millions of points. The output is one cloud
 per object, largest first (`object_01`, ...), each with its upright bounding box in `meta`, then one
-cloud per structure plane (`floor`, `wall_1`, ...) with its plane equation; later stages run once
-per item.
+cloud per structure plane (`floor`, `wall_1`, ...) with its plane equation, and, when the scan has
+intensity, the scene's 1st and 99th percentile (`intensity_range`, one grey scale for every mesh);
+later stages run once per item.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from dtpipe.stages import _o3d
 from dtpipe.stages._grid import voxel_index
 from dtpipe.stages._planes import convex_hull
 
-VERSION = 3
+VERSION = 4
 MAX_LISTED = 50  # dropped clusters listed in the collection's meta, largest first
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = Collection[PointCloud]
@@ -296,18 +297,20 @@ def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
     kept = sorted((c for c in clusters if keeps(c)), key=lambda c: (-len(c), c[0]))
     dropped += [_dropped(pts[c], len(c), config) for c in clusters if not keeps(c)]
     items = []
+    # the scene's intensity range, so that every object's mesh shows intensity on one grey scale
+    shared = {} if cloud.intensity is None or not len(cloud) else {
+        "intensity_range": [round(float(x), 6) for x in np.percentile(cloud.intensity, [1, 99])]}  # fmt: skip
     for i, members in enumerate(kept, 1):
         box = upright_box(pts[members], config.box_trim)
-        items.append(
-            cloud.select(members).replace(name=f"object_{i:02d}", meta={"kind": "object", "bbox": box})
-        )
+        meta = {"kind": "object", "bbox": box, **shared}
+        items.append(cloud.select(members).replace(name=f"object_{i:02d}", meta=meta))
     in_structure = 0
     planes = _room_planes(structure, grid, pts, inverse)
     for k, (name, near, _) in enumerate(structure):
         members = np.flatnonzero(near[inverse])
         in_structure += len(members)
         if config.keep_structure:
-            meta = {"kind": "structure", "role": name.split("_")[0], "plane": planes[k].tolist()}
+            meta = {"kind": "structure", "role": name.split("_")[0], "plane": planes[k].tolist(), **shared}
             if config.fill_structure:
                 meta["extent"] = _extent(k, planes, structure, pts[members], grid, first, cloud, config)
             items.append(cloud.select(members).replace(name=name, meta=meta))

@@ -125,7 +125,7 @@ def test_usd_reopens_with_the_same_objects_kinds_and_counts(tmp_path, fmt):
         geom = prims[f"{PATHS[m.name]}/Geom"]
         assert geom["type"] == "Mesh"
         assert (geom["points"], geom["faces"]) == (len(m.vertices), len(m.faces))
-        assert geom["normals"] == (m.vertex_normals is not None)
+        assert geom["normals"]  # given, or made by export (the printer has none)
         assert geom["displayColor"]  # its vertex colours, else its material colour
         np.testing.assert_allclose(np.array(geom["extent"]), [m.vertices.min(0), m.vertices.max(0)])
         data = xf.GetCustomData()["dtpipe"]
@@ -332,3 +332,80 @@ def test_export_rejects_an_empty_collection_and_unknown_formats():
         call("export", Collection.of([], Mesh), formats=["usdc"])
     with pytest.raises(ConfigError, match="formats"):
         validated(registry.get("export").config, {"formats": ["fbx"]})
+
+
+def _coloured():
+    """The scene's meshes, each carrying the scan's colour at every vertex (as mesh makes them)."""
+    meshes, cloud = scene()
+    rng = np.random.default_rng(5)
+    items = [
+        m.replace(vertex_colors=rng.integers(0, 256, (len(m.vertices), 3), dtype=np.uint8)) for m in meshes
+    ]
+    return Collection.of(items, Mesh), cloud
+
+
+def test_colors_scan_writes_each_vertex_colour_in_every_format(tmp_path):
+    import meshio
+    from plyfile import PlyData
+    from pxr import UsdGeom, UsdShade
+    from validators import assert_valid_glb, gltf_json
+
+    meshes, _ = _coloured()
+    files = call("export", meshes, formats=["glb", "usda", "obj", "ply"], colors="scan", restore_origin=False)
+    glb = files.files["twin.glb"]
+    assert_valid_glb(glb, "twin.glb, colors: scan")
+    doc = gltf_json(glb)
+    for mesh in doc["meshes"]:
+        (prim,) = mesh["primitives"]
+        assert "COLOR_0" in prim["attributes"]
+        assert doc["materials"][prim["material"]]["pbrMetallicRoughness"]["baseColorFactor"] == [1, 1, 1, 1]
+    with usd.opened(files.files["twin.usda"], "usda") as stage:
+        assert usd.validate(stage) == []
+        for m in meshes:
+            geom = UsdGeom.Mesh(stage.GetPrimAtPath(f"{PATHS[m.name]}/Geom"))
+            primvar = geom.GetDisplayColorPrimvar()
+            assert primvar.GetInterpolation() == "vertex" and len(primvar.Get()) == len(m.vertices)
+            material, _ = UsdShade.MaterialBindingAPI(geom.GetPrim()).ComputeBoundMaterial()
+            surface = UsdShade.Shader(stage.GetPrimAtPath(material.GetPath().AppendChild("Surface")))
+            (source,) = surface.GetInput("diffuseColor").GetConnectedSources()[0]
+            reader = UsdShade.Shader(source.source.GetPrim())
+            assert reader.GetIdAttr().Get() == "UsdPrimvarReader_float3"
+            assert reader.GetInput("varname").Get() == "displayColor"
+    for m in meshes:  # PLY, read by plyfile: positions, unit normals and the colours
+        ply = PlyData.read(io.BytesIO(files.files[f"twin_{m.name}.ply"]))
+        vert = ply["vertex"]
+        world = m.vertices.astype(float) @ m.pose[:3, :3].T + m.pose[:3, 3]
+        np.testing.assert_allclose(np.c_[vert["x"], vert["y"], vert["z"]], world, atol=1e-5)
+        assert np.c_[vert["red"], vert["green"], vert["blue"]].tolist() == m.vertex_colors.tolist()
+        assert len(ply["face"]) == len(m.faces)
+        if m.vertex_normals is not None:
+            n = np.c_[vert["nx"], vert["ny"], vert["nz"]]
+            np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
+            np.testing.assert_allclose(n, m.vertex_normals @ m.pose[:3, :3].T, atol=1e-5)
+    (tmp_path / "twin.obj").write_bytes(files.files["twin.obj"])  # OBJ, read by meshio
+    (tmp_path / "twin.mtl").write_bytes(files.files["twin.mtl"])
+    read = meshio.read(tmp_path / "twin.obj")
+    assert len(read.points) == sum(len(m.vertices) for m in meshes)
+    assert sum(len(c.data) for c in read.cells) == sum(len(m.faces) for m in meshes)
+    obj_rgb = np.array(
+        [line.split()[4:] for line in files.files["twin.obj"].decode().splitlines() if line.startswith("v ")],
+        float,
+    )
+    np.testing.assert_allclose(obj_rgb * 255, np.vstack([m.vertex_colors for m in meshes]), atol=0.02)
+
+
+def test_colors_object_is_the_default_and_drops_vertex_colours():
+    from plyfile import PlyData
+    from validators import gltf_json
+
+    meshes, _ = _coloured()
+    files = call("export", meshes, formats=["glb", "ply", "obj"])
+    doc = gltf_json(files.files["twin.glb"])
+    assert all("COLOR_0" not in m["primitives"][0]["attributes"] for m in doc["meshes"])
+    names = PlyData.read(io.BytesIO(files.files["twin_floor.ply"]))["vertex"].data.dtype.names
+    assert names == ("x", "y", "z", "nx", "ny", "nz")
+    assert all(
+        len(line.split()) == 4
+        for line in files.files["twin.obj"].decode().splitlines()
+        if line.startswith("v ")
+    )

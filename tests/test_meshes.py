@@ -39,3 +39,48 @@ def test_problems_names_non_unit_normals_and_non_finite_vertices():
         "1 vertices not finite",
         "4 normals not of unit length",
     ]
+
+
+def test_scan_colors_prefers_colour_then_intensity_on_the_given_grey_scale():
+    rgb = np.array([[10, 20, 30], [200, 100, 0]], np.uint8)
+    assert meshes.scan_colors(rgb, np.array([0.0, 1.0])).tolist() == rgb.tolist()
+    grey = meshes.scan_colors(None, np.array([0.0, 50.0, 100.0, 400.0]), limits=(0.0, 100.0))
+    assert grey[:, 0].tolist() == [0, 128, 255, 255] and (grey == grey[:, :1]).all()
+    spread = meshes.scan_colors(None, np.linspace(0, 1000, 1001))  # default: 1st..99th percentile
+    assert spread[0, 0] == 0 and spread[-1, 0] == 255 and spread[500, 0] == 128
+    assert meshes.scan_colors(None, None) is None
+
+
+def _stage(name, *inputs, **params):
+    from dtpipe import registry
+    from dtpipe.config import validated
+
+    st = registry.get(name)
+    return st.run(tuple(inputs), validated(st.config, params))
+
+
+def test_mesh_and_decimate_carry_the_scans_colour_to_each_vertex():
+    from dtpipe.artifacts import PointCloud
+
+    rng = np.random.default_rng(3)
+    p = rng.normal(size=(20000, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    colors = np.where(p[:, 2:] > 0, [[220, 30, 30]], [[30, 30, 220]]).astype(np.uint8)  # red top, blue bottom
+    cloud = PointCloud(points=p, normals=p, colors=colors, name="ball")
+    mesh = _stage("mesh", cloud, depth=6)
+    v, c = mesh.vertices, mesh.vertex_colors
+    assert c is not None and c.shape == (len(v), 3)
+    top, bottom = v[:, 2] > 0.2, v[:, 2] < -0.2
+    assert (c[top] == [220, 30, 30]).all() and (c[bottom] == [30, 30, 220]).all()
+    small = _stage("decimate", mesh, target_reduction=0.8)
+    assert len(small.faces) < 0.3 * len(mesh.faces) and small.vertex_colors.shape == (len(small.vertices), 3)
+    top, bottom = small.vertices[:, 2] > 0.2, small.vertices[:, 2] < -0.2
+    assert (small.vertex_colors[top] == [220, 30, 30]).all()
+    assert (small.vertex_colors[bottom] == [30, 30, 220]).all()
+    # intensity alone: grey on the scene's range that segment recorded
+    grey = PointCloud(
+        points=p, normals=p, intensity=(p[:, 2] + 1) * 50, name="ball", meta={"intensity_range": [0, 100]}
+    )
+    c = _stage("mesh", grey, depth=6).vertex_colors
+    assert (c == c[:, :1]).all() and c[:, 0].min() < 40 and c[:, 0].max() > 215
+    assert _stage("mesh", cloud.replace(colors=None), depth=6).vertex_colors is None

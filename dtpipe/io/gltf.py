@@ -7,7 +7,8 @@ Foxglove) show the floor as the floor. Vertex data stays in each mesh's own fram
 Written here, not through a library, so that every field the Khronos glTF-Validator checks is set:
 POSITION min/max, bufferView targets, 4-byte alignment, unit normals (dtpipe.meshes). Each mesh gets
 a metallic-roughness material coloured by its role (floor, wall, ceiling) or, for equipment, a hue
-of its own (`dtpipe.meshes.color`); vertex colours, when a mesh has them, go in COLOR_0. A node's
+of its own (`dtpipe.meshes.color`); vertex colours, when a mesh has them, go in COLOR_0 (RGBA
+bytes: a vertex attribute's elements must be 4-byte aligned) under a white material. A node's
 `extras` hold the mesh's meta (kind, role, bbox, completion) so that a viewer can show what a
 clicked object is from the GLB alone.
 
@@ -90,8 +91,10 @@ def glb_bytes(meshes: Sequence[Any], extras: Mapping[str, Any] | None = None) ->
                 np.asarray(m.vertex_normals, np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER
             )
         if m.vertex_colors is not None:
-            attributes["COLOR_0"] = buf.add(np.asarray(m.vertex_colors, np.uint8), _UNSIGNED_BYTE, "VEC3",
-                                            _ARRAY_BUFFER, normalized=True)  # fmt: skip
+            rgba = np.c_[
+                np.asarray(m.vertex_colors, np.uint8), np.full(len(v), 255, np.uint8)
+            ]  # 4-byte aligned
+            attributes["COLOR_0"] = buf.add(rgba, _UNSIGNED_BYTE, "VEC4", _ARRAY_BUFFER, normalized=True)
         indices = buf.add(
             np.asarray(m.faces, np.uint32).ravel(), _UNSIGNED_INT, "SCALAR", _ELEMENT_ARRAY_BUFFER
         )

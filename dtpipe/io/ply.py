@@ -99,15 +99,30 @@ def cloud_ply_bytes(
     return _header(fields, len(rec)) + rec.tobytes()
 
 
-def mesh_ply_bytes(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+def mesh_ply_bytes(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    normals: np.ndarray | None = None,
+    colors: np.ndarray | None = None,
+) -> bytes:
     """Binary little-endian PLY of a triangle mesh.
 
     vertices : (n, 3) float; float32, or double where float32 would move them by over 0.1 mm
     faces : (m, 3) int, indices into `vertices`, written as `list uchar int vertex_indices`
+    normals : (n, 3) float or None, written as float nx ny nz
+    colors : (n, 3) uint8 or None, written as uchar red green blue
     """
     fields = _coord_fields(vertices)
+    if normals is not None:
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if colors is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
     rec = np.empty(len(vertices), dtype=fields)
     rec["x"], rec["y"], rec["z"] = np.asarray(vertices).T
+    if normals is not None:
+        rec["nx"], rec["ny"], rec["nz"] = np.asarray(normals, np.float32).T
+    if colors is not None:
+        rec["red"], rec["green"], rec["blue"] = np.asarray(colors, np.uint8).T
     tri = np.empty(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
     tri["n"], tri["v"] = 3, faces
     face_header = [f"element face {len(tri)}", "property list uchar int vertex_indices"]

@@ -7,7 +7,8 @@ The stage is Z-up with `metersPerUnit = 1` and `defaultPrim = /World`:
         <name>          Xform, kind component, the mesh's pose as a double `xformOp:transform`
           Geom          Mesh: points (float3), triangles, vertex normals, extent, displayColor,
                         bound to Look
-          Look          Material: a UsdPreviewSurface in the mesh's colour (as in the GLB)
+          Look          Material: a UsdPreviewSurface in the mesh's colour (as in the GLB), or
+                        reading its vertex colours (displayColor) where it has them
       Structure         Xform, kind group: the floors and walls (meta kind "structure")
         <name>          as above
       Scan              Xform, kind component, the cloud's pose; the scanners and the registration
@@ -286,7 +287,7 @@ def _mesh(stage, path: str, m: Any) -> None:
 def _look(stage, path: str, geom: str, m: Any) -> None:
     """A UsdPreviewSurface in the mesh's colour (`dtpipe.meshes.color`, as in the GLB), bound to it;
     its displayColor too, for viewers that draw no materials. Vertex colours, when the mesh has
-    them, stay its displayColor."""
+    them, are its displayColor, and the surface reads them through a UsdPrimvarReader_float3."""
     from pxr import Gf, Sdf, UsdGeom, UsdShade
 
     from dtpipe import meshes
@@ -295,7 +296,15 @@ def _look(stage, path: str, geom: str, m: Any) -> None:
     material = UsdShade.Material.Define(stage, path)
     shader = UsdShade.Shader.Define(stage, f"{path}/Surface")
     shader.CreateIdAttr("UsdPreviewSurface")
-    shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(rgb)
+    diffuse = shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f)
+    diffuse.Set(rgb)
+    if m.vertex_colors is not None:  # the surface reads the vertex colours (displayColor)
+        reader = UsdShade.Shader.Define(stage, f"{path}/VertexColor")
+        reader.CreateIdAttr("UsdPrimvarReader_float3")
+        reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("displayColor")
+        reader.CreateInput("fallback", Sdf.ValueTypeNames.Float3).Set(Gf.Vec3f(rgb))
+        diffuse.ConnectToSource(reader.ConnectableAPI(), "result", UsdShade.AttributeType.Output,
+                                Sdf.ValueTypeNames.Float3)  # fmt: skip
     shader.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.7)
     shader.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(0.1)
     material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
