@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from dtpipe.cli import _console, guarded
+from dtpipe.cli import JsonOpt, _console, _json, guarded
 
 synth_app = typer.Typer(
     help="Make synthetic scans and completion pairs with known ground truth.", no_args_is_help=True
@@ -296,6 +296,7 @@ def eval_run(
             show_default=False,
         ),
     ] = None,
+    as_json: JsonOpt = False,
 ) -> None:
     """Score a run of a synthetic scene against its truth and write OUTPUT/eval.json.
 
@@ -323,6 +324,9 @@ def eval_run(
         result["compared_with"] = {"output": str(compare), "run": other.get("run"), "coverage": _summary(other)}
         _write_eval(compare, other)
     _write_eval(output, result)
+    if as_json:  # what eval.json holds, on stdout
+        _json(result)
+        return
 
     con = _console()
     _print_run(con, result)

@@ -1,6 +1,7 @@
 """Triangle meshes every viewer accepts: no degenerate or duplicate faces, unit normals everywhere.
 
-`clean` repairs what meshing and decimation leave (faces with a repeated vertex or no area, the
+`clean` repairs what meshing and decimation leave (faces with a repeated vertex, slivers under 10 nm
+high, the
 same triangle twice, back to back, whose normals cancel; vertices no face uses), `vertex_normals`
 gives every vertex a unit normal, and `problems` is the one check every mesh passes before it is
 exported or recorded (the engine runs it on every Mesh a stage returns).
@@ -16,8 +17,12 @@ from typing import Any
 
 import numpy as np
 
-# A face with less area than this (m^2) is degenerate: glTF validators and renderers see no normal.
-MIN_AREA = 1e-12
+# `clean` drops faces whose lowest height is under MIN_HEIGHT (m): slivers renderers see no normal
+# of (higher slivers are left: dropping them would open cracks that decimation cannot close).
+# `problems` reports those under FLAT, a tenth of it, so that what was clean stays clean after the
+# nanometre rounding of the OBJ writer; float formats hold a mesh's coordinates exactly.
+MIN_HEIGHT = 1e-8
+FLAT = MIN_HEIGHT / 10
 UNIT = 1e-3  # how far a normal's length may be from 1
 
 
@@ -38,10 +43,15 @@ def _duplicates(faces: np.ndarray) -> np.ndarray:
     return dup
 
 
-def _degenerate(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(m,) bool: faces with a repeated vertex or (almost) no area."""
+def _degenerate(vertices: np.ndarray, faces: np.ndarray, height: float = MIN_HEIGHT) -> np.ndarray:
+    """(m,) bool: faces with a repeated vertex or lower than `height` (twice the area over the
+    longest edge)."""
     repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
-    return repeated | (0.5 * np.linalg.norm(_areas2(vertices, faces), axis=1) < MIN_AREA)
+    v = vertices.astype(np.float64)
+    edges = np.stack([v[faces[:, (k + 1) % 3]] - v[faces[:, k]] for k in range(3)], axis=1)  # (m, 3, 3)
+    longest = np.linalg.norm(edges, axis=2).max(axis=1, initial=0.0)
+    twice_area = np.linalg.norm(_areas2(vertices, faces), axis=1)
+    return repeated | ~(twice_area >= height * longest) | (longest == 0)
 
 
 def clean(
@@ -92,7 +102,7 @@ def problems(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None
     if len(vertices) and not np.isfinite(vertices).all():
         out.append(f"{int((~np.isfinite(vertices)).any(axis=1).sum())} vertices not finite")
     if len(faces):
-        if deg := int(_degenerate(vertices, faces).sum()):
+        if deg := int(_degenerate(vertices, faces, FLAT).sum()):
             out.append(f"{deg} degenerate faces")
         if dup := int(_duplicates(faces).sum()):
             out.append(f"{dup} duplicate faces")

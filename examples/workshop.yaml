@@ -30,4 +30,4 @@ stages:
     target_reduction: 0.7
   - type: export
     inputs: [decimate, denoise]
-    formats: [usdc, glb, obj]
+    formats: [usdc, glb, fbx, obj]

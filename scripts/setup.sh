@@ -6,6 +6,8 @@
 #   TORCH_INDEX_URL   extra index for torch, e.g. https://download.pytorch.org/whl/cu126 or .../cpu
 #   PYTHON            interpreter for the venv (default: python3.11, else python3)
 #   VENV              venv folder (default: .venv)
+#   BLENDER           1: install Debian's blender (about 1 GB) for the test that imports twin.fbx
+#                     with Blender's own importer; without it that test skips (CI sets it)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -56,18 +58,23 @@ if ! "${PIP[@]}" install -q -e ".[dev,dask,lzf]"; then
     "${PIP[@]}" install -q -e ".[dev,dask]"
 fi
 
-# The Khronos glTF-Validator (npm), which the tests run on every GLB dtpipe writes; into the venv,
-# so nothing outside it changes. Without Node.js the tests that need it say so and skip.
-GLTF_VALIDATOR=gltf-validator@2.0.0-dev.3.10
+# The Khronos glTF-Validator (npm), which the tests run on every GLB dtpipe writes, and three.js,
+# whose GLTFLoader they open it with as a web viewer would; into the venv, so nothing outside it
+# changes. Without Node.js the tests that need them say so and skip.
+NODE_PACKAGES=(gltf-validator@2.0.0-dev.3.10 three@0.187.0)
 if ! command -v npm >/dev/null && [ "$SUDO" != false ]; then
-    say "installing Node.js and npm (for the glTF validator the tests run)"
+    say "installing Node.js and npm (for the glTF validator and three.js the tests run)"
     apt_install nodejs npm || true
 fi
 if command -v npm >/dev/null; then
-    say "installing $GLTF_VALIDATOR into $VENV/node"
-    npm install -s --prefix "$VENV/node" --no-audit --no-fund "$GLTF_VALIDATOR" >/dev/null
+    say "installing ${NODE_PACKAGES[*]} into $VENV/node"
+    npm install -s --prefix "$VENV/node" --no-audit --no-fund "${NODE_PACKAGES[@]}" >/dev/null
 else
-    say "no npm: the glTF validator tests will skip"
+    say "no npm: the glTF validator and three.js tests will skip"
+fi
+if [ "${BLENDER:-0}" = 1 ] && ! command -v blender >/dev/null; then
+    say "installing Debian's blender (for the FBX read-back test)"
+    if [ "$SUDO" = false ] || ! apt_install blender; then say "blender did not install: the Blender FBX test will skip"; fi
 fi
 "$VENV/bin/dtpipe" --version
 touch "$VENV/.dtpipe-setup"

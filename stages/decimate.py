@@ -16,7 +16,7 @@ from dtpipe import meshes
 from dtpipe.artifacts import Mesh
 from dtpipe.stage import In, StageConfig
 
-VERSION = 3
+VERSION = 4
 TAKES = (In(Mesh, "mesh"),)
 GIVES = Mesh
 

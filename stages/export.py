@@ -1,4 +1,4 @@
-"""Write the twin's files: USD (usda/usdc/usdz), GLB (one node per object, with its material and meta), OBJ and PLY.
+"""Write the twin's files: USD (usda/usdc/usdz), GLB (one node per object, with its material and meta), FBX, OBJ and PLY.
 
 USD (`dtpipe.io.usd`) is Z-up, 1 m per unit, `defaultPrim = /World`: each object an Xform of kind
 component under /World/Workshop (floors and walls, meta kind "structure", under /World/Structure),
@@ -12,8 +12,10 @@ on. The OBJ says its units and axes (Z-up, as dtpipe's world) in a header, has n
 `.mtl` beside it. Every mesh gets one colour in every format (`dtpipe.meshes.color`: by role,
 else a hue per object): a PBR material in the GLB, a bound UsdPreviewSurface in the USD, the .mtl. A cloud input is also written as `<name>_cloud.ply`, and the
 scanner poses it carries (and registration's report) as `<name>_poses.json`; a cloud alone, without
-meshes, exports just those (a registration-only pipeline). Inputs wire by type, in any order. FBX is not offered: ASCII FBX via assimp could be added; binary FBX from Debian's
-assimp 5.2.5 does not read back.
+meshes, exports just those (a registration-only pipeline). Inputs wire by type, in any order.
+FBX (binary 7.4, `dtpipe.io.fbx`; for Unity, 3ds Max, Blender) is Y-up metres like the GLB, one
+Model per object with its material and its meta as user properties, the run's provenance in the
+header's SceneInfo.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from dtpipe.artifacts import Collection, Files, Mesh, PointCloud
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, provenance
 
-VERSION = 7
+VERSION = 8
 TAKES = (
     In(Collection[Mesh], "meshes", optional=True, doc="the models, one per object"),
     In(PointCloud, "cloud", optional=True, doc="the cleaned scan, written beside the models"),
@@ -39,7 +41,7 @@ log = logging.getLogger(__name__)
 
 
 class Config(StageConfig):
-    formats: list[Literal["glb", "obj", "ply", "usda", "usdc", "usdz"]] = Field(
+    formats: list[Literal["glb", "fbx", "obj", "ply", "usda", "usdc", "usdz"]] = Field(
         ["glb", "usdc"], min_length=1, description="Model formats to write."
     )
     name: str = Field(
@@ -80,11 +82,11 @@ def obj(meshes: list[Mesh], restore: bool, mtl: str) -> bytes:
         if m.vertex_colors is not None:  # the common `v x y z r g b` extension (MeshLab, Blender)
             rgb = m.vertex_colors / 255.0
             lines += [
-                f"v {x:.6f} {y:.6f} {z:.6f} {r:.4f} {g:.4f} {b:.4f}"
+                f"v {x:.9f} {y:.9f} {z:.9f} {r:.4f} {g:.4f} {b:.4f}"
                 for (x, y, z), (r, g, b) in zip(v, rgb, strict=True)
             ]
         else:
-            lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in v]
+            lines += [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in v]  # nm: every face keeps its area
         n = m.vertex_normals.astype(np.float64) @ m.pose[:3, :3].T  # rotated with the mesh
         lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in n]
         lines += [f"f {a}//{a} {b}//{b} {c}//{c}" for a, b, c in (m.faces + base)]
@@ -152,9 +154,13 @@ def run(inputs: tuple[Collection[Mesh] | None, PointCloud | None], config: Confi
     items = [m if m.vertex_normals is not None else  # every format gets unit normals
              m.replace(vertex_normals=looks.vertex_normals(m.vertices, m.faces)) for m in items]  # fmt: skip
     out: dict[str, bytes] = {}
+    info = {"origin": items[0].origin.tolist(), "units": "m", "up": "+Y", **provenance()} if items else {}
     if items and "glb" in config.formats:
-        info = {"origin": items[0].origin.tolist(), "units": "m", "up": "+Y", **provenance()}
         out[f"{config.name}.glb"] = glb_bytes(items, {"dtpipe": info})
+    if items and "fbx" in config.formats:
+        from dtpipe.io.fbx import fbx_bytes
+
+        out[f"{config.name}.fbx"] = fbx_bytes(items, info)
     usd = [f for f in config.formats if f in FORMATS]
     if items and usd:
         written = usd_bytes(

@@ -34,7 +34,7 @@ from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig
 from dtpipe.stages import _o3d
 
-VERSION = 7
+VERSION = 8
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = Mesh
 

@@ -164,3 +164,13 @@ def test_coverage_splits_seen_and_hidden_surface_and_compare_shows_two_runs(site
     assert ev["compared_with"]["coverage"] == json.loads(json.dumps(ev["compared_with"]["coverage"]))
     assert ev["compared_with"]["output"] == "sparse"
     assert sparse["coverage"]["equipment"]["all"]["2cm"] < eq["all"]["2cm"]  # fewer points, coarser meshes
+
+
+def test_eval_json_prints_what_eval_json_holds_and_nothing_else(site):
+    root, _ = site
+    run_and_score(root, "good")  # cached after the first test
+    r = dtpipe(root, "eval", "run", "good", "--truth", "scans/truth.json", "--json")
+    assert r.returncode == 0, r.stderr
+    printed = json.loads(r.stdout)  # stdout is one JSON document
+    assert printed == json.loads((root / "good" / "eval.json").read_text())
+    assert {"registration", "denoise", "segmentation"} <= set(printed)  # (this pipeline makes no meshes)

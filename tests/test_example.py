@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from validators import assert_valid_glb
+from validators import assert_clicks_name_each_object, assert_valid_glb, check_fbx_in_blender, check_twin
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "workshop.yaml"
@@ -59,8 +59,8 @@ def test_example_runs_end_to_end_and_writes_the_twin(runs):
     assert first["status"] == "ok"
     assert [s["status"] for s in first["stages"]] == ["run"] * 9
     assert {o["path"] for o in first["outputs"]} == {
-        "twin.usdc", "twin.glb", "twin.obj", "twin.mtl", "twin_cloud.ply", "twin_poses.json", "run.mcap"
-    }  # fmt: skip
+        "twin.usdc", "twin.glb", "twin.fbx", "twin.obj", "twin.mtl", "twin_cloud.ply", "twin_poses.json",
+        "run.mcap"}  # fmt: skip
     scene = trimesh.load(io.BytesIO((out / "twin.glb").read_bytes()), file_type="glb")
     assert_valid_glb((out / "twin.glb").read_bytes(), "the example's twin.glb")  # Khronos glTF-Validator
     decimated = next(s for s in first["stages"] if s["tag"] == "decimate")["counts"]["triangles"]
@@ -69,6 +69,22 @@ def test_example_runs_end_to_end_and_writes_the_twin(runs):
     verts = scene.to_mesh().vertices  # node transforms applied
     assert np.percentile(verts[:, 1], 1) > -0.1 and verts[:, 1].max() > 1.0
     assert (out / "config.resolved.yaml").read_text().startswith("# Resolved by dtpipe")
+
+
+def test_example_every_file_passes_its_independent_reader(runs):
+    """glTF-Validator on the GLB and the record's GLBs, UsdValidation, ufbx and Blender on the FBX,
+    meshio on the OBJ: same objects and counts, unit normals, no degenerate faces."""
+    _, _, out, _ = runs
+    checked = check_twin(out)
+    assert {"glb", "usdc", "fbx", "obj"} <= set(checked) and checked["record glb"] >= 20, checked
+    seen = assert_clicks_name_each_object((out / "twin.glb").read_bytes())  # three.js, as a web viewer
+    assert len(seen["clicks"]) >= 7
+
+
+@pytest.mark.slow
+def test_example_twin_fbx_opens_in_blender(runs):
+    _, _, out, _ = runs
+    assert check_fbx_in_blender(out) >= 7  # five machines, a floor, walls
 
 
 def test_example_rerun_runs_nothing_and_keeps_the_outputs(runs):

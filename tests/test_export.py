@@ -331,7 +331,7 @@ def test_export_rejects_an_empty_collection_and_unknown_formats():
     with pytest.raises(BadInput, match="nothing to export"):
         call("export", Collection.of([], Mesh), formats=["usdc"])
     with pytest.raises(ConfigError, match="formats"):
-        validated(registry.get("export").config, {"formats": ["fbx"]})
+        validated(registry.get("export").config, {"formats": ["stl"]})
 
 
 def _coloured():

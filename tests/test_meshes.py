@@ -84,3 +84,15 @@ def test_mesh_and_decimate_carry_the_scans_colour_to_each_vertex():
     c = _stage("mesh", grey, depth=6).vertex_colors
     assert (c == c[:, :1]).all() and c[:, 0].min() < 40 and c[:, 0].max() > 215
     assert _stage("mesh", cloud.replace(colors=None), depth=6).vertex_colors is None
+
+
+def test_slivers_that_rounding_could_flatten_are_cleaned_and_what_is_kept_stays_clean():
+    # 0.5, 4 and 10.2 nanometres high
+    v = np.array([[0, 0, 0], [1, 0, 0], [0.5, 5e-10, 0], [0.5, 4e-9, 0], [0.5, 1.02e-8, 0]], float)
+    f = np.array([[0, 1, 2], [0, 1, 3], [0, 1, 4]])
+    assert meshes.problems(v, f, None) == ["1 degenerate faces"]  # what a reader would call flat
+    _, kept, _ = meshes.clean(v, f)
+    assert len(kept) == 1  # clean keeps only the face 10 nanometres high
+    rng = np.random.default_rng(0)
+    shaken = v + rng.uniform(-5e-10, 5e-10, v.shape)  # the OBJ writer's 9 decimals move a vertex this much
+    assert meshes.problems(shaken, np.array([[0, 1, 4]]), None) == []

@@ -11,7 +11,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from validators import assert_valid_glb, gltf_json, record_glbs
+from validators import (
+    assert_clicks_name_each_object,
+    assert_valid_glb,
+    check_fbx_in_blender,
+    check_twin,
+    gltf_json,
+    record_glbs,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -50,7 +57,7 @@ def test_workshop_pipeline_segments_meshes_and_exports_valid_usd_and_glb(site):
 
     root, truth, _ = site
     out = root / "workshop"
-    s = run_pipeline("workshop", root, out)
+    s = run_pipeline("workshop", root, out, "--set", "export.formats=[usdc,usda,glb,fbx,obj,ply]")
     assert [x["status"] for x in s["stages"]] == ["run"] * 9
     seg = next(x for x in s["stages"] if x["tag"] == "segment")
     done = next(x for x in s["stages"] if x["tag"] == "complete")
@@ -87,6 +94,9 @@ def test_workshop_pipeline_segments_meshes_and_exports_valid_usd_and_glb(site):
     colours = {tuple(doc["materials"][p["material"]]["pbrMetallicRoughness"]["baseColorFactor"])
                for m in doc["meshes"] for p in m["primitives"]}  # fmt: skip
     assert len(colours) >= len(truth["objects"]) + 1  # a hue per object, one per structure role
+    # every file by its own independent reader: the same objects, unit normals, no degenerate faces
+    checked = check_twin(out)
+    assert checked["ply"] == seg["counts"]["items"] and {"usdc", "usda", "fbx", "obj"} <= set(checked)
     # the record shows the segmented objects as boxes and every cloud on Foxglove schemas
     topics = {t.topic: t.schema for t in read_info(out / "run.mcap").topics}
     assert topics["/dtpipe/segment/boxes"] == "foxglove.SceneUpdate"
@@ -178,3 +188,51 @@ def test_workshop_pipeline_on_cad_equipment_from_six_unposed_stations(tmp_path, 
     assert ev["denoise"]["outliers_removed"] >= 0.9 and ev["denoise"]["equipment_kept"] >= 0.93
     assert ev["segmentation"]["found"] == ev["segmentation"]["placed"] == 7, ev["segmentation"]
     assert ev["meshes"]["max_p95_mesh_to_truth"] < 0.08, ev["meshes"]
+    assert {"glb", "usdc"} <= set(check_twin(tmp_path / "out"))
+
+
+def _cad_meshes(folder: Path) -> None:
+    """Three equipment models as a CAD export would give them (STL, OBJ, PLY; one mesh of several
+    parts each, in millimetre-free metres), classes from the file names."""
+    import trimesh
+    from trimesh.creation import box, cylinder
+
+    def at(m, x, y, z):
+        m.apply_translation((x, y, z))
+        return m
+
+    folder.mkdir()
+    pump = trimesh.util.concatenate([at(box((0.9, 0.5, 0.2)), 0, 0, 0.1),
+                                     at(cylinder(0.2, 0.6, sections=32), 0, 0, 0.5),
+                                     at(cylinder(0.08, 0.5, sections=16), 0.45, 0, 0.5)])  # fmt: skip
+    cabinet = trimesh.util.concatenate(
+        [at(box((1.2, 0.6, 1.9)), 0, 0, 0.95), at(box((0.4, 0.05, 0.3)), 0.2, 0.32, 1.4)]
+    )
+    press = trimesh.util.concatenate([at(box((1.0, 1.0, 0.4)), 0, 0, 0.2), at(box((0.3, 0.3, 1.2)), -0.3, 0, 1.0),
+                                      at(box((0.8, 0.5, 0.3)), 0.05, 0, 1.45)])  # fmt: skip
+    pump.export(folder / "pump.stl")
+    cabinet.export(folder / "cabinet.obj")
+    press.export(folder / "press.ply")
+
+
+@pytest.mark.slow
+def test_workshop_of_cad_models_writes_every_format_every_reader_accepts(tmp_path):
+    """`dtpipe synth scene --meshes` with CAD-like models (made here, so it runs everywhere) and two
+    procedural machines, through the workshop pipeline to every format, scan colours on: each file
+    passes its independent reader (glTF-Validator, UsdValidation, ufbx, Blender, meshio, plyfile)."""
+    _cad_meshes(tmp_path / "cad")
+    dtpipe(tmp_path, "synth", "scene", "scans", "--seed", "5", "--stations", "3", "--objects", "2", "--meshes",
+           str(tmp_path / "cad"), "--pick", "3", "--room", "9x7", "--resolution", "0.3", "--format", "e57")  # fmt: skip
+    truth = json.loads((tmp_path / "scans" / "truth.json").read_text())
+    assert sum(o["source"] == "mesh" for o in truth["objects"]) == 3
+    dtpipe(tmp_path, "run", str(REPO / "pipelines" / "workshop.yaml"), "--input", "scans/*.e57", "--output", "out",
+           "--set", "export.formats=[usdc,usda,usdz,glb,fbx,obj,ply]", "--set", "export.colors=scan")  # fmt: skip
+    out = tmp_path / "out"
+    checked = check_twin(out)
+    assert {"glb", "usdc", "usda", "usdz", "fbx", "obj", "ply"} <= set(checked), checked
+    doc = gltf_json((out / "twin.glb").read_bytes())
+    assert all("COLOR_0" in m["primitives"][0]["attributes"] for m in doc["meshes"])  # E57 intensity, as grey
+    assert check_fbx_in_blender(out) == len(doc["meshes"])
+    assert len(assert_clicks_name_each_object((out / "twin.glb").read_bytes())["clicks"]) == len(
+        doc["meshes"]
+    )

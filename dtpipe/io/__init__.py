@@ -174,14 +174,14 @@ def quaternion_from_pose(pose: np.ndarray | None) -> tuple[np.ndarray, np.ndarra
 FLOAT32_TOLERANCE = 1e-4
 
 
-def coordinate_dtype(points: np.ndarray) -> str:
-    """'<f4' when every finite coordinate of `points` survives float32 within FLOAT32_TOLERANCE, else '<f8'."""
+def coordinate_dtype(points: np.ndarray, tolerance: float = FLOAT32_TOLERANCE) -> str:
+    """'<f4' when every finite coordinate of `points` survives float32 within `tolerance` (m), else '<f8'."""
     finite = np.asarray(points, dtype=np.float64)
     finite = finite[np.isfinite(finite)]
     if not finite.size:
         return "<f4"
     lost = np.abs(finite.astype(np.float32).astype(np.float64) - finite).max()
-    return "<f4" if lost <= FLOAT32_TOLERANCE else "<f8"
+    return "<f4" if lost <= tolerance else "<f8"
 
 
 def pose_or_none(pose: np.ndarray) -> np.ndarray | None:

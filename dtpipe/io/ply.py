@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from dtpipe.errors import BadInput
-from dtpipe.io import RawScan, coordinate_dtype
+from dtpipe.io import FLOAT32_TOLERANCE, RawScan, coordinate_dtype
 
 _TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -107,12 +107,13 @@ def mesh_ply_bytes(
 ) -> bytes:
     """Binary little-endian PLY of a triangle mesh.
 
-    vertices : (n, 3) float; float32, or double where float32 would move them by over 0.1 mm
+    vertices : (n, 3) float; float32 where that holds them exactly, else double (a mesh's slivers,
+        `dtpipe.meshes.MIN_HEIGHT` high, must keep their area)
     faces : (m, 3) int, indices into `vertices`, written as `list uchar int vertex_indices`
     normals : (n, 3) float or None, written as float nx ny nz
     colors : (n, 3) uint8 or None, written as uchar red green blue
     """
-    fields = _coord_fields(vertices)
+    fields = _coord_fields(vertices, tolerance=0.0)
     if normals is not None:
         fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
     if colors is not None:
@@ -129,8 +130,8 @@ def mesh_ply_bytes(
     return _header(fields, len(rec), face_header) + rec.tobytes() + tri.tobytes()
 
 
-def _coord_fields(points: np.ndarray) -> list[tuple[str, str]]:
-    coord = coordinate_dtype(points)
+def _coord_fields(points: np.ndarray, tolerance: float = FLOAT32_TOLERANCE) -> list[tuple[str, str]]:
+    coord = coordinate_dtype(points, tolerance)
     return [("x", coord), ("y", coord), ("z", coord)]
 
 

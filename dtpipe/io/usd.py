@@ -41,9 +41,6 @@ pxr cannot serialise `.usdc` or `.usdz` to memory, so `usd_bytes` writes them in
 `tempfile.TemporaryDirectory()` and reads the bytes back (`.usda` comes from
 `SdfLayer.ExportToString`); the caller still sees bytes in, bytes out, no files of its own.
 pxr is imported inside the functions: importing it takes a while.
-
-FBX is not offered: ASCII FBX via assimp could be added; binary FBX from Debian's assimp 5.2.5 does
-not read back (docs: pipeline-notes section 5).
 """
 
 from __future__ import annotations
