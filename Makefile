@@ -10,7 +10,7 @@ EXAMPLE_SCENE := --seed 7 --stations 4 --objects 5 --room 10x7 --resolution 0.6
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml scripts/setup.sh
+$(STAMP): pyproject.toml scripts/setup.sh dtpipe/viewer/viewer.js
 	VENV=$(VENV) bash scripts/setup.sh
 
 examples/scans/truth.json: | $(STAMP)

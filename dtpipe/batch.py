@@ -39,6 +39,7 @@ if TYPE_CHECKING:
     from dtpipe.config import Pipeline
 
 STATE = "batch.json"
+PAGE = "batch.html"  # one row per folder, linking its report.html
 RECORD = "batch.mcap"  # a foxglove.Log message on /dtpipe/log per folder event
 FORMAT = 1
 LOST_LIMIT = 3  # times a folder may be lost with a broken process pool before a loss spends a retry
@@ -56,6 +57,7 @@ class Job:
     overrides: tuple[str, ...] = ()
     command: str = "dtpipe batch"  # what to run again: the engine names it in a failed stage's message
     cwd: str = field(default_factory=os.getcwd)  # where a file given with --set is relative to
+    report: bool = True  # write the folder's report.html after its run
 
 
 def load(job: Job) -> Pipeline:
@@ -95,6 +97,7 @@ def run_job(job: Job) -> Outcome:
     if not job.inputs:  # never fall back to the pipeline file's own inputs
         return Outcome(job.name, "failed", 1, error=f"{job.name}: no scan files in this folder; check --pattern",
                        exit_code=2)  # fmt: skip
+
     def failed(error: str, code: int) -> Outcome:
         return Outcome(job.name, "failed", 1, time.perf_counter() - t0, error=error, exit_code=code,
                        summary=str(summary) if summary.is_file() else None)  # fmt: skip
@@ -108,7 +111,24 @@ def run_job(job: Job) -> Outcome:
     except Exception as e:  # a bug or a crash inside a stage's library: still one folder's failure
         return failed(f"{type(e).__name__}: {e}", 1)
     ran = sum(st["status"] == "run" for st in result.summary["stages"])
+    if job.report:
+        _report(job)
     return Outcome(job.name, "ok", 1, time.perf_counter() - t0, stages_run=ran, summary=str(summary))
+
+
+def _report(job: Job) -> None:
+    """The folder's report.html; one that fails costs the folder nothing (a warning in its log)."""
+    import logging
+
+    from dtpipe import report
+    from dtpipe.cache import Cache
+
+    try:
+        report.write(Path(job.output), Cache(job.cache))
+    except Exception as e:  # the run's results are written; the page is extra
+        logging.getLogger(__name__).warning(
+            "%s: report.html not written: %s: %s", job.name, type(e).__name__, e
+        )
 
 
 @dataclass(frozen=True)
@@ -367,11 +387,15 @@ class Batch:
                 "counts": self.counts(), "folders": [asdict(o) for o in self.outcomes.values()]}  # fmt: skip
 
     def save(self) -> None:
+        """OUTPUT/batch.json, and OUTPUT/batch.html for people."""
         from dtpipe.atomic import write_atomic
+        from dtpipe.report import batch_page
 
         path = Path(self.output) / STATE
         path.parent.mkdir(parents=True, exist_ok=True)
-        write_atomic(path, json.dumps(self.to_json(), indent=1).encode())
+        doc = self.to_json()
+        write_atomic(path, json.dumps(doc, indent=1).encode())
+        write_atomic(path.with_name(PAGE), batch_page(doc, path.parent))
 
 
 def run_batch(batch_jobs: Sequence[Job], executor: Executor, batch: Batch, *, retries: int = 0,

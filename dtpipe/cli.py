@@ -195,11 +195,12 @@ def run(
     ] = False,
     cache: CacheOpt = None,
     no_record: Annotated[bool, typer.Option("--no-record", help="Do not write run.mcap.")] = False,
+    no_report: Annotated[bool, typer.Option("--no-report", help="Do not write report.html.")] = False,
     quiet: Annotated[
         bool, typer.Option("--quiet", "-q", help="Print only errors and the output folder.")
     ] = False,
 ) -> None:
-    """Run a pipeline: reuse every cached stage, run the rest, write the models, run.mcap and summary.json.
+    """Run a pipeline: reuse every cached stage, run the rest, write the models, run.mcap, summary.json and report.html.
 
     [bold]Examples[/]
 
@@ -243,8 +244,116 @@ def run(
         result = engine.execute(p, store, observer=display, record=not no_record, command=command)
     if not quiet:
         con.print(summary_table(result.summary))
-    names = ", ".join([*(o["path"] for o in result.summary["outputs"]), engine.SUMMARY, engine.RESOLVED])
+    written = [engine.SUMMARY, engine.RESOLVED]
+    if not no_report:
+        written.append(_report(con, result.output, store))
+    names = ", ".join([*(o["path"] for o in result.summary["outputs"]), *filter(None, written)])
     con.print(f"Outputs in [bold]{escape(str(result.output))}[/]: {escape(names)}", soft_wrap=True)
+
+
+def _report(con, output: Path, store) -> str | None:
+    """Write OUTPUT/report.html after a run; a report that fails costs the run nothing (a warning)."""
+    from dtpipe import report
+
+    try:
+        path, _ = report.write(output, store)
+    except Exception as e:  # the run's results are written; the page is extra
+        con.print(f"[yellow]warning[/] report.html not written: {type(e).__name__}: {e}", soft_wrap=True)
+        return None
+    return path.name
+
+
+@app.command("report")
+@guarded
+def report_cmd(
+    output: Annotated[Path, typer.Argument(help="Output folder of a `dtpipe run`.", show_default=False)],
+    cache: CacheOpt = None,
+) -> None:
+    """Write OUTPUT/report.html: the run, registration, cleaning, segments, completion, the twin in 3D
+    and the scores, as one page that opens offline.
+
+    [bold]Examples[/]
+
+      dtpipe report examples/out
+      dtpipe report site/twin --cache /data/dtpipe-cache
+    """
+    from rich.markup import escape
+
+    from dtpipe import report
+    from dtpipe.cache import Cache
+
+    path, notes = report.write(output, Cache(cache) if cache is not None else None)
+    con = _console()
+    for note in notes:
+        con.print(f"[yellow]left out[/] {escape(note)}", soft_wrap=True)
+    con.print(f"Wrote [bold]{escape(str(path))}[/]", soft_wrap=True)
+
+
+@app.command()
+@guarded
+def view(
+    output: Annotated[Path, typer.Argument(help="Output folder of a `dtpipe run`.", show_default=False)],
+    port: Annotated[
+        int, typer.Option("--port", min=0, max=65535, help="Port on 127.0.0.1 (0: any free one).")
+    ] = 8765,
+    browser: Annotated[
+        bool, typer.Option("--browser/--no-browser", help="Open the page in the browser, where there is one.")
+    ] = True,
+    cache: CacheOpt = None,
+) -> None:
+    """Serve OUTPUT's report and twin on 127.0.0.1 and open them in the browser (Ctrl-C stops).
+
+    Writes report.html first when the folder has none or the run, its twin or its scores are newer.
+    Only this machine can connect.
+
+    [bold]Examples[/]
+
+      dtpipe view examples/out
+      dtpipe view site/twin --port 9000 --no-browser
+    """
+    import errno
+    import http.server
+    import webbrowser
+
+    from rich.markup import escape
+
+    from dtpipe import report
+    from dtpipe.cache import Cache
+    from dtpipe.errors import BadInput, FileSystemError
+
+    if report.stale(output):
+        report.write(output, Cache(cache) if cache is not None else None)
+
+    class Quiet(http.server.SimpleHTTPRequestHandler):
+        def log_message(self, *args) -> None:  # the terminal shows the URL, not every request
+            pass
+
+    handler = functools.partial(Quiet, directory=str(output))
+    try:
+        server = http.server.ThreadingHTTPServer(("127.0.0.1", port), handler)
+    except OSError as e:
+        if e.errno == errno.EADDRINUSE:
+            raise BadInput(
+                "--port",
+                f"port {port} on 127.0.0.1 is in use",
+                fix="give another --port, or 0 for any free one",
+            ) from None
+        raise FileSystemError(e) from None
+    url = f"http://127.0.0.1:{server.server_address[1]}/report.html"
+    con = _console()
+    con.print(f"Serving [bold]{escape(str(output))}[/] at {url} (Ctrl-C stops)", soft_wrap=True)
+    sys.stdout.flush()
+    if browser:
+        try:
+            webbrowser.get().open(url)
+        except webbrowser.Error:  # no browser on this machine (a server, a container): the URL is printed
+            pass
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
 
 
 @app.command()

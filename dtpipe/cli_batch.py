@@ -62,9 +62,13 @@ def batch(
             "--dry-run", "-n", help="Say per folder 'up to date' or what would run and why; run nothing."
         ),
     ] = False,
+    no_report: Annotated[
+        bool, typer.Option("--no-report", help="Do not write each folder's report.html.")
+    ] = False,
 ) -> None:
     """Reprocess every scan folder under ROOT with one pipeline: failures are isolated and retried,
-    folders already up to date are not run again, OUTPUT/batch.json says what became of each.
+    folders already up to date are not run again, OUTPUT/batch.json (and batch.html, linking each
+    folder's report.html) says what became of each.
 
     Exit codes: 0 every folder succeeded, 3 some failed (the rest finished), 2 a usage error.
 
@@ -91,7 +95,7 @@ def batch(
     first = next((j for j in found if j.inputs), found[0])  # the pipeline checked once, on real scans
     pipe = config.load(pipeline, overrides=set_, output=first.output, inputs=first.inputs or None)
     store = _open_cache(cache, pipe.cache)  # the pipeline may name the cache: known only now
-    todo = [replace(j, cache=str(store.root)) for j in found]
+    todo = [replace(j, cache=str(store.root), report=not no_report) for j in found]
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     if dry_run:
         with Progress(*columns, console=con, transient=True) as bar:

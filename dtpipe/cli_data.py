@@ -324,6 +324,7 @@ def eval_run(
         result["compared_with"] = {"output": str(compare), "run": other.get("run"), "coverage": _summary(other)}
         _write_eval(compare, other)
     _write_eval(output, result)
+    refreshed = [d for d in (output, compare) if d is not None and _refresh_report(d, cache)]
     if as_json:  # what eval.json holds, on stdout
         _json(result)
         return
@@ -335,12 +336,30 @@ def eval_run(
     for note in result.get("skipped", []):
         con.print(f"[yellow]skipped[/] {note}")
     con.print(f"Wrote [bold]{output / 'eval.json'}[/]" + (f" and [bold]{compare / 'eval.json'}[/]" if compare else ""))
+    for d in refreshed:
+        con.print(f"Updated [bold]{d / 'report.html'}[/] with the scores")
 
 
 def _write_eval(output: Path, result: dict) -> None:
     from dtpipe.atomic import write_atomic
 
     write_atomic(output / "eval.json", (json.dumps(result, indent=1) + "\n").encode())
+
+
+def _refresh_report(output: Path, cache: Path | None) -> bool:
+    """Rewrite the run's report.html, where it has one, so that it shows the new scores."""
+    from dtpipe import report
+    from dtpipe.cache import Cache
+
+    if not (output / "report.html").is_file():
+        return False
+    try:
+        report.write(output, Cache(cache) if cache is not None else None)
+    except Exception as e:  # the scores are written; the page is extra
+        warning = f"[yellow]warning[/] report.html not updated: {type(e).__name__}: {e}"
+        _console(stderr=True).print(warning, soft_wrap=True)
+        return False
+    return True
 
 
 def _summary(result: dict) -> dict:

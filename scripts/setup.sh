@@ -8,6 +8,8 @@
 #   VENV              venv folder (default: .venv)
 #   BLENDER           1: install Debian's blender (about 1 GB) for the test that imports twin.fbx
 #                     with Blender's own importer; without it that test skips (CI sets it)
+#   CHROMIUM          1: install Debian's chromium for the tests that open report.html in a real
+#                     browser; without it they skip (CI sets it)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -61,7 +63,9 @@ fi
 # The Khronos glTF-Validator (npm), which the tests run on every GLB dtpipe writes, and three.js,
 # whose GLTFLoader they open it with as a web viewer would; into the venv, so nothing outside it
 # changes. Without Node.js the tests that need them say so and skip.
-NODE_PACKAGES=(gltf-validator@2.0.0-dev.3.10 three@0.187.0)
+# esbuild bundles three.js with dtpipe's viewer (dtpipe/viewer/viewer.js) into viewer.min.js, which
+# `dtpipe report` inlines into report.html.
+NODE_PACKAGES=(gltf-validator@2.0.0-dev.3.10 three@0.187.0 esbuild@0.28.2)
 if ! command -v npm >/dev/null && [ "$SUDO" != false ]; then
     say "installing Node.js and npm (for the glTF validator and three.js the tests run)"
     apt_install nodejs npm || true
@@ -69,12 +73,19 @@ fi
 if command -v npm >/dev/null; then
     say "installing ${NODE_PACKAGES[*]} into $VENV/node"
     npm install -s --prefix "$VENV/node" --no-audit --no-fund "${NODE_PACKAGES[@]}" >/dev/null
+    say "bundling the report's 3D viewer (three.js + dtpipe/viewer/viewer.js)"
+    NODE_PATH="$VENV/node/node_modules" "$VENV/node/node_modules/.bin/esbuild" dtpipe/viewer/viewer.js --bundle \
+        --minify --format=iife --log-level=warning --outfile=dtpipe/viewer/viewer.min.js
 else
-    say "no npm: the glTF validator and three.js tests will skip"
+    say "no npm: report.html will show a static picture of the twin; the glTF validator and three.js tests will skip"
 fi
 if [ "${BLENDER:-0}" = 1 ] && ! command -v blender >/dev/null; then
     say "installing Debian's blender (for the FBX read-back test)"
     if [ "$SUDO" = false ] || ! apt_install blender; then say "blender did not install: the Blender FBX test will skip"; fi
+fi
+if [ "${CHROMIUM:-0}" = 1 ] && ! command -v chromium >/dev/null; then
+    say "installing Debian's chromium (for the report's browser tests)"
+    if [ "$SUDO" = false ] || ! apt_install chromium; then say "chromium did not install: the browser tests will skip"; fi
 fi
 "$VENV/bin/dtpipe" --version
 touch "$VENV/.dtpipe-setup"
