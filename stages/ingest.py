@@ -6,11 +6,17 @@ pipeline's `units` to metres. Georeferenced coordinates (say 500000, 5700000) ar
 local origin for the whole site, in float64, before anything becomes float32; the offset travels
 with the data and export puts it back. NaN and infinite points (the empty pixels of organised
 clouds) are dropped and counted.
+
+Files are read a chunk of points at a time (`dtpipe.io.stream_scans`), and `voxel` and `max_points`
+thin each scan while it streams, so that what ingest holds is bounded by what it keeps, not by the
+files: a 40M-point station read with `voxel: 0.01` never holds more than its kept points and one
+chunk. Kept points are the scan's own returns, in float64 until the site's origin is taken off.
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -21,7 +27,7 @@ from dtpipe.artifacts import Collection, PointCloud, ScanFiles
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig
 
-VERSION = 1
+VERSION = 2
 TAKES = (In(ScanFiles, "files"),)
 GIVES = Collection[PointCloud]
 
@@ -41,26 +47,38 @@ class Config(StageConfig):
         description="When a file records no scanner pose, assume the scanner stood at its origin (false for merged, pre-registered clouds).",
     )
     min_points: int = Field(1, ge=1, description="Fail on a scan with fewer valid points than this.")
+    voxel: float | None = Field(
+        None,
+        gt=0,
+        description="Keep one point per cube of this size (m) of each scan, the first the scan returned, while reading it; null keeps every point.",
+    )
+    max_points: int | None = Field(
+        None,
+        ge=1,
+        description="Keep at most this many points of each scan (after voxel), drawn evenly at random while reading; null: no cap.",
+    )
+    seed: int = Field(0, description="Seed of the max_points draw.")
+
+
+VOXEL_BITS = 21  # per axis in a packed voxel key: a scan may span 2^21 voxels (21 km at 1 cm)
 
 
 def run(inputs: tuple[ScanFiles], config: Config) -> Collection[PointCloud]:
-    from dtpipe.io import read_scans
+    from dtpipe.io import stream_scans
 
     (files,) = inputs
     scale = UNIT_METRES[files.units]
-    raw = []  # (file name, RawScan, world-frame translation used for the origin)
+    raw = []  # (file name, _Kept)
     for f in progress.track(files.files, note="reading"):
-        for scan in read_scans(f.path):
-            raw.append((f.name, scan))
+        for k, chunks in enumerate(stream_scans(f.path)):
+            raw.append((f.name, _read(chunks, scale, config, seed=(config.seed, len(raw), k), source=f.name)))
     # One origin for the site, from the scanner positions or the data, rounded to whole metres.
     anchors = []
     for _, s in raw:
         if s.pose is not None:
             anchors.append(s.pose[:3, 3] * scale)
-        else:
-            finite = s.points[np.isfinite(s.points).all(axis=1)]
-            if len(finite):
-                anchors.append(np.median(finite[:: max(1, len(finite) // 10000)], axis=0) * scale)
+        elif len(s.points):
+            anchors.append(np.median(s.points[:: max(1, len(s.points) // 10000)], axis=0))
     anchor = np.median(np.array(anchors), axis=0) if anchors else np.zeros(3)
     big = bool(np.abs(anchor).max() > RECENTRE_ABOVE) if anchors else False
     origin = (
@@ -77,9 +95,7 @@ def run(inputs: tuple[ScanFiles], config: Config) -> Collection[PointCloud]:
 
     clouds, names = [], set()
     for fname, s in raw:
-        ok = np.isfinite(s.points).all(axis=1)
-        dropped = int((~ok).sum())
-        pts = s.points[ok] * scale
+        pts, dropped = s.points, s.dropped
         if len(pts) < config.min_points:
             raise BadInput(
                 fname,
@@ -104,8 +120,8 @@ def run(inputs: tuple[ScanFiles], config: Config) -> Collection[PointCloud]:
         clouds.append(
             PointCloud(
                 points=local.astype(np.float32),
-                intensity=s.intensity[ok] if s.intensity is not None else None,
-                colors=s.colors[ok] if s.colors is not None else None,
+                intensity=s.intensity,
+                colors=s.colors,
                 sensors=sensors,
                 sensor_names=(name,) * len(sensors),
                 pose=pose,
@@ -114,13 +130,111 @@ def run(inputs: tuple[ScanFiles], config: Config) -> Collection[PointCloud]:
                 pose_source="file" if s.pose is not None else "unknown",
             )
         )
-        log.info(
-            "%s: scan '%s', %d points%s",
-            fname,
-            name,
-            len(pts),
-            f" ({dropped} NaN/Inf dropped)" if dropped else "",
-        )
+        thinned = f" of {s.read:,} read" if s.read - dropped != len(pts) else ""
+        log.info("%s: scan '%s', %s points%s%s", fname, name, f"{len(pts):,}", thinned,
+                 f" ({dropped:,} NaN/Inf dropped)" if dropped else "")  # fmt: skip
     if origin.any():
         log.info("re-centred on local origin %s m", origin.tolist())
     return Collection.of(clouds, PointCloud)
+
+
+@dataclass(frozen=True)
+class _Kept:
+    """What ingest keeps of one scan, in scan order: finite points in metres (float64, the scan's
+    frame), their attributes and a key per point (its voxel, or its random draw for max_points),
+    with the file's pose (file units), how many points were read and how many were not finite."""
+
+    name: str
+    pose: np.ndarray | None
+    points: np.ndarray  # (n, 3) float64
+    intensity: np.ndarray | None  # (n,) float32
+    colors: np.ndarray | None  # (n, 3) uint8
+    key: np.ndarray | None = None  # (n,) int64 packed voxel or float64 draw
+    read: int = 0
+    dropped: int = 0
+
+    def take(self, index: np.ndarray) -> _Kept:
+        pick = lambda a: None if a is None else a[index]  # noqa: E731
+        return replace(self, points=self.points[index], intensity=pick(self.intensity), colors=pick(self.colors),
+                       key=pick(self.key))  # fmt: skip
+
+    @staticmethod
+    def join(parts: list[_Kept]) -> _Kept:
+        if len(parts) == 1:
+            return parts[0]
+
+        def cat(k: str) -> np.ndarray | None:
+            return None if getattr(parts[0], k) is None else np.concatenate([getattr(p, k) for p in parts])
+
+        return replace(parts[0], points=cat("points"), intensity=cat("intensity"), colors=cat("colors"),
+                       key=cat("key"))  # fmt: skip
+
+    def thin(self, max_points: int | None) -> _Kept:
+        """The max_points points with the smallest draws (`key`), in scan order."""
+        if max_points is None or self.key is None or len(self.key) <= max_points:
+            return self
+        return self.take(np.sort(np.argpartition(self.key, max_points - 1)[:max_points]))
+
+
+def _read(chunks, scale: float, config: Config, seed: tuple[int, ...], source: str) -> _Kept:
+    """One scan, streamed: each chunk's finite points kept, thinned to the first point of each
+    voxel, or to max_points, as it goes. Holds what is kept (and for max_points alone at most twice
+    that, between thinnings), the voxels seen (8 bytes each) and a chunk."""
+    draw = np.random.default_rng(list(seed))
+    voxels = _Voxels(config.voxel, source) if config.voxel else None
+    parts: list[_Kept] = []
+    held = after_thinning = read = dropped = 0
+    for raw in chunks:
+        ok = np.isfinite(raw.points).all(axis=1)
+        part = _Kept(raw.name, raw.pose, raw.points[ok] * scale, None if raw.intensity is None else raw.intensity[ok],
+                     None if raw.colors is None else raw.colors[ok])  # fmt: skip
+        read, dropped = read + len(ok), dropped + int((~ok).sum())
+        if voxels is not None:
+            part = part.take(voxels.first(part.points, raw.name))
+        elif config.max_points is not None:
+            part = replace(part, key=draw.random(len(part.points))).thin(config.max_points)
+        parts.append(part)
+        held += len(part.points)
+        if part.key is not None and held > 2 * after_thinning + len(ok):  # max_points: thin what is held
+            parts = [_Kept.join(parts).thin(config.max_points)]
+            held = after_thinning = len(parts[0].points)
+    kept = _Kept.join(parts)
+    if config.max_points is not None:
+        if voxels is not None:  # the cap over what the voxels kept
+            kept = replace(kept, key=draw.random(len(kept.points)))
+        kept = kept.thin(config.max_points)
+    return replace(kept, key=None, read=read, dropped=dropped)
+
+
+class _Voxels:
+    """The voxels of one scan seen so far: which of a chunk's points is the first of its voxel.
+    A voxel's key is floor(p / size) per axis, relative to the scan's first voxel, VOXEL_BITS bits
+    each, packed in one int64; the keys seen are held sorted."""
+
+    def __init__(self, size: float, source: str) -> None:
+        self.size, self.source, self.origin = size, source, None
+        self.seen = np.zeros(0, np.int64)
+
+    def first(self, points: np.ndarray, scan: str) -> np.ndarray:
+        """(m,) sorted indices of the points whose voxel no earlier point (this chunk's or before) held."""
+        key = self._keys(points, scan)
+        unique, first = np.unique(key, return_index=True)
+        at = np.searchsorted(self.seen, unique)
+        new = (
+            self.seen[np.minimum(at, len(self.seen) - 1)] != unique
+            if len(self.seen)
+            else np.ones(len(unique), bool)
+        )
+        self.seen = np.insert(self.seen, at[new], unique[new])
+        return np.sort(first[new])
+
+    def _keys(self, points: np.ndarray, scan: str) -> np.ndarray:
+        cell = np.floor(points / self.size).astype(np.int64)
+        if self.origin is None and len(cell):
+            self.origin = cell[0]
+        half = 1 << (VOXEL_BITS - 1)
+        d = cell - (self.origin if self.origin is not None else 0) + half
+        if len(d) and (d.min() < 0 or d.max() >= 2 * half):
+            raise BadInput(self.source, f"scan '{scan}' spans more than {2 * half:,} voxels of ingest.voxel "
+                           f"{self.size} m along an axis", fix="raise ingest.voxel")  # fmt: skip
+        return (d[:, 0] << (2 * VOXEL_BITS)) | (d[:, 1] << VOXEL_BITS) | d[:, 2]

@@ -564,3 +564,97 @@ def test_pcd_binary_compressed_without_the_c_module(tmp_path, monkeypatch):
     for path in (with_c, without):
         (back,) = read_scans(path)
         np.testing.assert_array_equal(back.points, scan.points.astype(np.float32))
+
+
+# -- streaming: a chunk of points at a time -------------------------------------------------------
+
+
+def streamed(path: Path, chunk: int) -> list[RawScan]:
+    """Each scan of `path` read through stream_scans, its chunks joined (and checked to be <= chunk)."""
+    from dtpipe.io import stream_scans
+
+    out = []
+    for scan in stream_scans(path, chunk):
+        parts = list(scan)
+        assert parts and all(len(p.points) <= chunk for p in parts)
+        assert len({(p.name, None if p.pose is None else p.pose.tobytes()) for p in parts}) == 1
+        joined = {k: None if getattr(parts[0], k) is None else np.concatenate([getattr(p, k) for p in parts])
+                  for k in ("points", "intensity", "colors")}  # fmt: skip
+        out.append(RawScan(**joined, pose=parts[0].pose, name=parts[0].name, grid=None))
+    return out
+
+
+@pytest.mark.parametrize(("suffix", "options", "tol", "has_i", "has_c", "has_pose"), FORMATS, ids=IDS)
+def test_streaming_gives_the_points_of_the_whole_read(tmp_path, suffix, options, tol, has_i, has_c, has_pose):
+    path = tmp_path / f"scan{suffix}"
+    write_scan(path, make_scan(n=5003), **options)
+    whole, parts = read_scans(path), streamed(path, chunk=997)
+    assert len(whole) == len(parts)
+    for a, b in zip(whole, parts, strict=True):
+        np.testing.assert_array_equal(a.points, b.points)
+        for k in ("intensity", "colors"):
+            assert (getattr(a, k) is None) == (getattr(b, k) is None)
+            if getattr(a, k) is not None:
+                np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+        assert a.name == b.name and ((a.pose is None and b.pose is None) or np.array_equal(a.pose, b.pose))
+
+
+@pytest.mark.parametrize(("suffix", "options", "streams"), [
+    (".ply", {}, True), (".pcd", {"data": "binary"}, True), (".pcd", {"data": "ascii"}, False),
+    (".pcd", {"data": "binary_compressed"}, False), (".las", {}, True), (".laz", {}, True),
+    (".e57", {}, True)])  # fmt: skip
+def test_binary_ply_pcd_las_and_e57_stream_without_reading_the_whole_file(tmp_path, suffix, options, streams):
+    import importlib
+
+    from dtpipe.io import STREAMS
+
+    path = tmp_path / f"scan{suffix}"
+    write_scan(path, make_scan(n=2000), **options)
+    module, name = STREAMS[suffix]
+    got = getattr(importlib.import_module(f"dtpipe.io.{module}"), name)(path, 500)
+    assert (got is not None) == streams
+    if streams:  # each scan's chunks taken before the next scan is asked for
+        assert [[len(c.points) for c in chunks] for chunks in got] == [[500] * 4]
+
+
+@pytest.mark.parametrize(("suffix", "options"), DAMAGE, ids=[s + o.get("data", "") for s, o in DAMAGE])
+def test_streaming_a_damaged_file_gives_bad_input_or_scans_never_a_raw_error(tmp_path, suffix, options):
+    write_scan(tmp_path / f"ok{suffix}", make_scan(n=300), **options)
+    good = (tmp_path / f"ok{suffix}").read_bytes()
+    rng = np.random.default_rng(12)
+    for trial in range(40):
+        if trial % 2:
+            raw = bytearray(good[: rng.integers(1, len(good))])
+        else:
+            raw = bytearray(good)
+            for _ in range(rng.integers(1, 6)):
+                raw[rng.integers(0, min(len(raw), 400))] = rng.integers(0, 256)
+        path = tmp_path / f"damaged_{trial}{suffix}"
+        path.write_bytes(bytes(raw))
+        try:
+            scans = streamed(path, chunk=64)
+        except BadInput as err:
+            assert err.source == str(path) and "\n" not in str(err)
+        else:
+            assert all(isinstance(s, RawScan) for s in scans)
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".pcd", ".las", ".laz", ".e57"])
+def test_an_empty_cloud_streams_as_one_empty_scan(tmp_path, suffix):
+    empty = RawScan(np.zeros((0, 3)), np.zeros(0, np.float32), np.zeros((0, 3), np.uint8), None, "e", None)
+    write_scan(tmp_path / f"e{suffix}", empty)
+    (back,) = streamed(tmp_path / f"e{suffix}", chunk=10)
+    assert back.points.shape == (0, 3)
+
+
+def test_an_organized_e57_streams_its_valid_points_in_file_order(tmp_path):
+    rows, cols = 7, 11
+    pts = np.random.default_rng(4).normal(size=(rows * cols, 3))
+    pts[::5] = np.nan  # invalid pixels
+    grid = RawScan(pts, np.ones(rows * cols, np.float32), None, None, "grid", (rows, cols))
+    write_scan(tmp_path / "g.e57", grid)
+    (whole,) = read_scans(tmp_path / "g.e57")
+    (part,) = streamed(tmp_path / "g.e57", chunk=10)
+    assert whole.grid == (rows, cols) and part.grid is None
+    finite = lambda a: a[np.isfinite(a).all(axis=1)]  # noqa: E731
+    np.testing.assert_array_equal(finite(part.points), finite(whole.points))  # row-major both

@@ -160,11 +160,15 @@ def test_mesh_ball_pivots_a_part_thinner_than_the_poisson_cells():
                        normals=np.concatenate([n for _, n in cube + fin]).astype(np.float32))  # fmt: skip
 
     def near(m, parts):
-        return (distance(np.concatenate([p for p, _ in parts]), raycaster([(m.vertices, m.faces)])) < 0.01).mean()
+        return (
+            distance(np.concatenate([p for p, _ in parts]), raycaster([(m.vertices, m.faces)])) < 0.01
+        ).mean()
 
     plain, filled = call("mesh", cloud, depth=6, gap_fill=None), call("mesh", cloud, depth=6)
     assert near(plain, fin) < 0.2 and near(plain, cube) > 0.99
-    assert near(filled, fin) > 0.95 and near(filled, cube) > 0.99  # but its root, within 1.5 cells of the cube
+    assert (
+        near(filled, fin) > 0.95 and near(filled, cube) > 0.99
+    )  # but its root, within 1.5 cells of the cube
 
 
 def test_mesh_rejects_tiny_clouds():
@@ -281,6 +285,67 @@ def test_ingest_uses_the_pose_the_file_records(tmp_path):
     (c,) = scans
     np.testing.assert_allclose(c.world_points(), [[3.0, 0, 0]])
     np.testing.assert_allclose((c.pose @ c.sensors[0])[:3, 3], [2, 0, 0])
+
+
+def _first_per_voxel(points: np.ndarray, size: float) -> np.ndarray:
+    """Reference: indices of the first point of each voxel, in order (the whole cloud at once)."""
+    _, first = np.unique(np.floor(points / size).astype(np.int64), axis=0, return_index=True)
+    return np.sort(first)
+
+
+@pytest.mark.parametrize("chunk", [10**9, 1000, 333])  # one chunk, and voxels split across chunks
+def test_ingest_voxel_keeps_the_first_point_of_each_voxel_however_the_file_is_chunked(
+    tmp_path, monkeypatch, chunk
+):
+    import dtpipe.io
+
+    rng = np.random.default_rng(3)
+    pts = np.round(rng.uniform(0, 2, (6000, 3)), 3)
+    pts[::97] = np.nan  # dropped first, then thinned
+    monkeypatch.setattr(dtpipe.io.stream_scans, "__defaults__", (chunk,))  # what ingest reads with
+    files = scan_files(tmp_path, [raw(pts, intensity=np.arange(6000, dtype=np.float32))])
+    (cloud,) = call("ingest", files, voxel=0.25)
+    finite = pts[np.isfinite(pts).all(axis=1)]
+    want = _first_per_voxel(finite, 0.25)
+    np.testing.assert_allclose(cloud.points, finite[want], atol=1e-6)
+    np.testing.assert_array_equal(cloud.intensity, np.arange(6000)[np.isfinite(pts).all(axis=1)][want])
+    assert len(cloud) == len(want) < 600  # 8 ** 3 = 512 voxels
+
+
+def test_ingest_max_points_draws_evenly_and_reproducibly_across_chunks(tmp_path, monkeypatch):
+    import dtpipe.io
+
+    monkeypatch.setattr(dtpipe.io.stream_scans, "__defaults__", (700,))
+    pts = np.column_stack([np.arange(20000) / 20000, np.zeros(20000), np.zeros(20000)])
+    files = scan_files(tmp_path, [raw(pts)])
+    a, b = call("ingest", files, max_points=2000), call("ingest", files, max_points=2000)
+    (ca,), (cb,) = a, b
+    assert len(ca) == 2000 and np.array_equal(ca.points, cb.points)  # same seed, same draw
+    x = ca.points[:, 0]
+    assert np.all(np.diff(x) > 0)  # scan order kept, no point twice
+    assert np.histogram(x, bins=10, range=(0, 1))[0].min() > 150  # even: about 200 per tenth
+    (cc,) = call("ingest", files, max_points=2000, seed=1)
+    assert not np.array_equal(ca.points, cc.points)
+    (few,) = call("ingest", files, max_points=50000)
+    assert len(few) == 20000  # a cap above the scan's size keeps it whole
+
+
+def test_ingest_voxel_then_max_points_and_survey_coordinates_stay_exact(tmp_path):
+    base = np.array([500123.25, 5700456.5, 210.0])
+    rng = np.random.default_rng(1)
+    pts = base + np.round(rng.uniform(0, 4, (5000, 3)), 4)
+    (cloud,) = call("ingest", scan_files(tmp_path, [raw(pts)], suffix=".ply"), voxel=0.5, max_points=100)
+    world = cloud.points.astype(np.float64) + cloud.origin
+    assert len(cloud) == 100
+    kept = pts[_first_per_voxel(pts, 0.5)]
+    d = np.abs(world[:, None, :] - kept[None, :, :]).max(axis=2).min(axis=1)
+    assert d.max() < 1e-3  # each a kept voxel's own point (float32 after the origin is taken off)
+
+
+def test_ingest_voxel_too_small_for_the_scan_says_so(tmp_path):
+    pts = np.array([[0.0, 0, 0], [3000.0, 0, 0]])
+    with pytest.raises(BadInput, match="raise ingest.voxel"):
+        call("ingest", scan_files(tmp_path, [raw(pts)]), voxel=0.001)
 
 
 def test_ingest_rejects_an_unreadable_file(tmp_path):

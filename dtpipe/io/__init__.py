@@ -1,9 +1,11 @@
 """Scan-file readers and writers: PLY, PCD, XYZ/PTS/TXT/CSV, LAS/LAZ and E57.
 
 `read_scans(path)` and `write_scan(path, scan)` dispatch on the lower-case suffix through `SUFFIXES`,
-an explicit table of (module, reader, writer) names. The format modules are imported only when a
-file of their type is read or written, and they import laspy / pye57 / lzf inside the functions
-that need them, so `import dtpipe.io` costs numpy only.
+an explicit table of (module, reader, writer) names. `stream_scans(path, chunk)` reads a file a
+chunk of points at a time, through the format's streaming reader where `STREAMS` names one (LAS/LAZ
+by laspy's chunk iterator, E57 by libE57's reader, binary PLY and PCD by plain reads), else by
+slicing the whole read. The format modules are imported only when a file of their type is read or
+written, and they import laspy / pye57 / lzf inside the functions that need them, so `import dtpipe.io` costs numpy only.
 
 Every file that cannot be read raises `dtpipe.errors.BadInput` naming the file.
 """
@@ -13,7 +15,8 @@ from __future__ import annotations
 import importlib
 import struct
 import warnings
-from dataclasses import dataclass
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,8 +30,10 @@ __all__ = [
     "pose_from_quaternion",
     "pose_or_none",
     "quaternion_from_pose",
+    "STREAMS",
     "read_scans",
     "require",
+    "stream_scans",
     "write_scan",
 ]
 
@@ -73,6 +78,20 @@ SUFFIXES: dict[str, tuple[str, str, str]] = {
 }
 
 
+# suffix -> (module in dtpipe.io, streaming reader): readers that hold at most a chunk of points
+# in memory. A streaming reader takes (Path, chunk) and yields, per scan, an iterator of RawScans of
+# at most `chunk` points; it may hand a file it cannot stream (ASCII, compressed) back to the whole
+# read by returning None before yielding anything.
+STREAMS: dict[str, tuple[str, str]] = {
+    ".ply": ("ply", "stream_ply"),
+    ".pcd": ("pcd", "stream_pcd"),
+    ".las": ("las", "stream_las"),
+    ".laz": ("las", "stream_las"),
+    ".e57": ("e57", "stream_e57"),
+}
+CHUNK_POINTS = 2_000_000  # a chunk's points: 48 MB of float64 coordinates
+
+
 def _lookup(path: Path, which: int):
     suffix = path.suffix.lower()
     if suffix not in SUFFIXES:
@@ -109,6 +128,61 @@ def read_scans(path: str | Path) -> list[RawScan]:
         # raw parser traceback.
         raise BadInput(str(path), f"cannot parse file: {type(err).__name__}: {err}") from err
     return out if isinstance(out, list) else [out]
+
+
+def _guarded(path: Path, read):
+    """Call `read()` turning what a malformed file raises into BadInput naming it (as read_scans)."""
+    try:
+        with np.errstate(invalid="ignore", over="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return read()
+    except BadInput:
+        raise
+    except (ValueError, IndexError, KeyError, OverflowError, struct.error, UnicodeDecodeError) as err:
+        raise BadInput(str(path), f"cannot parse file: {type(err).__name__}: {err}") from err
+
+
+def _chunks(scan: RawScan, chunk: int) -> Iterator[RawScan]:
+    """A whole scan as RawScans of at most `chunk` points (the grid does not survive slicing)."""
+    n = len(scan.points)
+    if n <= chunk:
+        yield scan
+        return
+    for i in range(0, n, chunk):
+        part = slice(i, i + chunk)
+        yield replace(scan, points=scan.points[part], grid=None,
+                      intensity=None if scan.intensity is None else scan.intensity[part],
+                      colors=None if scan.colors is None else scan.colors[part])  # fmt: skip
+
+
+def stream_scans(path: str | Path, chunk: int = CHUNK_POINTS) -> Iterator[Iterator[RawScan]]:
+    """Every scan in `path`, each as an iterator of RawScans of at most `chunk` points in file order
+    (same name and pose; grid None once a scan is split). Exhaust each scan's iterator before
+    asking for the next scan. The same points as `read_scans`, in the same order.
+
+    Raises `BadInput` for a missing, empty, unsupported or malformed file, while reading.
+    """
+    path = Path(path)
+    _lookup(path, 1)  # an unsupported suffix fails here, as in read_scans
+    suffix = path.suffix.lower()
+    if suffix in STREAMS and path.is_file() and path.stat().st_size:
+        module, name = STREAMS[suffix]
+        streamer = getattr(importlib.import_module(f"dtpipe.io.{module}"), name)
+        scans = _guarded(path, lambda: streamer(path, chunk))
+        if scans is not None:
+            for scan in _guarded_iter(path, iter(scans)):
+                yield _guarded_iter(path, scan)
+            return
+    for scan in read_scans(path):
+        yield _chunks(scan, chunk)
+
+
+def _guarded_iter(path: Path, chunks: Iterator[RawScan]) -> Iterator[RawScan]:
+    while True:
+        part = _guarded(path, lambda: next(chunks, None))
+        if part is None:
+            return
+        yield part
 
 
 def write_scan(path: str | Path, scan: RawScan, **options) -> None:

@@ -209,6 +209,87 @@ def _read_scan(e57, i: int, path: Path, count: int) -> RawScan:
             k: np.zeros(0, dtype="f8" if k.startswith(("cartesian", "spherical")) else "f4")
             for k in header.point_fields
         }
+    xyz, intensity, colors = _fields(data, i, path)
+    grid = None
+    if "rowIndex" in data and "columnIndex" in data and len(xyz):
+        rows, cols = data["rowIndex"].astype(np.int64), data["columnIndex"].astype(np.int64)
+        shape = (int(rows.max()) + 1, int(cols.max()) + 1)
+        flat = rows * shape[1] + cols
+        if shape[0] * shape[1] <= 4 * len(xyz) and len(np.unique(flat)) == len(flat):
+            grid = shape
+            xyz = _scatter(xyz, flat, shape, np.nan)
+            intensity = None if intensity is None else _scatter(intensity, flat, shape, 0)
+            colors = None if colors is None else _scatter(colors, flat, shape, 0)
+    return RawScan(points=xyz, intensity=intensity, colors=colors, pose=_pose(header),
+                   name=_name(header, i, path, count), grid=grid)  # fmt: skip
+
+
+def stream_e57(path: Path, chunk: int):
+    """Per scan of an E57, its points as RawScans of at most `chunk` points, in file order (an
+    organized scan's grid is not rebuilt: its points come as stored, NaN for invalid ones), read
+    through libE57's compressed-vector reader with buffers of `chunk` records."""
+    pye57 = require("pye57", "pye57")
+    from pye57.e57 import SUPPORTED_POINT_FIELDS
+
+    src = str(path)
+    try:
+        e57 = pye57.E57(src)
+    except Exception as err:
+        raise BadInput(
+            src, f"not a readable E57 file: {_why(err)}", fix="check the file opens in CloudCompare"
+        ) from None
+
+    def scan(i: int, count: int):
+        header = e57.get_header(i)
+        name, pose = _name(header, i, path, count), _pose(header)
+        fields = [f for f in header.point_fields if f in SUPPORTED_POINT_FIELDS]
+        if not header.point_count:
+            yield RawScan(np.zeros((0, 3)), None, None, pose, name, None)
+            return
+        data, buffers = e57.make_buffers(fields, min(chunk, header.point_count))
+        reader = header.points.reader(buffers)
+        try:
+            while got := reader.read():
+                xyz, intensity, colors = _fields({k: v[:got] for k, v in data.items()}, i, path)
+                yield RawScan(points=xyz, intensity=intensity, colors=colors, pose=pose, name=name, grid=None)
+        finally:
+            reader.close()
+
+    def scans():
+        try:
+            count = e57.scan_count
+            if not count:
+                raise BadInput(src, "the E57 file holds no scans (data3D is empty)")
+            for i in range(count):
+                yield _checked(src, scan(i, count))
+        finally:
+            e57.close()
+
+    return scans()
+
+
+def _checked(src: str, chunks):
+    """The chunks of a scan, libE57's errors on damaged point data turned into BadInput."""
+    while True:
+        try:
+            part = next(chunks, None)
+        except BadInput:
+            raise
+        except Exception as err:
+            raise BadInput(src, f"cannot read E57 scan data: {_why(err)}") from None
+        if part is None:
+            return
+        yield part
+
+
+def _name(header, i: int, path: Path, count: int) -> str:
+    if header.node.isDefined("name") and header["name"].value().strip():
+        return header["name"].value().strip()
+    return path.stem if count == 1 else f"{path.stem}_{i}"
+
+
+def _fields(data: dict[str, np.ndarray], i: int, path: Path):
+    """(xyz (n, 3) float64 with NaN for invalid points, intensity or None, colours or None)."""
     if all(k in data for k in _CARTESIAN):
         xyz = np.column_stack([data[k] for k in _CARTESIAN]).astype(np.float64)
         invalid = data.get("cartesianInvalidState")
@@ -228,22 +309,7 @@ def _read_scan(e57, i: int, path: Path, count: int) -> RawScan:
         if all(k in data for k in _COLOR)
         else None
     )
-
-    grid = None
-    if "rowIndex" in data and "columnIndex" in data and len(xyz):
-        rows, cols = data["rowIndex"].astype(np.int64), data["columnIndex"].astype(np.int64)
-        shape = (int(rows.max()) + 1, int(cols.max()) + 1)
-        flat = rows * shape[1] + cols
-        if shape[0] * shape[1] <= 4 * len(xyz) and len(np.unique(flat)) == len(flat):
-            grid = shape
-            xyz = _scatter(xyz, flat, shape, np.nan)
-            intensity = None if intensity is None else _scatter(intensity, flat, shape, 0)
-            colors = None if colors is None else _scatter(colors, flat, shape, 0)
-
-    name = path.stem if count == 1 else f"{path.stem}_{i}"
-    if header.node.isDefined("name") and header["name"].value().strip():
-        name = header["name"].value().strip()
-    return RawScan(points=xyz, intensity=intensity, colors=colors, pose=_pose(header), name=name, grid=grid)
+    return xyz, intensity, colors
 
 
 def _why(err: BaseException) -> str:

@@ -25,23 +25,61 @@ def read_las(path: Path) -> RawScan:
     except (KeyboardInterrupt, SystemExit):
         raise
     except BaseException as err:  # LaspyException, ValueError, ...; lazrs panics are BaseExceptions
-        raise BadInput(
-            str(path),
-            f"not a readable LAS/LAZ file: {(str(err).strip().splitlines() or [type(err).__name__])[0]}",
-            fix="check the file with `pdal info` or lasinfo",
-        ) from None
-    points = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)]).astype(np.float64)
+        raise _unreadable(path, err) from None
+    return _scan(las, path.stem)
+
+
+def _scan(points, name: str, wide: bool | None = None, keep: bool = False):
+    """RawScan of laspy points (a whole file's or a chunk's). RGB is 16-bit (shifted to 8) where
+    `wide`, or, where it is None, where a channel exceeds 255; keep: return (scan, wide)."""
+    xyz = np.column_stack([np.asarray(points.x), np.asarray(points.y), np.asarray(points.z)]).astype(
+        np.float64
+    )
     colors = None
-    if {"red", "green", "blue"} <= set(las.point_format.dimension_names):
-        c = np.column_stack([np.asarray(las.red), np.asarray(las.green), np.asarray(las.blue)])
-        colors = (c >> 8 if c.size and c.max() > 255 else c).astype(np.uint8)
-    return RawScan(
-        points=points,
-        intensity=np.asarray(las.intensity).astype(np.float32),
-        colors=colors,
-        pose=None,
-        name=path.stem,
-        grid=None,
+    if {"red", "green", "blue"} <= set(points.point_format.dimension_names):
+        c = np.column_stack([np.asarray(points.red), np.asarray(points.green), np.asarray(points.blue)])
+        wide = bool(c.size and c.max() > 255) if wide is None else wide
+        colors = (c >> 8 if wide else c).astype(np.uint8)
+    scan = RawScan(points=xyz, intensity=np.asarray(points.intensity).astype(np.float32), colors=colors,
+                   pose=None, name=name, grid=None)  # fmt: skip
+    return (scan, wide) if keep else scan
+
+
+def stream_las(path: Path, chunk: int):
+    """[the points of a LAS/LAZ as RawScans of at most `chunk` points], by laspy's chunk iterator
+    (LAZ decompressed a chunk at a time). 16-bit colour is decided on the first chunk."""
+    laspy = require("laspy", "'laspy[lazrs]'")
+
+    _check_header(path)
+    try:
+        reader = laspy.open(path)
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except BaseException as err:
+        raise _unreadable(path, err) from None
+
+    def chunks():
+        wide, empty = None, True
+        with reader:
+            try:
+                for points in reader.chunk_iterator(chunk):
+                    scan, wide = _scan(points, path.stem, wide, keep=True)
+                    empty = False
+                    yield scan
+            except (KeyboardInterrupt, SystemExit, GeneratorExit):
+                raise
+            except BaseException as err:
+                raise _unreadable(path, err) from None
+            if empty:  # a file of no points is still one (empty) scan, as read_las gives
+                yield RawScan(np.zeros((0, 3)), np.zeros(0, np.float32), None, None, path.stem, None)
+
+    return [chunks()]
+
+
+def _unreadable(path: Path, err: BaseException) -> BadInput:
+    first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+    return BadInput(
+        str(path), f"not a readable LAS/LAZ file: {first}", fix="check the file with `pdal info` or lasinfo"
     )
 
 

@@ -38,17 +38,61 @@ def read_pcd(path: Path) -> RawScan:
         raise BadInput(src, f"bad header: WIDTH {width} x HEIGHT {height} != POINTS {n}")
 
     cols = _read_body(header["DATA"][0].lower(), body, fields, n, src)
+    return _scan(cols, _viewpoint(header, src), path.stem, (height, width) if height > 1 else None, src)
+
+
+def _scan(cols: dict[str, np.ndarray], pose, name: str, grid, src: str) -> RawScan:
+    """RawScan of the fields {name: (n, count) array} of a whole file or a chunk of one."""
     points = np.column_stack([cols[k][:, 0] for k in "xyz"]).astype(np.float64)
     intensity = cols["intensity"][:, 0].astype(np.float32) if "intensity" in cols else None
     rgb = cols.get("rgb", cols.get("rgba"))
-    return RawScan(
-        points=points,
-        intensity=intensity,
-        colors=None if rgb is None else _unpack_rgb(rgb[:, 0], src),
-        pose=_viewpoint(header, src),
-        name=path.stem,
-        grid=(height, width) if height > 1 else None,
-    )
+    colors = None if rgb is None else _unpack_rgb(np.ascontiguousarray(rgb[:, 0]), src)
+    return RawScan(points=points, intensity=intensity, colors=colors, pose=pose, name=name, grid=grid)
+
+
+def stream_pcd(path: Path, chunk: int):
+    """[a binary PCD's points as RawScans of at most `chunk` points], read a chunk at a time;
+    None for ascii and binary_compressed PCD (read whole instead: LZF is one block)."""
+    src = str(path)
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+        while not _has_data_line(head) and len(head) < HEADER_LIMIT:
+            more = f.read(1 << 16)
+            if not more:
+                break
+            head += more
+    header, body = _split_header(head, src)
+    if header["DATA"][0].lower() != "binary":
+        return None
+    fields = _fields(header, src)
+    width = _int(header, "WIDTH", src, default=None)
+    height = _int(header, "HEIGHT", src, default=1)
+    n = _int(header, "POINTS", src, default=width * height)
+    if min(width, height, n) < 0 or width * height != n:
+        raise BadInput(src, f"bad header: WIDTH {width} x HEIGHT {height} != POINTS {n}")
+    rec = np.dtype([(name, dt, (count,)) for name, dt, count in fields])
+    offset, size = len(head) - len(body), path.stat().st_size
+    if size < offset + n * rec.itemsize:
+        raise BadInput(src, f"expected {n * rec.itemsize:,} bytes of binary data, file has {size - offset:,}",
+                       fix="the file is truncated")  # fmt: skip
+    pose = _viewpoint(header, src)
+
+    def chunks():
+        with open(path, "rb") as f:
+            f.seek(offset)
+            for i in range(0, max(n, 1), chunk):
+                part = np.fromfile(f, dtype=rec, count=min(chunk, n - i))
+                yield _scan({name: part[name] for name, _, _ in fields}, pose, path.stem, None, src)
+
+    return [chunks()]
+
+
+HEADER_LIMIT = 16 << 20  # a PCD header longer than this is not one
+
+
+def _has_data_line(head: bytes) -> bool:
+    at = head.find(b"DATA") if head.startswith(b"DATA") else head.find(b"\nDATA")
+    return at >= 0 and head.find(b"\n", at + 1) >= 0
 
 
 def write_pcd(path: Path, scan: RawScan, data: str = "binary") -> None:

@@ -29,8 +29,61 @@ _COLOR = (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_gr
 def read_ply(path: Path) -> RawScan:
     """Read the vertices of a PLY file as a scan. Colours given as floats are taken as 0..1."""
     src = str(path)
-    raw = path.read_bytes()
-    fmt, elements, body = _parse_header(raw, src)
+    fmt, elements, body = _parse_header(path.read_bytes(), src)
+    before, n, props, lower = _vertex_element(elements, src)
+    if fmt == "ascii":
+        v = _ascii_vertices(body, before, n, props, src)
+    else:
+        v = _binary_vertices(body, _FORMATS[fmt], before, n, props, src)
+    return _scan(v, lower, path.stem)
+
+
+def stream_ply(path: Path, chunk: int):
+    """[the vertices of a binary PLY as RawScans of at most `chunk` points], read a chunk at a time;
+    None for ASCII PLY and for list properties before the vertices (read whole instead)."""
+    src = str(path)
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+        while b"end_header" not in head and len(head) < HEADER_LIMIT:
+            more = f.read(1 << 16)
+            if not more:
+                break
+            head += more
+    fmt, elements, body = _parse_header(head, src)
+    before, n, props, lower = _vertex_element(elements, src)
+    if fmt == "ascii" or any(dt is None for _, _, eprops in before for _, dt, _ in eprops):
+        return None
+    order = _FORMATS[fmt]
+    offset = (
+        len(head)
+        - len(body)
+        + sum(
+            count * np.dtype([(p, order + dt) for p, dt, _ in eprops]).itemsize for _, count, eprops in before
+        )
+    )
+    dtype = np.dtype([(name, order + dt) for name, dt, _ in props])
+    size = path.stat().st_size
+    if size < offset + n * dtype.itemsize:
+        raise BadInput(src, f"expected {offset + n * dtype.itemsize:,} bytes of binary data, file has {size:,}",
+                       fix="the file is truncated")  # fmt: skip
+
+    def chunks():
+        wide = None  # 16-bit colours: decided on the first chunk, so that every chunk reads alike
+        with open(path, "rb") as f:
+            f.seek(offset)
+            for i in range(0, max(n, 1), chunk):
+                vertices = np.fromfile(f, dtype=dtype, count=min(chunk, n - i))
+                scan, wide = _scan(vertices, lower, path.stem, wide, keep=True)
+                yield scan
+
+    return [chunks()]
+
+
+HEADER_LIMIT = 16 << 20  # a PLY header longer than this (16 MiB of comments) is not one
+
+
+def _vertex_element(elements: list, src: str):
+    """The vertex element's (elements before it, count, properties, {lower-case name: name})."""
     names = [e[0] for e in elements]
     if "vertex" not in names:
         raise BadInput(src, f"no vertex element (elements: {', '.join(names) or 'none'})")
@@ -47,12 +100,13 @@ def read_ply(path: Path) -> RawScan:
             f"vertex element has no x, y, z ({found})",
             fix="re-export the scan with x, y, z vertex properties",
         )
+    return before, n, props, lower
 
-    if fmt == "ascii":
-        v = _ascii_vertices(body, before, n, props, src)
-    else:
-        v = _binary_vertices(body, _FORMATS[fmt], before, n, props, src)
 
+def _scan(v: np.ndarray, lower: dict[str, str], name: str, wide: bool | None = None, keep: bool = False):
+    """RawScan of the structured vertex records `v` (a whole file's or a chunk's); integer colours
+    are 16-bit (shifted to 8) where `wide`, or, where it is None, where a value exceeds 255.
+    keep: return (scan, wide), the decision made, for the next chunk."""
     points = np.column_stack([v[lower[k]] for k in "xyz"]).astype(np.float64)
     key = next((lower[k] for k in _INTENSITY if k in lower), None)
     intensity = None if key is None else v[key].astype(np.float32)
@@ -62,10 +116,13 @@ def read_ply(path: Path) -> RawScan:
         c = np.column_stack([v[lower[k]] for k in rgb])
         if c.dtype.kind == "f":
             c = np.rint(np.clip(c, 0.0, 1.0) * 255.0)
-        elif c.size and c.max() > 255:  # 16-bit colours
-            c = c.astype(np.int64) >> 8
+        else:
+            wide = bool(c.size and c.max() > 255) if wide is None else wide
+            if wide:  # 16-bit colours
+                c = c.astype(np.int64) >> 8
         colors = np.clip(c, 0, 255).astype(np.uint8)
-    return RawScan(points=points, intensity=intensity, colors=colors, pose=None, name=path.stem, grid=None)
+    scan = RawScan(points=points, intensity=intensity, colors=colors, pose=None, name=name, grid=None)
+    return (scan, wide) if keep else scan
 
 
 def write_ply(path: Path, scan: RawScan) -> None:
