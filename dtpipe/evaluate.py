@@ -162,9 +162,13 @@ class _Labeller:
             np.asarray(cloud.sensor_index) if cloud.sensor_index is not None else np.zeros(len(cloud), int)
         )
         labels = np.full(len(cloud), -9, np.int32)
+        files = {s["name"]: root / s["file"] for s in truth["stations"] if s.get("file")}
         for j, name in enumerate(names):
             rows = np.flatnonzero(index == j)
             lab = per_station.get(name)
+            if lab is not None and len(lab) > len(rows) and name in files:  # thinned by ingest.voxel
+                in_file = _apply(np.linalg.inv(cloud.sensors[j]), cloud.points[rows])
+                lab = lab[_kept(files[name], in_file, name)]
             if lab is None or len(lab) != len(rows):
                 raise BadInput(str(root / "truth.json"),
                                f"scan {name!r} has {len(rows)} points in the run but {None if lab is None else len(lab)} in the truth",
@@ -190,6 +194,25 @@ class _Labeller:
                            f"(up to {d.max():.3g} m away)", fix="a stage between register and here moved points; "
                            "evaluate a pipeline whose cleaning stages only drop points")  # fmt: skip
         return self.labels[idx]
+
+
+def _kept(path: Path, points: np.ndarray, name: str) -> np.ndarray:
+    """Which points of the scan file `path` a thinned scan kept: (n,) their indices, the nearest
+    file point to each of `points` (n, 3), the run's points of that scan in the file's frame, metres."""
+    import open3d as o3d
+
+    from dtpipe.io import read_scans
+
+    (scan,) = [s for s in read_scans(path) if s.name == name] or read_scans(path)[:1]
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.nan_to_num(scan.points, nan=1e9)))
+    nns.knn_index()
+    idx, d2 = nns.knn_search(o3d.core.Tensor(np.asarray(points, np.float64)), 1)
+    idx, d = idx.numpy()[:, 0].astype(np.int64), np.sqrt(d2.numpy()[:, 0])
+    if len(d) and d.max() > MATCH_TOL:
+        raise BadInput(str(path), f"{int((d > MATCH_TOL).sum())} of the run's points of scan {name!r} are not "
+                       f"points of this file (up to {d.max():.3g} m away)",
+                       fix="evaluate the run of this scene's own scans")  # fmt: skip
+    return idx
 
 
 def _denoise(before: np.ndarray, after: np.ndarray) -> dict:

@@ -85,6 +85,22 @@ def test_a_wrong_pose_shows_as_that_stations_error(site):
     assert rows["station_2"]["translation_m"] == pytest.approx(0.05, abs=1e-4)
 
 
+def test_a_run_thinned_at_ingest_is_scored_against_the_points_it_kept(site):
+    root, truth = site
+    good = run_and_score(root, "good")  # cached after the first test
+    thin = run_and_score(root, "thin", "--set", "ingest.voxel=0.05")
+    read = sum(s["points"] for s in truth["stations"])
+    summary = json.loads((root / "thin" / "summary.json").read_text())
+    kept = next(s for s in summary["stages"] if s["type"] == "ingest")["counts"]["points"]
+    assert kept < 0.8 * read  # thinned: the truth's labels had to be matched to the points kept
+    assert thin["registration"]["max_translation_m"] < 1e-5
+    assert thin["segmentation"]["found"] == thin["segmentation"]["placed"] == 2
+    # isolated outliers have a voxel each: nearly all survive thinning, and denoise still removes them
+    assert 0.9 * good["denoise"]["outliers"]["before"] < thin["denoise"]["outliers"]["before"]
+    assert thin["denoise"]["outliers"]["before"] <= good["denoise"]["outliers"]["before"]
+    assert thin["denoise"]["outliers_removed"] > 0.9 and thin["denoise"]["surface_kept"] > 0.98
+
+
 def test_a_weak_denoise_leaves_outliers_in(site):
     root, _ = site
     good = run_and_score(root, "good")["denoise"]  # cached after the first test
