@@ -141,15 +141,15 @@ def run(inputs: tuple[ScanFiles], config: Config) -> Collection[PointCloud]:
 @dataclass(frozen=True)
 class _Kept:
     """What ingest keeps of one scan, in scan order: finite points in metres (float64, the scan's
-    frame), their attributes and a key per point (its voxel, or its random draw for max_points),
-    with the file's pose (file units), how many points were read and how many were not finite."""
+    frame), their attributes and, for max_points, each point's random draw, with the file's pose
+    (file units), how many points were read and how many were not finite."""
 
     name: str
     pose: np.ndarray | None
     points: np.ndarray  # (n, 3) float64
     intensity: np.ndarray | None  # (n,) float32
     colors: np.ndarray | None  # (n, 3) uint8
-    key: np.ndarray | None = None  # (n,) int64 packed voxel or float64 draw
+    key: np.ndarray | None = None  # (n,) float64 draw in [0, 1), for max_points
     read: int = 0
     dropped: int = 0
 
