@@ -5,7 +5,8 @@ an explicit table of (module, reader, writer) names. `stream_scans(path, chunk)`
 chunk of points at a time, through the format's streaming reader where `STREAMS` names one (LAS/LAZ
 by laspy's chunk iterator, E57 by libE57's reader, binary PLY and PCD by plain reads), else by
 slicing the whole read. The format modules are imported only when a file of their type is read or
-written, and they import laspy / pye57 / lzf inside the functions that need them, so `import dtpipe.io` costs numpy only.
+written, and they import laspy / pye57 / lzf inside the functions that need them, so
+`import dtpipe.io` costs numpy only.
 
 Every file that cannot be read raises `dtpipe.errors.BadInput` naming the file.
 """
@@ -158,7 +159,8 @@ def _chunks(scan: RawScan, chunk: int) -> Iterator[RawScan]:
 def stream_scans(path: str | Path, chunk: int = CHUNK_POINTS) -> Iterator[Iterator[RawScan]]:
     """Every scan in `path`, each as an iterator of RawScans of at most `chunk` points in file order
     (same name and pose; grid None once a scan is split). Exhaust each scan's iterator before
-    asking for the next scan. The same points as `read_scans`, in the same order.
+    asking for the next scan. The same points as `read_scans`, in the same order, but for an
+    organized E57 scan: its points as stored, not placed in its grid (the same valid points).
 
     Raises `BadInput` for a missing, empty, unsupported or malformed file, while reading.
     """
