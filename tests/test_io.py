@@ -156,7 +156,7 @@ def test_e57_sparse_grid_is_scattered_row_major(tmp_path):
     np.testing.assert_array_equal(back.points[[1, 2, 3]], xyz[[1, 0, 2]])
 
 
-def test_e57_spherical_only_scan_is_converted_and_several_scans_are_named(tmp_path):
+def test_e57_spherical_only_scan_is_converted_and_several_scans_are_named_read_or_streamed(tmp_path):
     from pye57 import E57
 
     from dtpipe.io.e57 import append_scan
@@ -179,11 +179,12 @@ def test_e57_spherical_only_scan_is_converted_and_several_scans_are_named(tmp_pa
             rotation=[1, 0, 0, 0],
             translation=[0, 0, 0],
         )
-    first, second = read_scans(tmp_path / "two.e57")
-    np.testing.assert_allclose(first.points, xyz, atol=1e-12)
-    assert first.name == "two_0" and second.name == "station 2"
-    np.testing.assert_array_equal(first.pose[:3, 3], [10, 0, 0])
-    assert second.pose is None and first.intensity is None and first.colors is None
+    for first, second in (read_scans(tmp_path / "two.e57"), streamed(tmp_path / "two.e57", chunk=7)):
+        np.testing.assert_allclose(first.points, xyz, atol=1e-12)
+        assert first.name == "two_0" and second.name == "station 2"
+        np.testing.assert_array_equal(first.pose[:3, 3], [10, 0, 0])
+        assert second.pose is None and first.intensity is None and first.colors is None
+        assert len(second.points) == 50
 
 
 def test_pcd_extra_fields_counts_padding_and_integer_rgba(tmp_path):
