@@ -408,20 +408,27 @@ DAMAGE = [
 ]
 
 
-@pytest.mark.parametrize(("suffix", "options"), DAMAGE, ids=[s + o.get("data", "") for s, o in DAMAGE])
-def test_damaged_files_give_bad_input_or_a_scan_never_a_raw_error(tmp_path, suffix, options):
+def damaged(tmp_path: Path, suffix: str, options: dict, seed: int, trials: int = 40):
+    """Paths of `trials` damaged copies of a small scan: truncated, or a few bytes changed (mostly in
+    the header)."""
     write_scan(tmp_path / f"ok{suffix}", make_scan(n=300), **options)
     good = (tmp_path / f"ok{suffix}").read_bytes()
-    rng = np.random.default_rng(11)
-    for trial in range(40):
+    rng = np.random.default_rng(seed)
+    for trial in range(trials):
         if trial % 2:  # truncated
             raw = bytearray(good[: rng.integers(1, len(good))])
-        else:  # a few bytes changed, mostly in the header
+        else:
             raw = bytearray(good)
             for _ in range(rng.integers(1, 6)):
                 raw[rng.integers(0, min(len(raw), 400))] = rng.integers(0, 256)
         path = tmp_path / f"damaged_{trial}{suffix}"
         path.write_bytes(bytes(raw))
+        yield path
+
+
+@pytest.mark.parametrize(("suffix", "options"), DAMAGE, ids=[s + o.get("data", "") for s, o in DAMAGE])
+def test_damaged_files_give_bad_input_or_a_scan_never_a_raw_error(tmp_path, suffix, options):
+    for path in damaged(tmp_path, suffix, options, seed=11):
         try:
             scans = read_scans(path)
         except BadInput as err:
@@ -620,18 +627,7 @@ def test_binary_ply_pcd_las_and_e57_stream_without_reading_the_whole_file(tmp_pa
 
 @pytest.mark.parametrize(("suffix", "options"), DAMAGE, ids=[s + o.get("data", "") for s, o in DAMAGE])
 def test_streaming_a_damaged_file_gives_bad_input_or_scans_never_a_raw_error(tmp_path, suffix, options):
-    write_scan(tmp_path / f"ok{suffix}", make_scan(n=300), **options)
-    good = (tmp_path / f"ok{suffix}").read_bytes()
-    rng = np.random.default_rng(12)
-    for trial in range(40):
-        if trial % 2:
-            raw = bytearray(good[: rng.integers(1, len(good))])
-        else:
-            raw = bytearray(good)
-            for _ in range(rng.integers(1, 6)):
-                raw[rng.integers(0, min(len(raw), 400))] = rng.integers(0, 256)
-        path = tmp_path / f"damaged_{trial}{suffix}"
-        path.write_bytes(bytes(raw))
+    for path in damaged(tmp_path, suffix, options, seed=12):
         try:
             scans = streamed(path, chunk=64)
         except BadInput as err:

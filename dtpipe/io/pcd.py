@@ -31,11 +31,7 @@ def read_pcd(path: Path) -> RawScan:
     src = str(path)
     header, body = _split_header(path.read_bytes(), src)
     fields = _fields(header, src)
-    width = _int(header, "WIDTH", src, default=None)
-    height = _int(header, "HEIGHT", src, default=1)
-    n = _int(header, "POINTS", src, default=width * height)
-    if min(width, height, n) < 0 or width * height != n:
-        raise BadInput(src, f"bad header: WIDTH {width} x HEIGHT {height} != POINTS {n}")
+    width, height, n = _size(header, src)
 
     cols = _read_body(header["DATA"][0].lower(), body, fields, n, src)
     return _scan(cols, _viewpoint(header, src), path.stem, (height, width) if height > 1 else None, src)
@@ -65,11 +61,7 @@ def stream_pcd(path: Path, chunk: int):
     if header["DATA"][0].lower() != "binary":
         return None
     fields = _fields(header, src)
-    width = _int(header, "WIDTH", src, default=None)
-    height = _int(header, "HEIGHT", src, default=1)
-    n = _int(header, "POINTS", src, default=width * height)
-    if min(width, height, n) < 0 or width * height != n:
-        raise BadInput(src, f"bad header: WIDTH {width} x HEIGHT {height} != POINTS {n}")
+    width, height, n = _size(header, src)
     rec = np.dtype([(name, dt, (count,)) for name, dt, count in fields])
     offset, size = len(head) - len(body), path.stat().st_size
     if size < offset + n * rec.itemsize:
@@ -179,6 +171,16 @@ def _split_header(raw: bytes, src: str) -> tuple[dict[str, list[str]], bytes]:
                 )
             return header, raw[pos:]
     raise BadInput(src, "not a PCD file: no DATA line in the header")
+
+
+def _size(header: dict, src: str) -> tuple[int, int, int]:
+    """(WIDTH, HEIGHT, POINTS) of a header, checked to agree."""
+    width = _int(header, "WIDTH", src, default=None)
+    height = _int(header, "HEIGHT", src, default=1)
+    n = _int(header, "POINTS", src, default=width * height)
+    if min(width, height, n) < 0 or width * height != n:
+        raise BadInput(src, f"bad header: WIDTH {width} x HEIGHT {height} != POINTS {n}")
+    return width, height, n
 
 
 def _int(header: dict, key: str, src: str, default: int | None) -> int:
