@@ -543,7 +543,13 @@ class Cache:
 
     def file_hash(self, path: Path) -> str:
         """SHA-256 of an input file, re-read when its size, mtime, ctime or inode changed. A file
-        rewritten in place with its mtime set back still has a new ctime (which no user can set)."""
+        rewritten in place with its mtime set back still has a new ctime (which no user can set).
+        A folder input (a ROS 2 bag) hashes its files' names and hashes, in name order."""
+        if path.is_dir():
+            inside = sorted(f for f in path.rglob("*") if f.is_file())
+            return hashlib.sha256(
+                canonical([[f.relative_to(path).as_posix(), self.file_hash(f)] for f in inside])
+            ).hexdigest()
         st = path.stat()
         stamp = [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
         memo = (

@@ -112,13 +112,13 @@ def synth_scene(
     ] = None,
     fmt: Annotated[
         str,
-        typer.Option("--format", help="Scan file format: pcd, e57 (both record the pose), las, laz, ply."),
+        typer.Option("--format", help="Scan file format: pcd, e57 (both record the pose), las, laz, ply; mobile also mcap, ros2 (a ROS 2 bag folder), bag (ROS 1): the walk as one recording."),
     ] = "pcd",
     force: Annotated[bool, typer.Option("--force", help="Replace a scene already in OUT.")] = False,
 ) -> None:
     """Generate a workshop, scan it from every station, and write the scans with their ground truth.
 
-    OUT gets station_<i>.<format>, truth.json (station poses; each object's id, class, pose and mesh;
+    OUT gets station_<i>.<format> (mobile: frame_<k>.<format>, or one walk.mcap, walk/ or walk.bag), truth.json (station poses; each object's id, class, pose and mesh;
     the scanner and noise model) and truth/ (true meshes, per-point labels).
 
     [bold]Examples[/]
@@ -390,9 +390,18 @@ def _print_run(con, result: dict) -> None:
         t = Table(title=f"registration (anchored on {reg['anchor']})", title_justify="left")
         for col in ("station", "rotation °", "translation m"):
             t.add_column(col, justify="left" if col == "station" else "right")
-        for r in reg["stations"]:
+        rows = reg["stations"]
+        if len(rows) > 12:  # a mobile recording's frames: the first and last five, and the worst
+            worst = max(rows[5:-5], key=lambda r: r.get("translation_m") or 0.0)
+            rows = [*rows[:5], worst, *rows[-5:]]
+        for r in rows:
             t.add_row(r["station"], _fmt(r.get("rotation_deg")), _fmt(r.get("translation_m"), ".4f"))
         con.print(t)
+        if len(rows) < len(reg["stations"]) and any(r.get("registered") for r in reg["stations"]):
+            done = [r for r in reg["stations"] if r.get("registered")]
+            con.print(f"{len(reg['stations'])} stations, {len(done)} registered, at worst "
+                      f"{max(r['rotation_deg'] for r in done):.3f} deg and {max(r['translation_m'] for r in done):.4f} m"
+                      " (eval.json lists them all)")  # fmt: skip
     den = result.get("denoise")
     if den:
         con.print(f"denoise: {_fmt(den['outliers_removed'], '.1%')} of {den['outliers']['before']:,} outliers removed, "

@@ -517,13 +517,14 @@ def _resolve_inputs(
         if not matches:
             raise src.error(f"'{pat}' matches no file (looked in {base})", ("inputs", i), where)
         for m in matches:
-            if m.is_dir():
+            bag = m.is_dir() and (m / "metadata.yaml").is_file()  # a ROS 2 bag folder is one input
+            if m.is_dir() and not bag:
                 if glob.has_magic(pat):
                     continue
                 raise src.error(
                     f"'{pat}' is a folder; name its scans, for example '{pat}/*.e57'", ("inputs", i), where
                 )
-            if not m.is_file():  # a FIFO, device or socket would hang or never end; a dangling link
+            if not m.is_file() and not bag:  # a FIFO, device or socket would hang or never end; a dangling link
                 raise src.error(
                     f"'{_display(named[m].absolute(), base)}' is {_special(m)}, not a scan file; "
                     "dtpipe reads regular files only",
@@ -536,7 +537,7 @@ def _resolve_inputs(
                 name = shown(_display(named[m].absolute(), base))
                 raise src.error(f"'{name}': the file name is not UTF-8; rename it", ("inputs", i), where) from None
             found[m] = None
-        if not any(m.is_file() for m in matches):
+        if not any(m in found for m in matches):
             raise src.error(f"'{pat}' matches only folders, no scan file", ("inputs", i), where)
     files = tuple(found)
     return files, tuple(_display(p, base) for p in files)

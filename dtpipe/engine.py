@@ -174,7 +174,7 @@ def plan(
                     where=flag,
                 )
     files = tuple(
-        ScanFile(n, p, cache.file_hash(p), p.stat().st_size)
+        ScanFile(n, p, cache.file_hash(p), _size(p))
         for n, p in zip(pipeline.input_names, pipeline.inputs, strict=True)
     )
     scans = ScanFiles(files=files, units=pipeline.units)  # type: ignore[arg-type]
@@ -267,6 +267,13 @@ class StageResult:
             "counts": self.counts,
             "warnings": self.warnings,
         }
+
+
+def _size(path: Path) -> int:
+    """Bytes of an input: a file's, or a folder's files' (a ROS 2 bag)."""
+    if path.is_dir():
+        return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+    return path.stat().st_size
 
 
 def _reset_peak_rss() -> None:

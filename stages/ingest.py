@@ -1,7 +1,10 @@
-"""Read the pipeline's scan files into metric clouds: PLY, PCD, XYZ/PTS/TXT/CSV, LAS/LAZ and E57.
+"""Read the pipeline's scan files into metric clouds: PLY, PCD, XYZ/PTS/TXT/CSV, LAS/LAZ, E57 and recordings.
 
 Every scan of every file becomes one cloud (an E57 may hold several), with its intensity and colour
-when the file has them and the scanner pose the file records. Coordinates are converted from the
+when the file has them and the scanner pose the file records. A mobile LiDAR recording (an MCAP
+file, a ROS 2 bag folder or a ROS 1 bag: `dtpipe.io.recording`) gives one cloud per frame of
+`topic`, in the order of their time stamps, with the stamp in the cloud's `meta["time"]` (seconds);
+`register` then chains them with kiss-icp. Coordinates are converted from the
 pipeline's `units` to metres. Georeferenced coordinates (say 500000, 5700000) are re-centred on one
 local origin for the whole site, in float64, before anything becomes float32; the offset travels
 with the data and export puts it back. NaN and infinite points (the empty pixels of organised
@@ -27,7 +30,7 @@ from dtpipe.artifacts import Collection, PointCloud, ScanFiles
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig
 
-VERSION = 2
+VERSION = 3
 TAKES = (In(ScanFiles, "files"),)
 GIVES = Collection[PointCloud]
 
@@ -58,20 +61,30 @@ class Config(StageConfig):
         description="Keep at most this many points of each scan (after voxel), drawn evenly at random while reading; null: no cap.",
     )
     seed: int = Field(0, description="Seed of the max_points draw.")
+    topic: str | None = Field(
+        None,
+        description="Recordings (MCAP, ROS 2 bag folders, ROS 1 bags): the point-cloud topic to read; null: the only one there is.",
+    )
 
 
 VOXEL_BITS = 21  # per axis in a packed voxel key: a scan may span 2^21 voxels (21 km at 1 cm)
 
 
 def run(inputs: tuple[ScanFiles], config: Config) -> Collection[PointCloud]:
-    from dtpipe.io import stream_scans
+    from dtpipe.io import is_recording, stream_scans
 
     (files,) = inputs
     scale = UNIT_METRES[files.units]
+    if config.topic is not None and not any(is_recording(f.path) for f in files.files):
+        raise BadInput("ingest.topic", f"set to {config.topic!r}, but no input is a recording (MCAP or ROS bag)",
+                       fix="remove ingest.topic, or add the recording to the inputs")  # fmt: skip
     raw = []  # (file name, _Kept)
     for f in progress.track(files.files, note="reading"):
-        for k, chunks in enumerate(stream_scans(f.path)):
-            raw.append((f.name, _read(chunks, scale, config, seed=(config.seed, len(raw), k), source=f.name)))
+        scans = [_read(chunks, scale, config, seed=(config.seed, len(raw), k), source=f.name)
+                 for k, chunks in enumerate(stream_scans(f.path, topic=config.topic))]  # fmt: skip
+        if all(s.time is not None for s in scans):  # a recording's frames in the order they were taken
+            scans.sort(key=lambda s: s.time)
+        raw += [(f.name, s) for s in scans]
     # One origin for the site, from the scanner positions or the data, rounded to whole metres.
     anchors = []
     for _, s in raw:
@@ -128,6 +141,7 @@ def run(inputs: tuple[ScanFiles], config: Config) -> Collection[PointCloud]:
                 origin=origin,
                 name=name,
                 pose_source="file" if s.pose is not None else "unknown",
+                meta={} if s.time is None else {"time": s.time},
             )
         )
         thinned = f" of {s.read:,} read" if s.read - dropped != len(pts) else ""
@@ -150,6 +164,7 @@ class _Kept:
     intensity: np.ndarray | None  # (n,) float32
     colors: np.ndarray | None  # (n, 3) uint8
     key: np.ndarray | None = None  # (n,) float64 draw in [0, 1), for max_points
+    time: float | None = None  # a recording's frame: when it was taken, seconds
     read: int = 0
     dropped: int = 0
 
@@ -187,7 +202,7 @@ def _read(chunks, scale: float, config: Config, seed: tuple[int, ...], source: s
     for raw in chunks:
         ok = np.isfinite(raw.points).all(axis=1)
         part = _Kept(raw.name, raw.pose, raw.points[ok] * scale, None if raw.intensity is None else raw.intensity[ok],
-                     None if raw.colors is None else raw.colors[ok])  # fmt: skip
+                     None if raw.colors is None else raw.colors[ok], time=raw.time)  # fmt: skip
         read, dropped = read + len(ok), dropped + int((~ok).sum())
         if voxels is not None:
             part = part.take(voxels.first(part.points, raw.name))

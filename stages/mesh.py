@@ -12,6 +12,9 @@ the points farther than `gap_fill` point spacings (or Poisson cells, if larger) 
 are meshed by ball pivoting (Bernardini et al. 1999) with balls of 2, 4 and 8 spacings (or
 cells), and join the mesh.
 
+A cloud of fewer than `min_points` points (what a small machine far from every scanner returns,
+which `segment` keeps by its size) is meshed as its convex hull instead, with a warning.
+
 A floor, wall or ceiling whose extent `segment` found (meta "extent", `fill_structure`) is meshed
 flat instead, to that extent (`_planes.plane_mesh`): its blind spots and shadows filled, its
 openings kept, meeting its neighbours along their junction.
@@ -34,7 +37,7 @@ from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig
 from dtpipe.stages import _o3d
 
-VERSION = 8
+VERSION = 9
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = Mesh
 
@@ -63,7 +66,11 @@ class Config(StageConfig):
         gt=0,
         description="Ball-pivot the points farther than this many point spacings (or Poisson cells, if larger) from the trimmed Poisson surface (thin parts); null: off.",
     )
-    min_points: int = Field(100, ge=4, description="Fail on clouds with fewer points than this.")
+    min_points: int = Field(
+        100,
+        ge=4,
+        description="Mesh a cloud of fewer points than this (a small or far object's few returns) as its convex hull, not by Poisson.",
+    )
     flat_structure: bool = Field(
         True,
         description="Mesh a floor, wall or ceiling whose extent segment found as a flat mesh to that extent (else by Poisson).",
@@ -137,26 +144,47 @@ def _fill_gaps(mesh, pc, spacing: float, reach: float):
     return mesh + pivoted, len(pivoted.triangles)
 
 
+HULL_SLAB = 0.01  # metres: a flat handful of points is hulled as a slab this thick
+
+
+def _hull(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(v, 3) vertices and (f, 3) outward triangles of the convex hull of (n >= 4, 3) points; points
+    that lie in a plane are first thickened along its normal into a HULL_SLAB-thick slab."""
+    o3d = _o3d.o3d()
+    centred = pts - pts.mean(axis=0)
+    _, s, vt = np.linalg.svd(centred, full_matrices=False)
+    if s[-1] / np.sqrt(len(pts)) < HULL_SLAB / 4:  # flat: the hull would have no inside
+        pts = np.vstack([pts + vt[-1] * HULL_SLAB / 2, pts - vt[-1] * HULL_SLAB / 2])
+    with _o3d.native_stderr():
+        hull, _ = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).compute_convex_hull()
+    v, f, _ = meshes.clean(np.asarray(hull.vertices), np.asarray(hull.triangles))
+    centre = v.mean(axis=0)
+    outward = np.einsum("ij,ij->i", np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), v[f].mean(1) - centre)
+    return v, np.where((outward < 0)[:, None], f[:, ::-1], f)
+
+
 def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
     (cloud,) = inputs
     o3d = _o3d.o3d()
     if cloud.meta.get("kind") == "structure" and "extent" in cloud.meta and config.flat_structure:
         return _flat(cloud)
-    if len(cloud) < config.min_points:
-        raise BadInput(
-            cloud.name,
-            f"{len(cloud)} points, too few to mesh",
-            expected=f">= {config.min_points}",
-            fix="check the upstream filters or lower min_points",
-        )
     pts = cloud.points.astype(np.float64)
-    spread = float(np.ptp(pts, axis=0).max())
+    spread = float(np.ptp(pts, axis=0).max()) if len(pts) else 0.0
+    if len(pts) < 4:
+        raise BadInput(cloud.name, f"{len(cloud)} points, too few to mesh", expected=">= 4",
+                       fix="check the upstream filters")  # fmt: skip
     if not spread > 1e-6:  # open3d's Poisson divides by the bounding box and dies on a point-sized one
         raise BadInput(
             cloud.name,
             f"all {len(cloud):,} points lie within {spread:.1e} m of each other, nothing to mesh",
             fix="check the upstream filters and the scan",
         )
+    if len(cloud) < config.min_points:
+        log.warning("%s: %d points, fewer than min_points %d: meshed as its convex hull",
+                    cloud.name, len(cloud), config.min_points)  # fmt: skip
+        v, f = _hull(pts)
+        return Mesh(vertices=v, faces=f, vertex_normals=meshes.vertex_normals(v, f), vertex_colors=_looks(cloud, v),
+                    pose=cloud.pose, origin=cloud.origin, name=cloud.name, meta=cloud.meta)  # fmt: skip
     pc = _o3d.cloud(pts, cloud.normals)
     if cloud.normals is None:
         pc.estimate_normals(

@@ -10,11 +10,12 @@ import pytest
 from typer.testing import CliRunner
 
 from dtpipe.cli import app
-from dtpipe.synth.dataset import FORMATS, SceneSpec, make_scene, read_truth, write_scene
+from dtpipe.synth.dataset import FORMATS, RECORDINGS, SceneSpec, make_scene, read_truth, write_scene
 from dtpipe.synth.scanner import MIXED, OUTLIER, STRUCTURE, TLS
 
 COARSE = TLS(h_res_deg=1.0, v_res_deg=1.0, max_range=20.0)
 SPEC = SceneSpec(seed=5, stations=2, objects=3, room=(8.0, 6.0), tls=COARSE)
+STATION_FORMATS = [f for f in FORMATS if f not in RECORDINGS]  # a file per station; the others: a walk
 
 
 def files(folder: Path) -> dict[str, bytes]:
@@ -25,11 +26,15 @@ def files(folder: Path) -> dict[str, bytes]:
 def test_same_spec_writes_the_same_bytes_in_every_format(tmp_path, fmt):
     from dataclasses import replace
 
-    spec = replace(SPEC, format=fmt)
+    from dtpipe.synth.lidar import MobileLidar
+
+    walk = {"scanner": "mobile", "frames": 2, "lidar": MobileLidar(rings=8, h_res_deg=2.0)}
+    spec = replace(SPEC, format=fmt, **(walk if fmt in RECORDINGS else {}))
     write_scene(tmp_path / "a", spec)
     write_scene(tmp_path / "b", spec)
     a, b = files(tmp_path / "a"), files(tmp_path / "b")
-    assert sorted(a) == sorted(b) and f"station_1.{fmt}" in a and "truth.json" in a
+    first = {"ros2": "walk/metadata.yaml"}.get(fmt, RECORDINGS.get(fmt, f"station_1.{fmt}"))
+    assert sorted(a) == sorted(b) and first in a and "truth.json" in a
     assert [k for k in a if a[k] != b[k]] == []
     assert not [k for k in a if ".tmp" in k]
 
@@ -42,7 +47,7 @@ def test_another_seed_makes_another_scene(tmp_path):
     assert (tmp_path / "a" / "station_1.pcd").read_bytes() != (tmp_path / "b" / "station_1.pcd").read_bytes()
 
 
-@pytest.mark.parametrize("fmt", FORMATS)
+@pytest.mark.parametrize("fmt", STATION_FORMATS)
 def test_ingest_reads_what_synth_writes_with_labels_in_file_order(tmp_path, fmt):
     from dataclasses import replace
 

@@ -171,9 +171,20 @@ def test_mesh_ball_pivots_a_part_thinner_than_the_poisson_cells():
     )  # but its root, within 1.5 cells of the cube
 
 
-def test_mesh_rejects_tiny_clouds():
-    with pytest.raises(BadInput, match="too few to mesh"):
-        call("mesh", sphere_cloud(n=50))
+def test_mesh_hulls_a_cloud_of_fewer_than_min_points_and_rejects_three():
+    import trimesh
+
+    m = call("mesh", sphere_cloud(n=50))  # a far object's handful of returns: its convex hull, closed
+    t = trimesh.Trimesh(m.vertices, m.faces, process=False)
+    assert t.is_watertight and t.volume > 0 and 40 <= len(m.vertices) <= 50
+    assert np.abs(np.linalg.norm(m.vertices, axis=1) - 1.0).max() < 1e-4  # its vertices are the points
+    flat = sphere_cloud(n=60)
+    flat = flat.replace(points=flat.points * np.float32([1, 1, 0]))  # a disc: hulled as a 1 cm slab
+    m = call("mesh", flat)
+    slab = trimesh.Trimesh(m.vertices, m.faces, process=False)
+    assert slab.is_watertight and slab.volume > 0 and np.ptp(slab.vertices[:, 2]) == pytest.approx(0.01, abs=1e-4)
+    with pytest.raises(BadInput, match=r"3 points, too few to mesh \(expected >= 4\)"):
+        call("mesh", sphere_cloud(n=3))
 
 
 def test_decimate_reaches_the_target_and_stays_on_the_surface():
@@ -302,7 +313,7 @@ def test_ingest_voxel_keeps_the_first_point_of_each_voxel_however_the_file_is_ch
     rng = np.random.default_rng(3)
     pts = np.round(rng.uniform(0, 2, (6000, 3)), 3)
     pts[::97] = np.nan  # dropped first, then thinned
-    monkeypatch.setattr(dtpipe.io.stream_scans, "__defaults__", (chunk,))  # what ingest reads with
+    monkeypatch.setattr(dtpipe.io.stream_scans, "__defaults__", (chunk, None))  # what ingest reads with
     files = scan_files(tmp_path, [raw(pts, intensity=np.arange(6000, dtype=np.float32))])
     (cloud,) = call("ingest", files, voxel=0.25)
     finite = pts[np.isfinite(pts).all(axis=1)]
@@ -315,7 +326,7 @@ def test_ingest_voxel_keeps_the_first_point_of_each_voxel_however_the_file_is_ch
 def test_ingest_max_points_draws_evenly_and_reproducibly_across_chunks(tmp_path, monkeypatch):
     import dtpipe.io
 
-    monkeypatch.setattr(dtpipe.io.stream_scans, "__defaults__", (700,))
+    monkeypatch.setattr(dtpipe.io.stream_scans, "__defaults__", (700, None))
     pts = np.column_stack([np.arange(20000) / 20000, np.zeros(20000), np.zeros(20000)])
     files = scan_files(tmp_path, [raw(pts)])
     a, b = call("ingest", files, max_points=2000), call("ingest", files, max_points=2000)

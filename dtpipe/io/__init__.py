@@ -1,4 +1,4 @@
-"""Scan-file readers and writers: PLY, PCD, XYZ/PTS/TXT/CSV, LAS/LAZ and E57.
+"""Scan-file readers and writers: PLY, PCD, XYZ/PTS/TXT/CSV, LAS/LAZ, E57 and LiDAR recordings (MCAP, ROS bags).
 
 `read_scans(path)` and `write_scan(path, scan)` dispatch on the lower-case suffix through `SUFFIXES`,
 an explicit table of (module, reader, writer) names. `stream_scans(path, chunk)` reads a file a
@@ -28,6 +28,7 @@ __all__ = [
     "SUFFIXES",
     "RawScan",
     "coordinate_dtype",
+    "is_recording",
     "pose_from_quaternion",
     "pose_or_none",
     "quaternion_from_pose",
@@ -49,6 +50,7 @@ class RawScan:
     pose: np.ndarray | None  # (4, 4) float64 sensor -> file world frame; None if the file records none
     name: str  # E57 scan name if set, else file stem (+ "_<i>" for several scans)
     grid: tuple[int, int] | None  # (rows, cols) for organized clouds, row-major; else None
+    time: float | None = None  # a recording's frame: acquisition time, seconds (its header stamp)
 
     def __post_init__(self) -> None:
         n = len(self.points)
@@ -76,7 +78,11 @@ SUFFIXES: dict[str, tuple[str, str, str]] = {
     ".las": ("las", "read_las", "write_las"),
     ".laz": ("las", "read_las", "write_las"),
     ".e57": ("e57", "read_e57", "write_e57"),
+    ".mcap": ("recording", "read_recording", "write_mcap"),
+    ".bag": ("recording", "read_recording", "write_ros1"),
 }
+# Recordings (the suffixes above whose module is "recording", and ROS 2 bag folders) hold many
+# frames of a moving LiDAR on topics; their readers take the topic to read (`dtpipe.io.recording`).
 
 
 # suffix -> (module in dtpipe.io, streaming reader): readers that hold at most a chunk of points
@@ -93,35 +99,46 @@ STREAMS: dict[str, tuple[str, str]] = {
 CHUNK_POINTS = 2_000_000  # a chunk's points: 48 MB of float64 coordinates
 
 
+def is_recording(path: Path) -> bool:
+    """An MCAP file, a ROS 1 bag or a ROS 2 bag folder (a folder with a metadata.yaml)."""
+    return SUFFIXES.get(path.suffix.lower(), ("",))[0] == "recording" or (
+        path.is_dir() and (path / "metadata.yaml").is_file()
+    )
+
+
 def _lookup(path: Path, which: int):
+    if path.is_dir() and (path / "metadata.yaml").is_file():  # a ROS 2 bag
+        return getattr(importlib.import_module("dtpipe.io.recording"), ("", "read_recording", "write_recording")[which])
     suffix = path.suffix.lower()
     if suffix not in SUFFIXES:
         raise BadInput(
             str(path),
             f"unsupported file type '{suffix or path.name}'",
-            expected="one of " + ", ".join(SUFFIXES),
+            expected="one of " + ", ".join(SUFFIXES) + " or a ROS 2 bag folder",
             fix="convert to PLY, PCD, LAS/LAZ, E57 or XYZ",
         )
     module = importlib.import_module(f"dtpipe.io.{SUFFIXES[suffix][0]}")
     return getattr(module, SUFFIXES[suffix][which])
 
 
-def read_scans(path: str | Path) -> list[RawScan]:
-    """Read every scan in `path`. E57 files may hold several scans; other formats hold one.
+def read_scans(path: str | Path, topic: str | None = None) -> list[RawScan]:
+    """Read every scan in `path`. E57 files may hold several scans, recordings (MCAP, ROS bags) a
+    scan per frame of `topic` (None: their only point-cloud topic); other formats hold one.
 
     Raises `BadInput` for a missing, empty, unsupported or malformed file.
     """
     path = Path(path)
     reader = _lookup(path, 1)
-    if not path.is_file():
+    recording = is_recording(path)
+    if not path.is_file() and not (recording and path.is_dir()):
         raise BadInput(str(path), "no such file", fix="check the path")
-    if path.stat().st_size == 0:
+    if path.is_file() and path.stat().st_size == 0:
         raise BadInput(str(path), "empty file (0 bytes)")
     try:
         # NaN pixels, signalling NaNs in damaged data; numpy's "no data" warnings: the reader says more
         with np.errstate(invalid="ignore", over="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            out = reader(path)
+            out = reader(path, topic) if recording else reader(path)
     except BadInput:
         raise
     except (ValueError, IndexError, KeyError, OverflowError, struct.error, UnicodeDecodeError) as err:
@@ -156,16 +173,26 @@ def _chunks(scan: RawScan, chunk: int) -> Iterator[RawScan]:
                       colors=None if scan.colors is None else scan.colors[part])  # fmt: skip
 
 
-def stream_scans(path: str | Path, chunk: int = CHUNK_POINTS) -> Iterator[Iterator[RawScan]]:
+def stream_scans(
+    path: str | Path, chunk: int = CHUNK_POINTS, topic: str | None = None
+) -> Iterator[Iterator[RawScan]]:
     """Every scan in `path`, each as an iterator of RawScans of at most `chunk` points in file order
     (same name and pose; grid None once a scan is split). Exhaust each scan's iterator before
     asking for the next scan. The same points as `read_scans`, in the same order, but for an
-    organized E57 scan: its points as stored, not placed in its grid (the same valid points).
+    organized E57 scan: its points as stored, not placed in its grid (the same valid points). A
+    recording streams one frame of `topic` at a time.
 
     Raises `BadInput` for a missing, empty, unsupported or malformed file, while reading.
     """
     path = Path(path)
     _lookup(path, 1)  # an unsupported suffix fails here, as in read_scans
+    if is_recording(path) and (path.is_dir() or (path.is_file() and path.stat().st_size)):
+        from dtpipe.io.recording import stream_recording
+
+        frames = _guarded(path, lambda: stream_recording(path, chunk, topic))
+        for frame in _guarded_iter(path, frames):
+            yield _guarded_iter(path, frame)
+        return
     suffix = path.suffix.lower()
     if suffix in STREAMS and path.is_file() and path.stat().st_size:
         module, name = STREAMS[suffix]

@@ -27,6 +27,7 @@ import json
 import math
 import os
 import re
+import shutil
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from datetime import date
@@ -40,7 +41,11 @@ from dtpipe.synth.scanner import MIXED, OUTLIER, STRUCTURE, TLS, Noise, Scan, sc
 from dtpipe.synth.scene import Scene, make_workshop, stations_for
 
 TRUTH_FORMAT = 1
-FORMATS = ("pcd", "e57", "las", "laz", "ply")
+FORMATS = ("pcd", "e57", "las", "laz", "ply", "mcap", "ros2", "bag")
+# mobile only: every frame in one recording on RECORDING_TOPIC (`dtpipe.io.recording`), named
+# walk_<k:06d> as the reader names them; "ros2" is a ROS 2 bag folder
+RECORDINGS = {"mcap": "walk.mcap", "ros2": "walk", "bag": "walk.bag"}
+RECORDING_TOPIC = "/lidar/points"
 SCANNERS = ("tls", "mobile")
 POSE_FORMATS = ("pcd", "e57")  # formats that record the scanner pose
 LAS_DATE = date(2000, 1, 1)  # fixed LAS creation date: reproducible bytes
@@ -82,6 +87,8 @@ class SceneSpec:
             raise ValueError(f"frames must be None or >= 1, got {self.frames}")
         if self.format not in FORMATS:
             raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {self.format!r}")
+        if self.format in RECORDINGS and self.scanner != "mobile":
+            raise ValueError(f"format {self.format!r} is a LiDAR recording: it needs scanner 'mobile'")
         if self.stations < 1 or self.objects < 0:
             raise ValueError(f"need stations >= 1 and objects >= 0, got {self.stations}, {self.objects}")
         if self.objects + len(self.meshes) == 0:
@@ -147,7 +154,8 @@ def _captures(
     frames = sweep(scene, path, lidar=spec.lidar, noise=spec.noise, seed=spec.seed, frames=spec.frames)
     described = {"type": "mobile", **_plain(spec.lidar), "speed": spec.speed, "deskewed": True,
                  "trajectory": path.waypoints.tolist()}  # fmt: skip
-    return ((f"frame_{k + 1:04d}", deskew(f, path)) for k, f in enumerate(frames)), len(frames), described
+    name = "walk_{:06d}" if spec.format in RECORDINGS else "frame_{:04d}"
+    return ((name.format(k + 1), deskew(f, path)) for k, f in enumerate(frames)), len(frames), described
 
 
 def _clear(out: Path) -> None:
@@ -156,6 +164,10 @@ def _clear(out: Path) -> None:
     for p in out.glob("*"):
         stem, _, suffix = p.name.partition(".")
         if suffix in FORMATS and re.fullmatch(r"(station_\d+|frame_\d{4})", stem):
+            p.unlink()
+        elif p.name in RECORDINGS.values() and p.is_dir():
+            shutil.rmtree(p)
+        elif p.name in RECORDINGS.values():
             p.unlink()
     for p in (out / "truth").glob("*"):
         if p.name.endswith((".ply", ".labels.npy")):
@@ -207,23 +219,35 @@ def write_scene(out: str | Path, spec: SceneSpec, progress: Callable[[int, int],
         "laz": {"created": LAS_DATE},
     }
     captures, total, scanner = _captures(scene, poses, spec)
-    for i, (name, s) in enumerate(captures):
-        raw = RawScan(points=s.points, intensity=s.intensity, colors=None,
-                      pose=s.pose if spec.format in POSE_FORMATS else None, name=name, grid=None)  # fmt: skip
-        file = f"{name}.{spec.format}"
+    recording = RECORDINGS.get(spec.format)
+
+    def written():
+        """Each scan as a RawScan, once its labels and station entry are written."""
+        for i, (name, s) in enumerate(captures):
+            file = recording or f"{name}.{spec.format}"
+            labels = f"truth/{name}.labels.npy"
+            _write(out / labels, lambda p, s=s: np.save(p, s.object_index.astype(np.int32)))
+            codes, counts = np.unique(s.object_index, return_counts=True)
+            tally = dict(zip(codes.tolist(), counts.tolist(), strict=True))
+            stations.append({
+                "name": name, "file": file, "pose": s.pose.tolist(), "pose_in_file": spec.format in POSE_FORMATS,
+                "rays": s.rays, "points": len(s.points), "labels": labels,
+                "counts": {"objects": sum(v for k, v in tally.items() if k >= 0), "structure": tally.get(STRUCTURE, 0),
+                           "outliers": tally.get(OUTLIER, 0), "mixed": tally.get(MIXED, 0)},
+            })  # fmt: skip
+            yield RawScan(points=s.points, intensity=s.intensity, colors=None, name=name, grid=None,
+                          pose=s.pose if spec.format in POSE_FORMATS else None,
+                          time=i / spec.lidar.rotation_hz if recording else None)  # fmt: skip
+            if progress:
+                progress(i + 1, total)
+
+    if recording:
+        from dtpipe.io.recording import write_recording
+
+        write_recording(out / recording, written(), topic=RECORDING_TOPIC)  # itself through a temporary name
+    for raw in [] if recording else written():
+        file = f"{raw.name}.{spec.format}"
         _write(out / file, lambda p, raw=raw: write_scan(p, raw, **options.get(spec.format, {})))
-        labels = f"truth/{name}.labels.npy"
-        _write(out / labels, lambda p, s=s: np.save(p, s.object_index.astype(np.int32)))
-        codes, counts = np.unique(s.object_index, return_counts=True)
-        tally = dict(zip(codes.tolist(), counts.tolist(), strict=True))
-        stations.append({
-            "name": name, "file": file, "pose": s.pose.tolist(), "pose_in_file": spec.format in POSE_FORMATS,
-            "rays": s.rays, "points": len(s.points), "labels": labels,
-            "counts": {"objects": sum(v for k, v in tally.items() if k >= 0), "structure": tally.get(STRUCTURE, 0),
-                       "outliers": tally.get(OUTLIER, 0), "mixed": tally.get(MIXED, 0)},
-        })  # fmt: skip
-        if progress:
-            progress(i + 1, total)
 
     truth = {
         "format": TRUTH_FORMAT,
