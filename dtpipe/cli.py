@@ -238,6 +238,9 @@ def run(
             *(["--output", str(output)] if output else []),
             *(a for i in input_ for a in ("--input", i)),
             *(a for s in set_ for a in ("--set", s)),
+            *(["--cache", str(cache)] if cache else []),  # a resume must find the stages already cached
+            *(["--no-record"] if no_record else []),
+            *(["--no-report"] if no_report else []),
         ]
     )
     with Display(con, quiet=quiet) as display:

@@ -106,6 +106,9 @@ def test_a_failing_stage_exits_1_and_says_how_to_resume(toy_pipeline):
     assert "stage 'toy_shift' (toy_shift) failed on toy_merge" in r.stderr
     assert f"run `dtpipe run {p} --set toy_shift.fail=true` again to resume at 'toy_shift'" in r.stderr
     assert "Traceback" not in r.stderr
+    cache = p.parent / "own-cache"  # the resume command keeps the cache and the switches given
+    r = dtpipe("run", str(p), "--set", "toy_shift.fail=true", "--cache", str(cache), "--no-report")
+    assert f"run `dtpipe run {p} --set toy_shift.fail=true --cache {cache} --no-report` again" in r.stderr
 
 
 def test_input_flag_replaces_the_file_inputs(toy_pipeline):
