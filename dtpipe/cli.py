@@ -194,6 +194,14 @@ def run(
         bool, typer.Option("--dry-run", "-n", help="Say per stage 'cached' or why it would run; run nothing.")
     ] = False,
     cache: CacheOpt = None,
+    memory: Annotated[
+        str | None,
+        typer.Option(
+            "--memory",
+            help="Memory budget, e.g. 8G: a stage that would need more stops before it starts (overrides the pipeline's memory).",
+            show_default=False,
+        ),
+    ] = None,
     no_record: Annotated[bool, typer.Option("--no-record", help="Do not write run.mcap.")] = False,
     no_report: Annotated[bool, typer.Option("--no-report", help="Do not write report.html.")] = False,
     quiet: Annotated[
@@ -214,7 +222,7 @@ def run(
     from dtpipe import config, engine
     from dtpipe.display import Display, dry_run_table, summary_table
 
-    pipe = config.load(pipeline, overrides=set_, output=output, inputs=input_ or None)
+    pipe = config.load(pipeline, overrides=set_, output=output, inputs=input_ or None, memory=memory)
     store = _open_cache(cache, pipe.cache)
     p = engine.plan(pipe, store, force=force, from_=from_, until=until)
     con = _console()
@@ -239,6 +247,7 @@ def run(
             *(a for i in input_ for a in ("--input", i)),
             *(a for s in set_ for a in ("--set", s)),
             *(["--cache", str(cache)] if cache else []),  # a resume must find the stages already cached
+            *(["--memory", memory] if memory else []),
             *(["--no-record"] if no_record else []),
             *(["--no-report"] if no_report else []),
         ]

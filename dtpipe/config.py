@@ -66,6 +66,10 @@ class PipelineFile(_Strict):
         None, description="Cache folder, relative to the pipeline file (default: ~/.cache/dtpipe)."
     )
     record: RecordOptions = Field(default_factory=RecordOptions, description="What the MCAP record holds.")
+    memory: str | None = Field(
+        None,
+        description="Memory budget of a run, e.g. 8G: a stage that would need more stops before it starts, saying what to change (--memory overrides).",
+    )
     stages: list[Any] = Field(min_length=1, description="The stages, in order; see `dtpipe stages`.")
 
 
@@ -106,6 +110,7 @@ class Pipeline:
     record: RecordOptions
     nodes: tuple[Node, ...]
     description: str = ""
+    memory: int | None = None  # bytes: the run's memory budget
 
     @property
     def tags(self) -> list[str]:
@@ -401,6 +406,7 @@ def load(
     output: str | Path | None = None,
     inputs: Sequence[str | Path] | None = None,
     here: str | Path | None = None,
+    memory: str | None = None,
 ) -> Pipeline:
     """Read, validate and wire the pipeline file at `path`.
 
@@ -410,6 +416,7 @@ def load(
         runs, which give each folder's scans this way).
     here : the folder the command line was given in (default: the current one; a batch worker runs
         elsewhere).
+    memory : replaces the file's `memory` budget (`--memory`), e.g. "8G".
     """
     here = Path(here) if here is not None else Path.cwd()
     path = Path(path)
@@ -456,6 +463,7 @@ def load(
         files, names = _resolve_inputs(top.inputs, base, src)
     out = (here / output).resolve() if output is not None else (base / top.output).resolve()
     cache = (base / top.cache).resolve() if top.cache else None
+    budget = _budget(memory, "--memory") if memory is not None else _budget(top.memory, src, ("memory",))
     nodes = _wire(top.stages, src)
     return Pipeline(
         name=top.name,
@@ -468,7 +476,25 @@ def load(
         record=top.record,
         nodes=nodes,
         description=top.description,
+        memory=budget,
     )
+
+
+def _budget(text: str | None, src: _Source | str, loc: tuple = ()) -> int | None:
+    """Bytes of a memory budget written like 8G or 512M; ConfigError naming where it was written."""
+    if text is None:
+        return None
+    from dtpipe.cache import parse_size
+    from dtpipe.errors import CacheError
+
+    try:
+        size = parse_size(str(text))
+    except CacheError:
+        size = 0
+    if size < 1 << 26:
+        found = f"memory {text!r}: write a budget like 8G or 512M (at least 64M)"
+        raise src.error(found, loc, "memory") if isinstance(src, _Source) else ConfigError(found, where=src)
+    return size
 
 
 def _where(path: tuple, data: Any) -> str:

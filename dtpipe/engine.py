@@ -31,8 +31,8 @@ from dtpipe.artifacts import Artifact, Collection, Files, Mesh, ScanFile, ScanFi
 from dtpipe.atomic import orphans, write_atomic
 from dtpipe.cache import Cache, Entry, canonical, content_digest, make_key
 from dtpipe.config import Node, Pipeline
-from dtpipe.errors import ConfigError, CorruptEntry, DtpipeError, FileSystemError, StageFailed
-from dtpipe.stage import providing
+from dtpipe.errors import ConfigError, CorruptEntry, DtpipeError, FileSystemError, OverBudget, StageFailed
+from dtpipe.stage import budgeted, providing
 
 SUMMARY = "summary.json"
 RESOLVED = "config.resolved.yaml"
@@ -283,16 +283,33 @@ def _reset_peak_rss() -> None:
             f.write("5")
 
 
-def _peak_rss() -> int | None:
-    """Peak resident memory (bytes) since the last reset, or None where /proc does not tell."""
+def _peak_rss(field: str = "VmHWM") -> int | None:
+    """Peak resident memory (bytes) since the last reset (`field` VmRSS: the current), or None
+    where /proc does not tell."""
     try:
         with open("/proc/self/status") as f:
             for line in f:
-                if line.startswith("VmHWM:"):
+                if line.startswith(f"{field}:"):
                     return int(line.split()[1]) * 1024
     except (OSError, ValueError, IndexError):
         pass
     return None
+
+
+@contextlib.contextmanager
+def _within_budget(node: Node, inputs: tuple[Artifact | None, ...], budget: int | None) -> Iterator[None]:
+    """Refuse a call of `node`'s stage whose memory estimate exceeds what the budget leaves (the
+    budget less what the process holds now), before it starts; inside, `stage.budget()` says it."""
+    if budget is None:
+        yield
+        return
+    allowed = max(0, budget - (_peak_rss("VmRSS") or 0))
+    if node.stage.memory is not None:
+        need, what, fix = node.stage.memory(inputs, node.config)
+        if need > allowed:
+            raise OverBudget(node.tag, need, allowed, budget, what, fix)
+    with budgeted(allowed):
+        yield
 
 
 class _Capture(logging.Handler):
@@ -594,9 +611,10 @@ class _Run:
             res.persist += time.perf_counter() - t2
 
     def _call(self, node: Node, inputs: tuple[Artifact | None, ...]) -> Artifact:
-        stage = node.stage
+        stage, budget = node.stage, self.plan.pipeline.memory
         if not node.mapped:
-            out = stage.run(inputs, node.config)
+            with _within_budget(node, inputs, budget):
+                out = stage.run(inputs, node.config)
             _check_output(node, out, stage.gives)
             return out
         port = node.ports[node.links.index("map")]  # the one input mapped over, on any port; the others whole
@@ -605,8 +623,9 @@ class _Run:
         outs = []
         n = max(len(items), 1)
         for i, item in enumerate(items):
-            with progress.scaled(i / n, 1 / n):
-                out = stage.run(inputs[:port] + (item,) + inputs[port + 1 :], node.config)
+            args = inputs[:port] + (item,) + inputs[port + 1 :]
+            with progress.scaled(i / n, 1 / n), _within_budget(node, args, budget):
+                out = stage.run(args, node.config)
             _check_output(node, out, stage.gives)
             if hasattr(out, "name") and out.name != item.name:  # type: ignore[attr-defined]
                 out = out.replace(name=item.name)  # type: ignore[attr-defined]

@@ -67,6 +67,22 @@ class BadInput(DtpipeError):
         super().__init__(msg)
 
 
+class OverBudget(DtpipeError):
+    """A stage would need more memory than the run's budget allows: said before the stage starts,
+    from its estimate (`memory(inputs, config)` in the stage contract)."""
+
+    exit_code = 2
+
+    def __init__(self, stage: str, need: int, allowed: int, budget: int, what: str, fix: str):
+        self.stage, self.need, self.allowed, self.budget, self.fix = stage, need, allowed, budget, fix
+        gib = 1 << 30
+        super().__init__(
+            f"{stage} would need about {need / gib:.1f} GiB for {what} (expected at most "
+            f"{allowed / gib:.1f} GiB: the memory budget {budget / gib:.1f} GiB less the "
+            f"{(budget - allowed) / gib:.1f} GiB the run holds); {fix}"
+        )
+
+
 class MissingDependency(DtpipeError):
     """An optional package a feature needs is not installed; the message says what to install."""
 

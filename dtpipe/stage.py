@@ -7,6 +7,10 @@ A stage is a module with:
     GIVES = PointCloud                 # output artefact type
     class Config(StageConfig): ...     # frozen, typed; every field has a default, bounds and a description
     def run(inputs, config): ...       # pure: artefacts in, artefact out, no file I/O
+    def memory(inputs, config): ...    # optional: (bytes, what, fix): what the stage adds at its peak,
+                                       # estimated from counts, so that a run with a memory budget
+                                       # refuses it before it starts, saying what to change;
+                                       # `budget()` tells `run` what it may use
 
 A parameter typed `AssetPath` (model weights, a lookup table) names a file: relative paths are taken
 from the pipeline file's folder, and the cache key holds the file's name and SHA-256, not its path.
@@ -83,6 +87,26 @@ def providing(info: dict[str, Any]) -> Iterator[None]:
         _provenance.reset(token)
 
 
+_budget: ContextVar[int | None] = ContextVar("dtpipe_budget", default=None)
+
+
+def budget() -> int | None:
+    """Bytes the running stage may add to what the process holds, under the run's memory budget
+    (`memory:` in the pipeline, `--memory`); None without one. A stage that can work in pieces
+    (denoise by tiles) sizes them by it."""
+    return _budget.get()
+
+
+@contextmanager
+def budgeted(allowed: int | None) -> Iterator[None]:
+    """(engine) Make `allowed` what `budget()` returns inside the block."""
+    token = _budget.set(allowed)
+    try:
+        yield
+    finally:
+        _budget.reset(token)
+
+
 class StageConfig(BaseModel):
     """Base of every stage's Config: frozen, unknown keys rejected, defaults validated too."""
 
@@ -124,6 +148,7 @@ class Stage:
     doc: str  # one line
     details: str  # the rest of the docstring
     module: str  # where it is defined (its logger name, for plugins outside dtpipe.stages)
+    memory: Callable[[tuple[Artifact | None, ...], Any], tuple[int, str, str]] | None = None
 
     @property
     def is_source(self) -> bool:
@@ -196,7 +221,10 @@ class Stage:
             name = module.__name__
         else:  # a plugin may point its entry point at a class or namespace that follows the contract
             name = f"{module.__module__}.{getattr(module, '__qualname__', type_)}"
-        return cls(type_, version, config, takes, gives, run, first.strip(), inspect.cleandoc(rest), name)
+        memory = getattr(module, "memory", None)
+        if memory is not None and (not callable(memory) or len(inspect.signature(memory).parameters) != 2):
+            raise StageContractError(f"{where}: expected memory(inputs, config) -> (bytes, what, fix), or none")
+        return cls(type_, version, config, takes, gives, run, first.strip(), inspect.cleandoc(rest), name, memory)
 
 
 def _asset_of(f: FieldInfo) -> _Asset | None:

@@ -13,6 +13,11 @@ front of one. A mixed pixel between an edge and the wall behind lies off both an
 `statistical` drops points whose mean distance to their `neighbors` nearest points exceeds the
 cloud's mean by `std_ratio` standard deviations. A filter that removes more than `warn_above` of
 the cloud logs a warning; one that would remove every point fails.
+
+`radius` works in square tiles (plan view) when `tile` says so, or when the run's memory budget
+could not hold the search of the whole cloud (about 190 bytes a point): each tile is searched with
+the points within the farthest any point's radius (or grazing reach) goes, so a tiled run keeps
+exactly the points an untiled one does, in a fraction of the memory.
 """
 
 from __future__ import annotations
@@ -23,12 +28,13 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
+from dtpipe import progress
 from dtpipe.artifacts import PointCloud
 from dtpipe.errors import BadInput
-from dtpipe.stage import In, StageConfig
+from dtpipe.stage import In, StageConfig, budget
 from dtpipe.stages import _o3d
 
-VERSION = 3
+VERSION = 4
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = PointCloud
 
@@ -61,43 +67,145 @@ class Config(StageConfig):
     std_ratio: float = Field(
         2.0, gt=0, description="statistical: keep points within this many standard deviations."
     )
+    tile: float | None = Field(
+        None,
+        gt=0,
+        description="radius: work in square tiles of this many metres (plan view), each searched with its neighbours' points within the farthest reach, so the result is the untiled one; null: the whole cloud, or tiles sized by the memory budget when it needs them.",
+    )
     warn_above: float = Field(
         0.5, gt=0, le=1, description="Warn when the filter removes more than this fraction of the points."
     )
 
     @model_validator(mode="after")
     def _range_is_used(self) -> Config:
-        for name in ("radius_per_m", "grazing_reach"):
+        for name in ("radius_per_m", "grazing_reach", "tile"):
             if getattr(self, name) is not None and self.method != "radius":
                 raise ValueError(f"{name} applies to method: radius only; remove it or set method: radius")
         return self
 
 
-def _by_range(cloud: PointCloud, config: Config, step: float = 1.15) -> np.ndarray:
-    """Indices of the points with at least `min_neighbors` points within their own radius: the
-    larger of `radius` and `radius_per_m` x their range (`radius` alone without `radius_per_m`),
-    rounded up to steps of `step`x; with `grazing_reach`, and the points `_grazing` keeps."""
-    o3d = _o3d.o3d()
+STEP = 1.15  # radius_per_m: radii are rounded up to steps of this factor (one search per step)
+PER_POINT = 160  # bytes a point costs while its tile is searched (measured: 150 on 3M points)
+KEPT_PER_POINT = 33  # bytes a point of the whole cloud costs besides: its band, the mask, the output
+TILES = (64.0, 32.0, 16.0, 8.0, 4.0, 2.0)  # metres: the tile sizes a memory budget chooses from
+
+
+def _bands(cloud: PointCloud, config: Config) -> tuple[np.ndarray, np.ndarray | None, float]:
+    """Each point's radius step (n,) int, its scanner's position (n, 3) or None, and the farthest
+    any point's search reaches (the margin a tile needs), metres."""
     pts = cloud.points.astype(np.float64)
-    origins = cloud.sensors[cloud.point_sensors(), :3, 3]
-    per_m = config.radius_per_m or 0.0
-    want = np.maximum(config.radius, per_m * np.linalg.norm(pts - origins, axis=1))
-    band = np.ceil(np.log(want / config.radius) / np.log(step) - 1e-9).astype(int)
-    reach = config.grazing_reach or 1.0
-    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(pts.astype(np.float32)))
-    nns.hybrid_index(float(reach * config.radius * step ** band.max()))
+    index = cloud.point_sensors()
+    origins = cloud.sensors[index, :3, 3] if index is not None else None
+    per_m = (config.radius_per_m or 0.0) if origins is not None else 0.0
+    if per_m:
+        want = np.maximum(config.radius, per_m * np.linalg.norm(pts - origins, axis=1))
+        band = np.ceil(np.log(want / config.radius) / np.log(STEP) - 1e-9).astype(int)
+    else:
+        band = np.zeros(len(pts), int)
+    reach = (config.grazing_reach or 1.0) if origins is not None else 1.0
+    return band, origins, float(reach * config.radius * STEP ** (band.max() if len(band) else 0))
+
+
+def _tiles(xy: np.ndarray, size: float | None, margin: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(core, context) index arrays of the square tiles of `size` m covering the points `xy` (n, 2):
+    a tile's own points, and those within `margin` of its square (its own included). None: one tile."""
+    if size is None:
+        every = np.arange(len(xy))
+        return [(every, every)]
+    cell = np.floor(xy / size).astype(np.int64)
+    keys, owner = np.unique(cell, axis=0, return_inverse=True)
+    order = np.argsort(owner.ravel(), kind="stable")
+    edges = np.searchsorted(owner.ravel()[order], np.arange(len(keys) + 1))
+    by_x = np.argsort(xy[:, 0], kind="stable")
+    xs = xy[by_x, 0]
+    out = []
+    for k, (i, j) in enumerate(keys):
+        lo, hi = np.array([i, j]) * size - margin, np.array([i + 1, j + 1]) * size + margin
+        band = by_x[np.searchsorted(xs, lo[0]) : np.searchsorted(xs, hi[0])]  # the column, then its rows
+        context = np.sort(band[(xy[band, 1] >= lo[1]) & (xy[band, 1] < hi[1])])
+        out.append((order[edges[k] : edges[k + 1]], context))
+    return out
+
+
+def _largest_tile(xy: np.ndarray, size: float, margin: float) -> int:
+    """The most points any tile of `size` m holds with its margin (an upper bound: whole cells)."""
+    step = min(size, max(margin, size / 8))
+    cell = np.floor(xy / step).astype(np.int64)
+    keys, counts = np.unique(cell, axis=0, return_counts=True)
+    grid = np.zeros(tuple(keys.max(0) - keys.min(0) + 1), np.int64)
+    grid[tuple((keys - keys.min(0)).T)] = counts
+    span = int(np.ceil(size / step)) + 2 * int(np.ceil(margin / step))  # cells a tile and its margin cover
+    total = np.pad(grid, ((1, 0), (1, 0))).cumsum(0).cumsum(1)
+    a, b = min(span, grid.shape[0]), min(span, grid.shape[1])
+    windows = total[a:, b:] - total[:-a, b:] - total[a:, :-b] + total[:-a, :-b]
+    return int(windows.max())
+
+
+def tile_size(cloud: PointCloud, config: Config, allowed: int | None) -> float | None:
+    """The tile size to work in: `config.tile`, or, when the whole cloud would need more than
+    `allowed` bytes, the largest of TILES whose fullest tile fits (the smallest if none does)."""
+    if config.tile is not None or allowed is None or config.method != "radius":
+        return config.tile
+    n = len(cloud)
+    if n * (PER_POINT + KEPT_PER_POINT) <= allowed:
+        return None
+    _, _, margin = _bands(cloud, config)
+    xy = cloud.points[:, :2].astype(np.float64)
+    fits = [t for t in TILES if t > 2 * margin and _largest_tile(xy, t, margin) * PER_POINT + n * KEPT_PER_POINT <= allowed]
+    return fits[0] if fits else min((t for t in TILES if t > 2 * margin), default=TILES[-1])
+
+
+def memory(inputs: tuple[PointCloud], config: Config) -> tuple[int, str, str]:
+    """Bytes at the peak: the whole cloud's search, or (radius) its fullest tile's."""
+    (cloud,) = inputs
+    n = len(cloud)
+    need = n * (PER_POINT + KEPT_PER_POINT)
+    if config.method == "radius" and n:
+        _, _, margin = _bands(cloud, config)
+        xy = cloud.points[:, :2].astype(np.float64)
+        sizes = [config.tile] if config.tile is not None else [t for t in TILES if t > 2 * margin][-1:]
+        need = min([need] + [_largest_tile(xy, t, margin) * PER_POINT + n * KEPT_PER_POINT for t in sizes])
+    return need, f"{n:,} points", "thin the cloud first (ingest.voxel, downsample.ratio) or raise the budget"
+
+
+def _by_range(cloud: PointCloud, config: Config, tile: float | None = None) -> np.ndarray:
+    """Indices of the points with at least `min_neighbors` points within their own radius: the
+    larger of `radius` and `radius_per_m` x their range (`radius` alone without `radius_per_m` or
+    scanner positions), rounded up to steps of STEP x; with `grazing_reach`, and the points
+    `_grazing` keeps. With `tile`, tile by tile, each searched with the points within the farthest
+    reach of its square: the same points as the whole cloud at once."""
+    pts = cloud.points.astype(np.float64)
+    band, origins, margin = _bands(cloud, config)
     keep = np.zeros(len(pts), bool)
-    for b in np.unique(band):
-        rows = np.flatnonzero(band == b)
-        _, _, counts = nns.hybrid_search(o3d.core.Tensor(pts[rows].astype(np.float32)),
-                                         float(config.radius * step**b), config.min_neighbors)  # fmt: skip
-        keep[rows] = counts.numpy() >= config.min_neighbors
-    if config.grazing_reach is not None:
-        for b in np.unique(band[~keep]):
-            rows = np.flatnonzero(~keep & (band == b))
-            for chunk in np.array_split(rows, max(1, len(rows) // 50_000)):
-                keep[chunk] = _grazing(nns, pts, origins, chunk, config.radius * step**b, config)
+    tiles = _tiles(pts[:, :2], tile, margin)
+    if tile is not None:
+        log.info("%s: %d tiles of %g m (each with a margin of %.2f m)", cloud.name, len(tiles), tile, margin)
+    for k, (core, context) in enumerate(tiles):
+        with progress.scaled(k / len(tiles), 1 / len(tiles)):
+            keep[core] = _keep(pts[context], None if origins is None else origins[context], band[context],
+                               np.isin(context, core, assume_unique=True), config, margin)  # fmt: skip
     return np.flatnonzero(keep)
+
+
+def _keep(pts: np.ndarray, origins: np.ndarray | None, band: np.ndarray, core: np.ndarray, config: Config,
+          margin: float) -> np.ndarray:  # fmt: skip
+    """Which of the `core` (n,) bool points of (n, 3) `pts` have their neighbours (searched among
+    all of `pts`) -> bool (core.sum(),), in the order of `pts`."""
+    o3d = _o3d.o3d()
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(pts.astype(np.float32)))
+    nns.hybrid_index(margin)
+    keep = np.zeros(len(pts), bool)
+    for b in np.unique(band[core]):
+        rows = np.flatnonzero(core & (band == b))
+        _, _, counts = nns.hybrid_search(o3d.core.Tensor(pts[rows].astype(np.float32)),
+                                         float(config.radius * STEP**b), config.min_neighbors)  # fmt: skip
+        keep[rows] = counts.numpy() >= config.min_neighbors
+    if config.grazing_reach is not None and origins is not None:
+        for b in np.unique(band[core & ~keep]):
+            rows = np.flatnonzero(core & ~keep & (band == b))
+            for chunk in np.array_split(rows, max(1, len(rows) // 50_000)):
+                keep[chunk] = _grazing(nns, pts, origins, chunk, config.radius * STEP**b, config)
+    return keep[core]
 
 
 def _grazing(
@@ -128,22 +236,19 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     n = len(cloud)
     if n == 0:
         raise BadInput(cloud.name, "the cloud has no points", fix="check the stages before denoise")
-    pc = _o3d.cloud(cloud.points)
     wants = [k for k in ("radius_per_m", "grazing_reach") if getattr(config, k) is not None]
     ranged = bool(wants) and cloud.point_sensors() is not None
     if wants and not ranged:
         log.warning("%s: %s needs the scanners' positions, which this cloud lacks; using radius %s m",
                     cloud.name, " and ".join(wants), config.radius)  # fmt: skip
-    if config.method == "radius" and ranged:
-        kept = _by_range(cloud, config)
-        setting = (f"radius {config.radius} m" + (f" or {config.radius_per_m} m per m of range" if config.radius_per_m
-                   else "") + (f", grazing within {config.grazing_reach} radii" if config.grazing_reach else "")
+    if config.method == "radius":
+        kept = _by_range(cloud, config, tile_size(cloud, config, budget()))
+        setting = (f"radius {config.radius} m" + (f" or {config.radius_per_m} m per m of range" if ranged and config.radius_per_m
+                   else "") + (f", grazing within {config.grazing_reach} radii" if ranged and config.grazing_reach else "")
                    + f", min_neighbors {config.min_neighbors}")  # fmt: skip
-    elif config.method == "radius":
-        _, kept = pc.remove_radius_outlier(nb_points=config.min_neighbors, radius=config.radius)
-        setting = f"radius {config.radius} m, min_neighbors {config.min_neighbors}"
     else:
-        _, kept = pc.remove_statistical_outlier(nb_neighbors=config.neighbors, std_ratio=config.std_ratio)
+        _, kept = _o3d.cloud(cloud.points).remove_statistical_outlier(nb_neighbors=config.neighbors,
+                                                                      std_ratio=config.std_ratio)  # fmt: skip
         setting = f"neighbors {config.neighbors}, std_ratio {config.std_ratio}"
     keep = np.asarray(kept, dtype=np.int64)
     removed = 1 - len(keep) / n

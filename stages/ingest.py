@@ -67,6 +67,30 @@ class Config(StageConfig):
     )
 
 
+KEPT_PER_POINT = 56  # bytes a kept point costs at ingest's peak (float64 while read, float32 given)
+CHUNK_BYTES = 100  # bytes per point of the chunk being read
+
+
+def memory(inputs: tuple[ScanFiles], config: Config) -> tuple[int, str, str]:
+    """Bytes at the peak, from the files' headers: every point kept (no voxel or max_points), at
+    most max_points of each scan, or, with voxel (whose yield no header tells), one chunk."""
+    from dtpipe.io import CHUNK_POINTS, count_points
+
+    (files,) = inputs
+    counts = [count_points(f.path) for f in files.files]
+    known = [c if c is not None else f.size // 12 for c, f in zip(counts, files.files, strict=True)]
+    points = sum(known)
+    chunk = min(CHUNK_POINTS, max(known, default=0)) * CHUNK_BYTES
+    if config.voxel is not None:
+        kept = 0
+    elif config.max_points is not None:
+        kept = sum(min(c, config.max_points) for c in known)  # a file of several scans: at most this
+    else:
+        kept = points
+    return (kept * KEPT_PER_POINT + chunk, f"{points:,} points in {len(files.files)} file(s)",
+            "set ingest.voxel (e.g. 0.01) or ingest.max_points to thin each scan while it is read")  # fmt: skip
+
+
 VOXEL_BITS = 21  # per axis in a packed voxel key: a scan may span 2^21 voxels (21 km at 1 cm)
 
 

@@ -188,6 +188,16 @@ def merge(
     )
 
 
+PER_POINT = 64  # bytes a scan point costs at the merge: its float64 move, the float32 copy, attributes
+
+
+def memory(inputs: tuple[Collection[PointCloud]], config: Config) -> tuple[int, str, str]:
+    """Bytes at the peak: the merged cloud and the moves that make it (registration itself works on
+    `voxel` and `fine_voxel` copies, bounded by the site's size, not its points)."""
+    n = sum(len(s) for s in inputs[0])
+    return n * PER_POINT, f"{n:,} points", "thin the scans while they are read (ingest.voxel) or raise the budget"
+
+
 def _resolve(config: Config, scans: list[PointCloud]) -> str:
     if config.method != "auto":
         return config.method

@@ -227,6 +227,15 @@ def _join_near(clusters: list[np.ndarray], pts: np.ndarray, gap: float) -> list[
     return [np.sort(np.concatenate([clusters[k] for k in ks])) for ks in groups.values()]
 
 
+PER_POINT = 130  # bytes a point costs while segment runs (measured: 124 on 3M points)
+
+
+def memory(inputs: tuple[PointCloud], config: Config) -> tuple[int, str, str]:
+    """Bytes at the peak: the per-point voxel and owner indices and the segments' copies."""
+    n = len(inputs[0])
+    return n * PER_POINT, f"{n:,} points", "thin the cloud first (ingest.voxel, downsample.ratio) or raise the budget"
+
+
 def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
     (cloud,) = inputs
     o3d = _o3d.o3d()

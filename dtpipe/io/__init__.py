@@ -28,6 +28,7 @@ __all__ = [
     "SUFFIXES",
     "RawScan",
     "coordinate_dtype",
+    "count_points",
     "is_recording",
     "pose_from_quaternion",
     "pose_or_none",
@@ -212,6 +213,36 @@ def _guarded_iter(path: Path, chunks: Iterator[RawScan]) -> Iterator[RawScan]:
         if part is None:
             return
         yield part
+
+
+def count_points(path: str | Path) -> int | None:
+    """The points `path` holds, from its header alone (PLY, PCD, LAS/LAZ, E57), or None where the
+    header does not say (text, recordings) or cannot be read (the read itself will say why)."""
+    import re
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    try:
+        if suffix in (".ply", ".pcd"):
+            with open(path, "rb") as f:
+                head = f.read(65536).decode("latin-1")
+            pattern = r"^element vertex (\d+)" if suffix == ".ply" else r"^POINTS (\d+)"
+            found = re.search(pattern, head, re.MULTILINE)
+            return int(found.group(1)) if found else None
+        if suffix in (".las", ".laz"):
+            laspy = require("laspy", "'laspy[lazrs]'")
+            with laspy.open(path) as f:
+                return int(f.header.point_count)
+        if suffix == ".e57":
+            pye57 = require("pye57", "pye57")
+            e57 = pye57.E57(str(path))
+            try:
+                return sum(int(e57.get_header(i).point_count) for i in range(e57.scan_count))
+            finally:
+                e57.close()
+    except Exception:  # noqa: BLE001 (an estimate only: the reader reports a damaged file)
+        return None
+    return None
 
 
 def write_scan(path: str | Path, scan: RawScan, **options) -> None:
