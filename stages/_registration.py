@@ -35,6 +35,9 @@ YAW_KEEP = 10  # distinct top-view hypotheses verified per pair
 TOP_VIEW_CELLS = 512  # at most this many top-view cells across (coarser cells beyond)
 COLUMN_POINTS = 3  # a top-view cell with this many coarse points above each other is vertical structure
 CANDIDATE_ICP_ITERATIONS = 10  # coarse ICP of each candidate before it is scored
+CANDIDATE_SAMPLE = 5_000  # coarse points of the moving scan in a candidate's ICP and score (it only ranks them)
+FINE_SAMPLE = 30_000  # fine points of a scan that move in fine ICP and conflict tests (its whole fine
+# grid is the target): a dense station's fine grid holds 100k+ points, a 30k sample as good a fit
 CONFLICT_WEIGHT = 5.0  # candidate score = fitness - CONFLICT_WEIGHT * conflict
 CONFLICT_RATIO = 3.0  # a pair is unused above CONFLICT_RATIO x the site's lowest conflict ...
 CONFLICT_FLOOR = 0.04  # ... unless that is below CONFLICT_FLOOR
@@ -164,6 +167,18 @@ def _grid(o3d: Any, points: np.ndarray, voxel: float, eye: np.ndarray | None) ->
         pc.orient_normals_towards_camera_location(eye)
     pts = np.asarray(pc.points).copy()
     return _Grid(pts, np.asarray(pc.normals).copy(), _Nearest(o3d, pts))
+
+
+def _supported(points: np.ndarray, centres: np.ndarray, voxel: float) -> np.ndarray:
+    """Which voxel centroids (m, 3) of `points` (n, 3) stand for two or more of them -> bool (m,)."""
+
+    def keys(p: np.ndarray) -> np.ndarray:
+        c = np.floor(np.asarray(p, np.float64) / voxel).astype(np.int64) + (1 << 20)
+        return (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
+
+    cells, counts = np.unique(keys(points), return_counts=True)
+    at = np.clip(np.searchsorted(cells, keys(centres)), 0, len(cells) - 1)
+    return (cells[at] == keys(centres)) & (counts[at] >= 2)
 
 
 def _evaluate(src: np.ndarray, target: _Grid, T: np.ndarray, dist: float) -> _Fit:
@@ -391,6 +406,8 @@ class Scan:
     fine: _Grid | None = None
     features: tuple[np.ndarray, _Nearest] | None = None
     free: _FreeSpace | None = None
+    sample: np.ndarray | None = None
+    surface: np.ndarray | None = None
 
     @property
     def name(self) -> str:
@@ -429,6 +446,23 @@ class Registration:
             s.fine = _grid(self.o3d, s.cloud.points, self.config.fine_voxel, None)
         return s.fine
 
+    def sample(self, s: Scan) -> np.ndarray:
+        """At most FINE_SAMPLE of the scan's fine points, evenly through the grid: what moves in fine ICP."""
+        if s.sample is None:
+            pts = self.fine(s).points
+            s.sample = pts[:: -(-len(pts) // FINE_SAMPLE)] if len(pts) > FINE_SAMPLE else pts
+        return s.sample
+
+    def surface(self, s: Scan) -> np.ndarray:
+        """The sample's points from fine voxels of two or more returns, where most are (a lone stray
+        return is no surface): what the conflict tests move. A scan thinned while read (ingest.voxel)
+        keeps its strays and loses surface points; strays all sit in free space and would weigh more."""
+        if s.surface is None:
+            pts = self.sample(s)
+            held = _supported(s.cloud.points, pts, self.config.fine_voxel)
+            s.surface = pts[held] if held.mean() >= 0.5 else pts
+        return s.surface
+
     def features(self, s: Scan) -> tuple[np.ndarray, _Nearest]:
         if s.features is None:
             g = self.coarse(s)
@@ -450,8 +484,8 @@ class Registration:
             if s.free is None:
                 s.free = _FreeSpace(_moved(self.fine(s).points, np.linalg.inv(S)))
         tol = 2 * self.config.voxel
-        a = sj.free.conflicts(_moved(self.fine(si).points, np.linalg.inv(T @ Sj)), tol)  # type: ignore[union-attr]
-        b = si.free.conflicts(_moved(self.fine(sj).points, np.linalg.inv(Si) @ T), tol)  # type: ignore[union-attr]
+        a = sj.free.conflicts(_moved(self.surface(si), np.linalg.inv(T @ Sj)), tol)  # type: ignore[union-attr]
+        b = si.free.conflicts(_moved(self.surface(sj), np.linalg.inv(Si) @ T), tol)  # type: ignore[union-attr]
         return (a + b) / 2
 
     # ---- shared steps
@@ -460,7 +494,7 @@ class Registration:
         """ICP of scan s (its own frame) from T0: on the coarse grid within 2 voxels, then on the fine grid."""
         c = self.config
         T = _icp(self.coarse(s).points, coarse, T0, 2 * c.voxel, c.icp_iterations).T
-        return _icp(self.fine(s).points, fine, T, self.dist, c.icp_iterations)
+        return _icp(self.sample(s), fine, T, self.dist, c.icp_iterations)
 
     def world_grid(self, indices: list[int], poses: dict[int, np.ndarray], fine: bool) -> _Grid:
         """The grids of scans `indices`, moved into the world frame by `poses`, as one target."""
@@ -509,13 +543,14 @@ class Registration:
         if c.levelled:
             candidates += _top_view(cj.points, ci.points, c.voxel)
         fine_i = self.fine(si)
+        moving = cj.points[:: -(-len(cj.points) // CANDIDATE_SAMPLE)]
         best: tuple[float, np.ndarray] | None = None
         for T0 in candidates:
             try:
-                T = _icp(cj.points, ci, T0, 2 * c.voxel, CANDIDATE_ICP_ITERATIONS).T
+                T = _icp(moving, ci, T0, 2 * c.voxel, CANDIDATE_ICP_ITERATIONS).T
             except _Diverged:
                 continue
-            score = _evaluate(cj.points, fine_i, T, self.dist).fitness - CONFLICT_WEIGHT * self.conflict(
+            score = _evaluate(moving, fine_i, T, self.dist).fitness - CONFLICT_WEIGHT * self.conflict(
                 i, j, T
             )
             if best is None or score > best[0]:

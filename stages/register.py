@@ -52,7 +52,7 @@ from dtpipe.stage import In, StageConfig
 from dtpipe.stages import _o3d
 from dtpipe.stages._registration import Registration, Scan, pose_matrix
 
-VERSION = 3
+VERSION = 4
 TAKES = (In(Collection[PointCloud], "scans"),)
 GIVES = PointCloud
 
