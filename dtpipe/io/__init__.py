@@ -108,8 +108,8 @@ def is_recording(path: Path) -> bool:
 
 
 def _lookup(path: Path, which: int):
-    if path.is_dir() and (path / "metadata.yaml").is_file():  # a ROS 2 bag
-        return getattr(importlib.import_module("dtpipe.io.recording"), ("", "read_recording", "write_recording")[which])
+    if which == 1 and path.is_dir() and (path / "metadata.yaml").is_file():  # a ROS 2 bag folder
+        return importlib.import_module("dtpipe.io.recording").read_recording
     suffix = path.suffix.lower()
     if suffix not in SUFFIXES:
         raise BadInput(
