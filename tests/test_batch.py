@@ -72,6 +72,20 @@ def test_folders_are_the_shallowest_ones_holding_scans(tmp_path):
         b.jobs(archive, tmp_path / "light.yaml", tmp_path / "out", tmp_path / "cache", pattern="hall_*")
 
 
+def test_folders_holding_recordings_and_ros2_bags_are_scan_folders(tmp_path):
+    from dtpipe.io import RawScan
+    from dtpipe.io.recording import write_recording
+
+    frame = RawScan(np.zeros((4, 3)), None, None, None, "f", None, time=0.0)
+    for name in ("walk_a", "walk_b", "walk_c"):
+        (tmp_path / name).mkdir()
+    write_recording(tmp_path / "walk_a" / "walk.mcap", [frame])
+    write_recording(tmp_path / "walk_b" / "bag", [frame])  # sqlite3 storage: no scan suffix inside
+    write_recording(tmp_path / "walk_c" / "bag", [frame], storage="mcap")  # its .mcap is the bag's own
+    assert [p.name for p in b.folders(tmp_path)] == ["walk_a", "walk_b", "walk_c"]
+    assert [p.name for p in b.scans_in(tmp_path / "walk_b")] == ["bag"]
+
+
 EXECUTORS = {
     "one-worker": ["--jobs", "1"],
     "processes": ["--jobs", "2"],

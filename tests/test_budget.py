@@ -38,7 +38,9 @@ def test_the_budget_is_read_from_the_pipeline_and_the_command_line(tmp_path):
     assert config.load(pipe, memory="1.5G").memory == int(1.5 * (1 << 30))
     assert config.load(pipe, overrides=["memory=512M"]).memory == 512 << 20
     pipe.write_text("name: p\ninputs: [a.ply]\nmemory: lots\nstages:\n  - type: ingest\n")
-    with pytest.raises(ConfigError, match=r"p\.yaml:3: memory: memory 'lots': write a budget like 8G or 512M"):
+    with pytest.raises(
+        ConfigError, match=r"p\.yaml:3: memory: memory 'lots': write a budget like 8G or 512M"
+    ):
         config.load(pipe)
     with pytest.raises(ConfigError, match=r"--memory: memory '3': write a budget like 8G"):
         config.load(pipe, memory="3")
@@ -50,11 +52,16 @@ def test_the_budget_is_read_from_the_pipeline_and_the_command_line(tmp_path):
 def test_ingest_that_would_exceed_the_budget_stops_before_reading_and_says_what_to_set(tmp_path):
     lying_ply(tmp_path / "big.ply", 400_000_000)
     pipe = tmp_path / "p.yaml"
-    pipe.write_text("name: p\ninputs: [big.ply]\noutput: out\nstages:\n  - type: ingest\n  - type: register\n")
+    pipe.write_text(
+        "name: p\ninputs: [big.ply]\noutput: out\nstages:\n  - type: ingest\n  - type: register\n"
+    )
     r = dtpipe("run", str(pipe), "--memory", "4G", "--no-report", cwd=tmp_path)
     assert r.returncode == 2, r.stderr
     line = " ".join(r.stderr.split())
-    assert "stage 'ingest' (ingest) failed on the pipeline inputs: ingest would need about 21.0 GiB for 400,000,000 points in 1 file(s) (expected at most" in line
+    assert (
+        "stage 'ingest' (ingest) failed on the pipeline inputs: ingest would need about 21.0 GiB for 400,000,000 points in 1 file(s) (expected at most"
+        in line
+    )
     assert "the memory budget 4.0 GiB less the" in line
     assert "set ingest.voxel (e.g. 0.01) or ingest.max_points to thin each scan while it is read" in line
     assert "--memory 4G" in line  # the resume command keeps the budget
