@@ -555,6 +555,7 @@ class _Run:
                     step.reason,
                     time.perf_counter() - t0,
                     warnings=warnings,
+                    peak_rss=_peak_rss(),  # what it reached before it failed (an out-of-budget hint too)
                 )
                 self.results[node.tag] = res
                 self.obs.finished(step, res)

@@ -109,6 +109,9 @@ def test_a_failing_stage_exits_1_and_says_how_to_resume(toy_pipeline):
     cache = p.parent / "own-cache"  # the resume command keeps the cache and the switches given
     r = dtpipe("run", str(p), "--set", "toy_shift.fail=true", "--cache", str(cache), "--no-report")
     assert f"run `dtpipe run {p} --set toy_shift.fail=true --cache {cache} --no-report` again" in r.stderr
+    failed = next(s for s in json.loads((p.parent / "out" / "summary.json").read_text())["stages"]
+                  if s["status"] == "failed")  # fmt: skip
+    assert failed["tag"] == "toy_shift" and failed["peak_rss_bytes"] > 0  # how far it got, in memory
 
 
 def test_input_flag_replaces_the_file_inputs(toy_pipeline):
