@@ -184,13 +184,9 @@ def up_to_date(job: Job) -> bool:
 def scans_in(folder: Path) -> list[Path]:
     """The scan files directly in `folder` (by suffix, see dtpipe.io.SUFFIXES) and the ROS 2 bag
     folders in it, sorted."""
-    from dtpipe.io import SUFFIXES
+    from dtpipe.io import SUFFIXES, is_bag_folder
 
-    return sorted(p for p in folder.iterdir() if (p.is_file() and p.suffix.lower() in SUFFIXES) or _bag(p))
-
-
-def _bag(p: Path) -> bool:
-    return p.is_dir() and (p / "metadata.yaml").is_file()
+    return sorted(p for p in folder.iterdir() if (p.is_file() and p.suffix.lower() in SUFFIXES) or is_bag_folder(p))
 
 
 def folders(root: Path, pattern: str | None = None, exclude: Iterable[Path] = ()) -> list[Path]:
@@ -205,13 +201,13 @@ def folders(root: Path, pattern: str | None = None, exclude: Iterable[Path] = ()
 
     if pattern:
         return sorted(p.resolve() for p in root.glob(pattern) if p.is_dir() and not excluded(p.resolve()))
-    from dtpipe.io import SUFFIXES
+    from dtpipe.io import SUFFIXES, is_bag_folder
 
     found = root.rglob("*")
-    holding = sorted({f.parent for f in found if (f.suffix.lower() in SUFFIXES and f.is_file()) or _bag(f)})
+    holding = sorted({f.parent for f in found if (f.suffix.lower() in SUFFIXES and f.is_file()) or is_bag_folder(f)})
     chosen: list[Path] = []
     for d in holding:  # a bag's own folder (its .mcap storage) belongs to the folder holding the bag
-        if not excluded(d) and not _bag(d) and not any(c in d.parents for c in chosen):
+        if not excluded(d) and not is_bag_folder(d) and not any(c in d.parents for c in chosen):
             chosen.append(d)
     return chosen
 

@@ -33,6 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from dtpipe import registry
 from dtpipe.artifacts import ArtifactType, Collection, Files, connection, is_collection, type_name
 from dtpipe.errors import ConfigError, shown
+from dtpipe.io import is_bag_folder
 from dtpipe.stage import Stage, StageConfig
 
 Units = Literal["mm", "cm", "m", "in", "ft"]
@@ -543,7 +544,7 @@ def _resolve_inputs(
         if not matches:
             raise src.error(f"'{pat}' matches no file (looked in {base})", ("inputs", i), where)
         for m in matches:
-            bag = m.is_dir() and (m / "metadata.yaml").is_file()  # a ROS 2 bag folder is one input
+            bag = is_bag_folder(m)  # a ROS 2 bag folder is one input
             if m.is_dir() and not bag:
                 if glob.has_magic(pat):
                     continue

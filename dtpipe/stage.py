@@ -78,13 +78,17 @@ def provenance() -> dict[str, Any]:
 
 
 @contextmanager
-def providing(info: dict[str, Any]) -> Iterator[None]:
-    """(engine) Make `info` what `provenance()` returns inside the block."""
-    token = _provenance.set(info)
+def _setting(var: ContextVar, value: Any) -> Iterator[None]:
+    token = var.set(value)
     try:
         yield
     finally:
-        _provenance.reset(token)
+        var.reset(token)
+
+
+def providing(info: dict[str, Any]):
+    """(engine) Make `info` what `provenance()` returns inside the block."""
+    return _setting(_provenance, info)
 
 
 _budget: ContextVar[int | None] = ContextVar("dtpipe_budget", default=None)
@@ -97,14 +101,9 @@ def budget() -> int | None:
     return _budget.get()
 
 
-@contextmanager
-def budgeted(allowed: int | None) -> Iterator[None]:
+def budgeted(allowed: int | None):
     """(engine) Make `allowed` what `budget()` returns inside the block."""
-    token = _budget.set(allowed)
-    try:
-        yield
-    finally:
-        _budget.reset(token)
+    return _setting(_budget, allowed)
 
 
 class StageConfig(BaseModel):

@@ -21,6 +21,7 @@ from dtpipe import progress
 from dtpipe.artifacts import PointCloud
 from dtpipe.errors import BadInput
 from dtpipe.stages import _o3d
+from dtpipe.stages._grid import voxel_index
 
 if TYPE_CHECKING:
     from dtpipe.stages.register import Config
@@ -170,15 +171,11 @@ def _grid(o3d: Any, points: np.ndarray, voxel: float, eye: np.ndarray | None) ->
 
 
 def _supported(points: np.ndarray, centres: np.ndarray, voxel: float) -> np.ndarray:
-    """Which voxel centroids (m, 3) of `points` (n, 3) stand for two or more of them -> bool (m,)."""
-
-    def keys(p: np.ndarray) -> np.ndarray:
-        c = np.floor(np.asarray(p, np.float64) / voxel).astype(np.int64) + (1 << 20)
-        return (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
-
-    cells, counts = np.unique(keys(points), return_counts=True)
-    at = np.clip(np.searchsorted(cells, keys(centres)), 0, len(cells) - 1)
-    return (cells[at] == keys(centres)) & (counts[at] >= 2)
+    """Which of `centres` (m, 3) lie in a `voxel` cube (the grid anchored at the origin) that holds
+    two or more of `points` (n, 3) -> bool (m,)."""
+    _, cell = voxel_index(np.vstack([points, centres]).astype(np.float64), voxel)
+    held = np.bincount(cell[: len(points)], minlength=cell.max() + 1)
+    return held[cell[len(points) :]] >= 2
 
 
 def _evaluate(src: np.ndarray, target: _Grid, T: np.ndarray, dist: float) -> _Fit:

@@ -141,17 +141,21 @@ def _largest_tile(xy: np.ndarray, size: float, margin: float) -> int:
     return int(windows.max())
 
 
-def tile_size(cloud: PointCloud, config: Config, allowed: int | None) -> float | None:
+def tile_size(cloud: PointCloud, config: Config, allowed: int | None, margin: float) -> float | None:
     """The tile size to work in: `config.tile`, or, when the whole cloud would need more than
-    `allowed` bytes, the largest of TILES whose fullest tile fits (the smallest if none does)."""
-    if config.tile is not None or allowed is None or config.method != "radius":
+    `allowed` bytes, the largest of TILES (over twice the search `margin`) whose fullest tile
+    fits (the smallest if none does)."""
+    if config.tile is not None or allowed is None:
         return config.tile
     n = len(cloud)
     if n * (PER_POINT + KEPT_PER_POINT) <= allowed:
         return None
-    _, _, margin = _bands(cloud, config)
     xy = cloud.points[:, :2].astype(np.float64)
-    fits = [t for t in TILES if t > 2 * margin and _largest_tile(xy, t, margin) * PER_POINT + n * KEPT_PER_POINT <= allowed]
+    fits = [
+        t
+        for t in TILES
+        if t > 2 * margin and _largest_tile(xy, t, margin) * PER_POINT + n * KEPT_PER_POINT <= allowed
+    ]
     return fits[0] if fits else min((t for t in TILES if t > 2 * margin), default=TILES[-1])
 
 
@@ -168,14 +172,16 @@ def memory(inputs: tuple[PointCloud], config: Config) -> tuple[int, str, str]:
     return need, f"{n:,} points", "thin the cloud first (ingest.voxel, downsample.ratio) or raise the budget"
 
 
-def _by_range(cloud: PointCloud, config: Config, tile: float | None = None) -> np.ndarray:
+def _by_range(cloud: PointCloud, config: Config, allowed: int | None = None) -> np.ndarray:
     """Indices of the points with at least `min_neighbors` points within their own radius: the
     larger of `radius` and `radius_per_m` x their range (`radius` alone without `radius_per_m` or
     scanner positions), rounded up to steps of STEP x; with `grazing_reach`, and the points
-    `_grazing` keeps. With `tile`, tile by tile, each searched with the points within the farthest
-    reach of its square: the same points as the whole cloud at once."""
+    `_grazing` keeps. In tiles (`tile_size`: the config's, or what `allowed` bytes need), each
+    searched with the points within the farthest reach of its square: the same points as the
+    whole cloud at once."""
     pts = cloud.points.astype(np.float64)
     band, origins, margin = _bands(cloud, config)
+    tile = tile_size(cloud, config, allowed, margin)
     keep = np.zeros(len(pts), bool)
     tiles = _tiles(pts[:, :2], tile, margin)
     if tile is not None:
@@ -242,7 +248,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
         log.warning("%s: %s needs the scanners' positions, which this cloud lacks; using radius %s m",
                     cloud.name, " and ".join(wants), config.radius)  # fmt: skip
     if config.method == "radius":
-        kept = _by_range(cloud, config, tile_size(cloud, config, budget()))
+        kept = _by_range(cloud, config, budget())
         setting = (f"radius {config.radius} m" + (f" or {config.radius_per_m} m per m of range" if ranged and config.radius_per_m
                    else "") + (f", grazing within {config.grazing_reach} radii" if ranged and config.grazing_reach else "")
                    + f", min_neighbors {config.min_neighbors}")  # fmt: skip

@@ -29,6 +29,7 @@ __all__ = [
     "RawScan",
     "coordinate_dtype",
     "count_points",
+    "is_bag_folder",
     "is_recording",
     "pose_from_quaternion",
     "pose_or_none",
@@ -100,15 +101,18 @@ STREAMS: dict[str, tuple[str, str]] = {
 CHUNK_POINTS = 2_000_000  # a chunk's points: 48 MB of float64 coordinates
 
 
+def is_bag_folder(path: Path) -> bool:
+    """A ROS 2 bag: a folder with a metadata.yaml (one input, read as one recording)."""
+    return path.is_dir() and (path / "metadata.yaml").is_file()
+
+
 def is_recording(path: Path) -> bool:
-    """An MCAP file, a ROS 1 bag or a ROS 2 bag folder (a folder with a metadata.yaml)."""
-    return SUFFIXES.get(path.suffix.lower(), ("",))[0] == "recording" or (
-        path.is_dir() and (path / "metadata.yaml").is_file()
-    )
+    """An MCAP file, a ROS 1 bag or a ROS 2 bag folder."""
+    return SUFFIXES.get(path.suffix.lower(), ("",))[0] == "recording" or is_bag_folder(path)
 
 
 def _lookup(path: Path, which: int):
-    if which == 1 and path.is_dir() and (path / "metadata.yaml").is_file():  # a ROS 2 bag folder
+    if which == 1 and is_bag_folder(path):
         return importlib.import_module("dtpipe.io.recording").read_recording
     suffix = path.suffix.lower()
     if suffix not in SUFFIXES:

@@ -82,11 +82,6 @@ ROS_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "
 FOXGLOVE_TYPES = {1: "u1", 2: "i1", 3: "u2", 4: "i2", 5: "u4", 6: "i4", 7: "f4", 8: "f8"}
 
 
-def is_bag_folder(path: Path) -> bool:
-    """A ROS 2 bag: a folder with a metadata.yaml."""
-    return path.is_dir() and (path / "metadata.yaml").is_file()
-
-
 def read_recording(path: Path, topic: str | None = None) -> list[RawScan]:
     """Every frame of the chosen topic of the recording `path`, whole, in log-time order."""
     return [next(iter(frame)) for frame in stream_recording(path, 1 << 62, topic)]
@@ -95,8 +90,7 @@ def read_recording(path: Path, topic: str | None = None) -> list[RawScan]:
 def stream_recording(path: Path, chunk: int, topic: str | None = None) -> Iterator[Iterator[RawScan]]:
     """[frame as RawScans of at most `chunk` points] for each frame of the chosen topic, one frame
     in memory at a time."""
-    source = _Mcap(path) if path.suffix.lower() == ".mcap" else _Bag(path)
-    with source:
+    with _open(path) as source:
         chosen = choose(str(path), source.topics(), topic)
         for k, (stamp, msgtype, msg) in enumerate(source.frames(chosen), start=1):
             where = f"{path}: frame {k} of {chosen}"
@@ -108,8 +102,7 @@ def stream_recording(path: Path, chunk: int, topic: str | None = None) -> Iterat
 
 def topics(path: Path) -> dict[str, tuple[str, int]]:
     """{topic: (message type, messages)} of every topic in the recording `path`."""
-    source = _Mcap(path) if path.suffix.lower() == ".mcap" else _Bag(path)
-    with source:
+    with _open(path) as source:
         return source.topics()
 
 
@@ -134,6 +127,11 @@ def choose(path: str, found: dict[str, tuple[str, int]], topic: str | None) -> s
     first = min(clouds)
     raise BadInput(path, f"{len(clouds)} point-cloud topics: {listing}",
                    expected="one, or ingest.topic naming one", fix=f"set ingest.topic (e.g. --set ingest.topic={first})")  # fmt: skip
+
+
+def _open(path: Path) -> _Mcap | _Bag:
+    """The container reader for `path`: an MCAP file, else a ROS 1 bag or ROS 2 bag folder."""
+    return _Mcap(path) if path.suffix.lower() == ".mcap" else _Bag(path)
 
 
 def _stem(path: Path) -> str:

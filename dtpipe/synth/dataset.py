@@ -245,9 +245,10 @@ def write_scene(out: str | Path, spec: SceneSpec, progress: Callable[[int, int],
         from dtpipe.io.recording import write_recording
 
         write_recording(out / recording, written(), topic=RECORDING_TOPIC)  # itself through a temporary name
-    for raw in [] if recording else written():
-        file = f"{raw.name}.{spec.format}"
-        _write(out / file, lambda p, raw=raw: write_scan(p, raw, **options.get(spec.format, {})))
+    else:
+        for raw in written():
+            file = f"{raw.name}.{spec.format}"
+            _write(out / file, lambda p, raw=raw: write_scan(p, raw, **options.get(spec.format, {})))
 
     truth = {
         "format": TRUTH_FORMAT,
