@@ -6,7 +6,7 @@ STAMP := $(VENV)/.dtpipe-setup
 # The example workshop: 5 procedural machines in a 10 x 7 m room, 4 TLS stations at 0.6 degrees.
 EXAMPLE_SCENE := --seed 7 --stations 4 --objects 5 --room 10x7 --resolution 0.6
 
-.PHONY: setup demo test test-quick bench docs weights clean
+.PHONY: setup demo test test-quick bench docs weights classes clean
 
 setup: $(STAMP)
 
@@ -36,6 +36,10 @@ bench: setup
 # The completion model shipped in dtpipe/completion/weights/ (needs ../shared/data/meshes; < 2 h on 2 cores).
 weights: setup
 	bash scripts/train_shipped.sh
+
+# The equipment classifier shipped in stages/classes.json (procedural views only; ~6 min on 2 cores).
+classes: setup
+	bash scripts/train_classes.sh
 
 docs: setup
 	$(BIN)/dtpipe stages --markdown > docs/pipeline-reference.md

@@ -571,11 +571,12 @@ def inspect(
 
 import dtpipe.cli_batch  # noqa: E402, F401 (registers `dtpipe batch`; uses `guarded` above)
 from dtpipe.cli_data import eval_app, synth_app  # noqa: E402 (they use `guarded` above)
-from dtpipe.cli_learn import finetune_command, objects_command, train_command  # noqa: E402
+from dtpipe.cli_learn import finetune_command, objects_command, train_classifier_command, train_command  # noqa: E402
 
 app.command("train")(guarded(train_command))
 app.command("finetune")(guarded(finetune_command))
 app.command("objects")(guarded(objects_command))
+app.command("train-classifier")(guarded(train_classifier_command))
 app.add_typer(synth_app, name="synth")
 app.add_typer(eval_app, name="eval")
 

@@ -131,15 +131,15 @@ def synth_scene(
 
     from dtpipe.synth.dataset import FORMATS, SCANNERS, SceneSpec, write_scene
     from dtpipe.synth.scanner import TLS, Noise
-    from dtpipe.synth.shapes import KINDS
+    from dtpipe.synth.shapes import ALL_KINDS
 
     if fmt not in FORMATS:
         raise _bad("--format", fmt, ", ".join(FORMATS))
     if scanner not in SCANNERS:
         raise _bad("--scanner", scanner, ", ".join(SCANNERS))
     names = tuple(k for k in kinds.split(",") if k)
-    if set(names) - set(KINDS):
-        raise _bad("--kinds", kinds, "names from " + ", ".join(KINDS))
+    if set(names) - set(ALL_KINDS):
+        raise _bad("--kinds", kinds, "names from " + ", ".join(ALL_KINDS))
     size = None
     if room != "auto":
         try:
@@ -219,6 +219,10 @@ def synth_objects(
             help="Random procedural objects placed around each view's object, to occlude it.",
         ),
     ] = 2,
+    kinds: Annotated[
+        str,
+        typer.Option("--kinds", help="Comma-separated kinds of the procedural objects, taken in turn (default: the scenes' seven)."),
+    ] = "",
     force: Annotated[bool, typer.Option("--force", help="Replace pairs already in OUT.")] = False,
 ) -> None:
     """Write object-level (partial, complete) point-cloud pairs for learning completion.
@@ -235,8 +239,11 @@ def synth_objects(
     import numpy as np
 
     from dtpipe.synth.objects import make_pairs, write_index
-    from dtpipe.synth.shapes import KINDS
+    from dtpipe.synth.shapes import ALL_KINDS, KINDS
 
+    chosen = [k for k in kinds.split(",") if k] or list(KINDS)
+    if set(chosen) - set(ALL_KINDS):
+        raise _bad("--kinds", kinds, "names from " + ", ".join(ALL_KINDS))
     if (out / "index.json").exists() and not force:
         raise _bad(
             "OUT", str(out), "a folder without pairs; it holds index.json already (pass --force to replace)"
@@ -244,12 +251,11 @@ def synth_objects(
     n = objects if objects is not None else (0 if meshes else 100)
     sources = [(m.name, m.part) for m in _meshes(meshes, None, seed)]
     rng = np.random.default_rng(seed)
-    kinds = list(KINDS)
     counts: dict[str, int] = {}
     for i in range(n):
-        kind = kinds[i % len(kinds)]
+        kind = chosen[i % len(chosen)]
         counts[kind] = counts.get(kind, -1) + 1
-        sources.append((f"{kind}_{counts[kind]:03d}", KINDS[kind](rng)))
+        sources.append((f"{kind}_{counts[kind]:03d}", ALL_KINDS[kind](rng)))
     if not sources:
         raise _bad("--objects", "0", "at least one object: give --objects N or --meshes DIR")
     con = _console()

@@ -378,3 +378,127 @@ def _runs(paths: list[Path]):
                     yield f["name"], path / f["name"]
         else:
             raise _bad("RUNS", str(path), f"the OUTPUT folder of a run ({SUMMARY}) or of a batch ({STATE})")
+
+
+ViewsArg = Annotated[
+    list[Path],
+    typer.Argument(help="Folders of views with index.json (`dtpipe synth objects`).", show_default=False),
+]
+PerObjectOpt = Annotated[
+    int, typer.Option("--per-object", min=1, help="Samples an object gives: 1-3 of its views merged, thinned, turned.")
+]
+
+
+def train_classifier_command(
+    data: ViewsArg,
+    out: Annotated[Path, typer.Option("--out", "-o", help="The model file to write (JSON).")] = Path("classes.json"),
+    per_object: PerObjectOpt = 6,
+    members: Annotated[int, typer.Option("--members", min=1, help="Networks in the ensemble.")] = 5,
+    epochs: Annotated[int, typer.Option("--epochs", min=1, help="Full-batch steps per network.")] = 300,
+    min_score: Annotated[
+        float,
+        typer.Option("--min-score", min=0.0, max=1.0, help="Below this probability an object's class is 'unknown'."),
+    ] = 0.5,
+    seed: SeedOpt = 0,
+) -> None:
+    """Train the equipment classifier the segment stage uses (its `classifier` parameter) on views of
+    objects whose classes are known: procedural ones, or your own CAD meshes (`--meshes`).
+
+    [bold]Example[/]
+
+      dtpipe synth objects views --objects 420 --views 4
+      dtpipe synth objects plant-views --meshes plant-cad/ --views 8
+      dtpipe train-classifier views plant-views --out plant-classes.json
+    """
+    from dtpipe.stages._classes import train, training_set
+
+    con = _console()
+    with _progress(con, "features") as bar:
+        task = bar.add_task("", total=None)
+        feats, labels, names = training_set(data, per_object=per_object, seed=seed,
+                                            progress=lambda d, t: bar.update(task, completed=d, total=t))  # fmt: skip
+    counts = {c: labels.count(c) for c in sorted(set(labels))}
+    if len(counts) < 2:
+        raise _bad("DATA", " ".join(map(str, data)), f"views of at least two classes (found {', '.join(counts)})")
+    trained = {"data": [p.name for p in data], "objects": len(set(names)), "samples": counts,
+               "per_object": per_object, "members": members, "epochs": epochs, "seed": seed}  # fmt: skip
+    with _progress(con, "training") as bar:
+        task = bar.add_task("", total=members * epochs)
+        model = train(feats, labels, members=members, epochs=epochs, seed=seed, min_score=min_score,
+                      trained=trained, progress=lambda d, t: bar.update(task, completed=d))  # fmt: skip
+    model.save(out)
+    con.print(f"{len(set(names))} objects, {len(labels)} samples of {len(counts)} classes "
+              f"({', '.join(f'{c} {n}' for c, n in counts.items())}); model in [bold]{out}[/]", soft_wrap=True)  # fmt: skip
+
+
+def _aliases(values: list[str]) -> dict[str, str]:
+    out = {}
+    for v in values:
+        theirs, sep, ours = v.partition("=")
+        if not sep or not theirs or not ours:
+            raise _bad("--alias", v, "THEIRS=OURS, e.g. robot_arm=robot")
+        out[theirs] = ours
+    return out
+
+
+@eval_app.command("classes")
+@guarded
+def eval_classes(
+    data: ViewsArg,
+    classifier: Annotated[
+        str, typer.Option("--classifier", help="A model file (dtpipe train-classifier), or 'shipped'.")
+    ] = "shipped",
+    alias: Annotated[
+        list[str],
+        typer.Option("--alias", help="THEIRS=OURS: a data set's class that is the model's OURS (repeatable).",
+                     show_default=False),
+    ] = [],  # noqa: B006
+    per_object: PerObjectOpt = 6,
+    seed: SeedOpt = 0,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the scores as one JSON document.")] = False,
+) -> None:
+    """Score the equipment classifier on views of objects of known class: per class, how many samples
+    it names right, leaves 'unknown' or names wrong. A class the model does not know (after
+    --alias) is right when it is left 'unknown'.
+
+    [bold]Example[/]
+
+      dtpipe synth objects cad-views --meshes ../shared/data/meshes --views 6
+      dtpipe eval classes cad-views --alias robot_arm=robot --alias table_workbench=table
+    """
+    from rich import box
+    from rich.table import Table
+
+    from dtpipe.stages._classes import SHIPPED, UNKNOWN, Classifier, training_set
+
+    model = Classifier.load(SHIPPED if classifier == "shipped" else classifier)
+    same = _aliases(alias)
+    feats, labels, names = training_set(data, per_object=per_object, seed=seed)
+    probs = model.probabilities(feats)
+    best = probs.argmax(1)
+    said = [model.classes[b] if probs[i, b] >= model.min_score else UNKNOWN for i, b in enumerate(best)]
+    rows = []
+    for c in sorted(set(labels)):
+        want = same.get(c, c) if same.get(c, c) in model.classes else UNKNOWN
+        got = [s for s, y in zip(said, labels, strict=True) if y == c]
+        wrong = {s: got.count(s) for s in sorted(set(got)) if s not in (want, UNKNOWN)}
+        rows.append({"class": c, "expected": want, "samples": len(got), "objects": len({n for n, y in zip(names, labels, strict=True) if y == c}),
+                     "right": got.count(want), "unknown": got.count(UNKNOWN) if want != UNKNOWN else 0,
+                     "wrong": dict(sorted(wrong.items(), key=lambda kv: -kv[1]))})  # fmt: skip
+    total = sum(r["samples"] for r in rows)
+    result = {"classifier": str(SHIPPED if classifier == "shipped" else classifier), "classes": list(model.classes),
+              "min_score": model.min_score, "samples": total, "right": sum(r["right"] for r in rows),
+              "unknown": sum(r["unknown"] for r in rows), "rows": rows}  # fmt: skip
+    if json_out:
+        typer.echo(json.dumps(result, indent=1))
+        return
+    t = Table(title=f"{', '.join(map(str, data))}: {total} samples", title_justify="left", box=box.SIMPLE_HEAD)
+    for col in ("class", "expected", "objects", "samples", "right", "unknown", "wrong"):
+        t.add_column(col, justify="left" if col in ("class", "expected", "wrong") else "right", no_wrap=col != "wrong")
+    for r in rows:
+        t.add_row(r["class"], r["expected"], str(r["objects"]), str(r["samples"]), f"{r['right'] / r['samples']:.0%}",
+                  f"{r['unknown'] / r['samples']:.0%}", ", ".join(f"{k} {v}" for k, v in r["wrong"].items()))  # fmt: skip
+    con = _console()
+    con.print(t)
+    con.print(f"right {result['right'] / max(total, 1):.1%}, unknown {result['unknown'] / max(total, 1):.1%} "
+              f"of {total} samples")  # fmt: skip

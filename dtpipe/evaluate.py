@@ -253,12 +253,17 @@ def _segmentation(items: list, item_labels: list[np.ndarray], input_labels: np.n
             if total and hits / total > share:
                 best, share, purity = items[i].name, hits / total, hits / max(len(item_labels[i]), 1)
         found = best is not None and share >= FOUND_SHARE and purity >= FOUND_SHARE
+        predicted = next((items[i].meta.get("class") for i in objects if items[i].name == best), None) if found else None
         rows.append({"object": obj["id"], "class": obj["class"], "points": total, "found": found,
-                     "segment": best if found else None, "recall": share, "purity": purity})  # fmt: skip
+                     "segment": best if found else None, "recall": share, "purity": purity,
+                     "predicted_class": predicted})  # fmt: skip
+    classed = [r for r in rows if r["predicted_class"] is not None]
     return {
         "placed": len(truth["objects"]),
         "found": sum(r["found"] for r in rows),
         "segments": len(objects),
+        "classified": len(classed),  # found objects the segment stage gave a class
+        "class_correct": sum(r["predicted_class"] == r["class"] for r in classed),
         "objects": rows,
     }
 

@@ -5,7 +5,7 @@ This is the one module that knows topics:
     /dtpipe/<tag>/cloud          foxglove.PointCloud      a stage's cloud, in the world frame
     /dtpipe/<tag>/<item>/cloud   foxglove.PointCloud      one per item of a Collection of clouds
     /dtpipe/<tag>/mesh           foxglove.SceneUpdate     one entity (an embedded GLB) per mesh
-    /dtpipe/<tag>/boxes          foxglove.SceneUpdate     a labelled box per segmented object
+    /dtpipe/<tag>/boxes          foxglove.SceneUpdate     a box per segmented object, labelled name: class
     /dtpipe/<tag>/tf             foxglove.FrameTransform  world -> each scanner that made a cloud
     /dtpipe/log                  foxglove.Log             run events, stage warnings, errors
 
@@ -167,9 +167,14 @@ def boxes_message(clouds: Iterable[PointCloud]):
             cubes=[CubePrimitive(pose=_pose_msg(T), size=Vector3(x=box["size"][0], y=box["size"][1], z=box["size"][2]),
                                  color=Color(r=1.0, g=0.6, b=0.1, a=0.25))],
             texts=[TextPrimitive(pose=_pose_msg(top), billboard=True, font_size=14, scale_invariant=True,
-                                 color=Color(r=1, g=1, b=1, a=1), text=c.name)],
+                                 color=Color(r=1, g=1, b=1, a=1), text=_label(c))],
         ))  # fmt: skip
     return SceneUpdate(entities=entities) if entities else None
+
+
+def _label(c: PointCloud) -> str:
+    """A box's label: the object's name, and its class where segment gave one ("object_01: tank")."""
+    return f"{c.name}: {c.meta['class']}" if c.meta.get("class") else c.name
 
 
 def frame_messages(cloud: PointCloud) -> list:

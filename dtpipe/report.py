@@ -426,12 +426,16 @@ def _cleaning_section(registered, before, after) -> str:
 
 def _segmentation_section(segments) -> str:
     """Every segment from above, equipment boxed; the clusters segment dropped and why."""
-    items = [(i.name, i.meta.get("kind"), i.meta.get("role", ""), f"{len(i):,}") for i in segments]
+    def cls(m) -> str:
+        score = m.get("class_score")
+        return m.get("class", "") + (f" ({score:.2f})" if isinstance(score, int | float) else "")
+
+    items = [(i.name, i.meta.get("kind"), cls(i.meta), f"{len(i):,}") for i in segments]
     dropped = [(f"{d.get('points', 0):,}", f"{d.get('size_m', 0):.2f}", ", ".join(f"{c:.2f}" for c in d.get("centre", [])),
                 d.get("reason", "")) for d in segments.meta.get("dropped", [])]  # fmt: skip
     return _section("segmentation", "Segmentation",
                     _img(_plan_segments(segments), "segments from above", id="img-segments"),
-                    _table(["segment", "kind", "role", "points"], items), "<h3>Dropped</h3>",
+                    _table(["segment", "kind", "class (probability)", "points"], items), "<h3>Dropped</h3>",
                     _table(["points", "size (m)", "centre", "why"], dropped) if dropped else "<p>nothing</p>")  # fmt: skip
 
 

@@ -15,7 +15,11 @@ clusters built on a `voxel` grid, so both stay fast on millions of points. The o
 per object, largest first (`object_01`, ...), each with its upright bounding box in `meta`, then one
 cloud per structure plane (`floor`, `wall_1`, ...) with its plane equation, and, when the scan has
 intensity, the scene's 1st and 99th percentile (`intensity_range`, one grey scale for every mesh);
-later stages run once per item.
+later stages run once per item. Each object is given a `class` and its probability `class_score`
+by the `classifier` (`dtpipe.stages._classes`: shape features and a small network; the shipped one,
+trained on scans of procedural equipment, knows machine_tool, cabinet, table, shelving, tank,
+pipe_rack, robot, conveyor, cart and bin, and says unknown where it is unsure); a structure plane's
+class is its role.
 """
 
 from __future__ import annotations
@@ -29,17 +33,23 @@ from pydantic import Field
 from dtpipe import progress
 from dtpipe.artifacts import Collection, PointCloud
 from dtpipe.errors import BadInput
-from dtpipe.stage import In, StageConfig
+from dtpipe.stage import AssetPath, In, StageConfig
 from dtpipe.stages import _o3d
 from dtpipe.stages._grid import voxel_index
 from dtpipe.stages._planes import convex_hull
 
-VERSION = 4
+VERSION = 5
 MAX_LISTED = 50  # dropped clusters listed in the collection's meta, largest first
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = Collection[PointCloud]
 
 log = logging.getLogger(__name__)
+
+
+def _shipped_classifier():
+    from dtpipe.stages._classes import SHIPPED
+
+    return SHIPPED
 
 
 class Config(StageConfig):
@@ -94,6 +104,11 @@ class Config(StageConfig):
         0.05, gt=0, description="Cell of the raster a structure plane's extent is found on, metres."
     )
     seed: int = Field(0, ge=0, description="Seed of the RANSAC plane search.")
+    classifier: AssetPath | None = Field(
+        default_factory=_shipped_classifier,
+        json_schema_extra={"shown_default": "shipped"},
+        description="Equipment classifier (a file from dtpipe train-classifier); default: the one shipped with dtpipe; null: objects get no class.",
+    )
 
 
 def upright_box(points: np.ndarray, trim: float = 0.0) -> dict:
@@ -309,9 +324,17 @@ def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
     # the scene's intensity range, so that every object's mesh shows intensity on one grey scale
     shared = {} if cloud.intensity is None or not len(cloud) else {
         "intensity_range": [round(float(x), 6) for x in np.percentile(cloud.intensity, [1, 99])]}  # fmt: skip
+    model = None
+    if config.classifier is not None and kept:
+        from dtpipe.stages._classes import Classifier
+
+        model = Classifier.load(config.classifier)
     for i, members in enumerate(kept, 1):
         box = upright_box(pts[members], config.box_trim)
         meta = {"kind": "object", "bbox": box, **shared}
+        if model is not None:
+            label, score, _ = model.predict(pts[members])
+            meta |= {"class": label, "class_score": round(score, 3)}
         items.append(cloud.select(members).replace(name=f"object_{i:02d}", meta=meta))
     in_structure = 0
     planes = _room_planes(structure, grid, pts, inverse)
@@ -319,7 +342,8 @@ def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
         members = np.flatnonzero(near[inverse])
         in_structure += len(members)
         if config.keep_structure:
-            meta = {"kind": "structure", "role": name.split("_")[0], "plane": planes[k].tolist(), **shared}
+            role = name.split("_")[0]
+            meta = {"kind": "structure", "role": role, "class": role, "plane": planes[k].tolist(), **shared}
             if config.fill_structure:
                 meta["extent"] = _extent(k, planes, structure, pts[members], grid, first, cloud, config)
             items.append(cloud.select(members).replace(name=name, meta=meta))

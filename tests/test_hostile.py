@@ -616,6 +616,69 @@ def _(tmp):
     assert_one_line(p.dtpipe("run", "p.yaml"), 2, "m.json")
 
 
+# -- the equipment classifier
+
+SEGMENT = """name: seg
+inputs: [scans/*]
+output: out
+stages:
+  - type: ingest
+  - type: register
+  - type: segment
+    cluster_eps: 0.6
+    min_object_points: 50
+    classifier: models/c.json
+"""
+
+
+def _classifier(tmp: Path, text: str | None = None, edit=None) -> Project:
+    from dtpipe.stages._classes import SHIPPED
+
+    p = project(tmp, SEGMENT)
+    (tmp / "models").mkdir()
+    doc = json.loads(SHIPPED.read_text())
+    if edit is not None:
+        edit(doc)
+    (tmp / "models" / "c.json").write_text(text if text is not None else json.dumps(doc))
+    return p
+
+
+@case("classifier-as-shipped-classes-the-object")
+def _(tmp):
+    p = _classifier(tmp)
+    assert_one_line(p.dtpipe("run", "p.yaml"), 0)
+
+
+@case("classifier-json-garbage")
+def _(tmp):
+    p = _classifier(tmp, "{not json")
+    assert_one_line(p.dtpipe("run", "p.yaml"), 2, "c.json", "not a dtpipe classifier")
+
+
+@case("classifier-json-nested-100k-deep", slow=True)
+def _(tmp):
+    p = _classifier(tmp, "[" * 100_000 + "]" * 100_000)
+    assert_one_line(p.dtpipe("run", "p.yaml"), 2, "c.json", "not a dtpipe classifier")
+
+
+@case("classifier-weights-nan")
+def _(tmp):
+    p = _classifier(tmp, edit=lambda d: d["members"][0][0]["b"].__setitem__(0, float("nan")))
+    assert_one_line(p.dtpipe("run", "p.yaml"), 2, "c.json", "not finite")
+
+
+@case("classifier-layers-of-the-wrong-shape", slow=True)
+def _(tmp):
+    p = _classifier(tmp, edit=lambda d: d["members"][0][1]["w"].pop())
+    assert_one_line(p.dtpipe("run", "p.yaml"), 2, "c.json", "not a dtpipe classifier")
+
+
+@case("classifier-file-of-65-mib", slow=True)
+def _(tmp):
+    p = _classifier(tmp, " " * (65 << 20))
+    assert_one_line(p.dtpipe("run", "p.yaml"), 2, "c.json", "bytes, over")
+
+
 # -- the cache and the output folder, tampered
 
 

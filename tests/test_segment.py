@@ -80,6 +80,21 @@ def test_object_boxes_match_the_true_footprints(scanned):
         assert z["center"][2] - z["size"][2] / 2 < 0.15  # stands on the floor
 
 
+def test_each_machine_is_named_its_kind_and_each_plane_its_role(scanned):
+    """The shipped classifier names the four machines of the scanned scene (none of which it was
+    trained on) as they were placed; classifier null leaves objects without a class."""
+    scene, cloud = scanned
+    out = segment(cloud)
+    objects = [it for it in out if it.meta["kind"] == "object"]
+    for obj in scene.objects:
+        centre, _, _ = obj.footprint()
+        best = next(o for o in objects if _inside(centre, o.meta["bbox"]))
+        assert best.meta["class"] == obj.cls and 0.5 <= best.meta["class_score"] <= 1, (obj.id, best.meta)
+    assert all(it.meta["class"] == it.meta["role"] for it in out if it.meta["kind"] == "structure")
+    bare = segment(cloud, classifier=None)
+    assert not any("class" in it.meta for it in bare if it.meta["kind"] == "object")
+
+
 def test_a_large_flat_machine_side_is_not_taken_for_a_wall():
     from dtpipe.stages.segment import Config, _structure_role
 

@@ -344,14 +344,18 @@ def three_clicks(data: bytes) -> dict:
 
 
 def assert_clicks_name_each_object(data: bytes) -> dict:
-    """In three.js, each object has its own material, and a click on it reads its name, kind and role
-    from the GLB alone. -> three_clicks' report."""
+    """In three.js, each object has its own material, and a click on it reads its name, kind, class
+    and role from the GLB alone. -> three_clicks' report."""
+    from dtpipe.stages._classes import SHIPPED, UNKNOWN, Classifier
+
+    classes = {*Classifier.load(SHIPPED).classes, UNKNOWN}
     seen = three_clicks(data)
     assert [c["hit"] for c in seen["clicks"]] == [c["aimed"] for c in seen["clicks"]], seen["clicks"]
     for c in seen["clicks"]:
         info = c["userData"]
         assert info["name"] == c["hit"] and info["kind"] in ("object", "structure"), c
         assert info["kind"] == "object" or info["role"] in ("floor", "wall", "ceiling"), c
+        assert info["class"] in classes if info["kind"] == "object" else info["class"] == info["role"], c
     colours = [
         m["color"] for m in seen["meshes"] if m["userData"]["kind"] == "object" and not m["vertexColors"]
     ]

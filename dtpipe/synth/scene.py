@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dtpipe.synth.shapes import KINDS, Part, box, pose, transform
+from dtpipe.synth.shapes import ALL_KINDS, KINDS, Part, box, pose, transform
 
 WALL_THICKNESS = 0.2  # m
 FLOOR_THICKNESS = 0.2  # m, the slab's top is z=0
@@ -127,9 +127,9 @@ def make_workshop(
     sx, sy = map(float, size)
     if sx <= 0 or sy <= 0 or n_objects < 0 or margin < 0:
         raise ValueError(f"need size > 0, n_objects >= 0, margin >= 0; got {size}, {n_objects}, {margin}")
-    unknown = sorted(set(kinds or ()) - set(KINDS))
+    unknown = sorted(set(kinds or ()) - set(ALL_KINDS))
     if unknown:
-        raise ValueError(f"unknown kinds {unknown}; choose from {sorted(KINDS)}")
+        raise ValueError(f"unknown kinds {unknown}; choose from {sorted(ALL_KINDS)}")
     if kinds is not None and len(kinds) == 0 and n_objects:
         raise ValueError("kinds is empty; pass None for random kinds or name at least one")
     rng = np.random.default_rng(seed)
@@ -138,7 +138,7 @@ def make_workshop(
     names = [
         kinds[i % len(kinds)] if kinds else list(KINDS)[rng.integers(len(KINDS))] for i in range(n_objects)
     ]
-    parts = [KINDS[k](rng) for k in names] + [_normalised(m) for m in meshes]
+    parts = [ALL_KINDS[k](rng) for k in names] + [_normalised(m) for m in meshes]
     halves = [(p.vertices.max(0) - p.vertices.min(0))[:2] / 2 for p in parts]
 
     if not 0 <= near_wall <= len(parts) or not 0 <= wall_gap[0] <= wall_gap[1]:

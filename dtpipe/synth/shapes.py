@@ -233,6 +233,61 @@ def make_robot(rng: np.random.Generator) -> Part:
     return _part("robot", meshes)
 
 
+def make_conveyor(rng: np.random.Generator) -> Part:
+    """Belt conveyor: a long belt bed (along x) with a roller at each end, on pairs of legs."""
+    length, width, top = rng.uniform(1.5, 6.0), rng.uniform(0.4, 1.0), rng.uniform(0.7, 1.0)
+    bed, roller, leg = rng.uniform(0.1, 0.2), rng.uniform(0.05, 0.09), rng.uniform(0.04, 0.08)
+    meshes = [box((length - 2 * roller, width, bed), (0, 0, top - bed / 2))]
+    for x in (-1, 1):  # rollers across the belt (local z -> world y)
+        meshes.append(cylinder(roller, width, _across(x * (length / 2 - roller), -width / 2, top - roller), 16))
+    pairs = max(2, int(np.ceil(length / rng.uniform(1.2, 2.0))) + 1)
+    for x in np.linspace(-1, 1, pairs) * (length / 2 - roller - leg):
+        meshes += [box((leg, leg, top - bed), (x, sy * (width - leg) / 2, (top - bed) / 2)) for sy in (-1, 1)]
+    if rng.random() < 0.5:  # side rails above the belt
+        rail = rng.uniform(0.05, 0.12)
+        meshes += [box((length - 2 * roller, 0.02, rail), (0, sy * (width / 2 + 0.01), top + rail / 2)) for sy in (-1, 1)]
+    return _part("conveyor", meshes)
+
+
+def make_cart(rng: np.random.Generator) -> Part:
+    """Platform trolley: a low deck on four wheels, a push handle rising from one end."""
+    w, d, deck = rng.uniform(0.8, 1.6), rng.uniform(0.5, 0.9), rng.uniform(0.04, 0.08)
+    wheel = rng.uniform(0.06, 0.12)
+    z = 2 * wheel + rng.uniform(0.0, 0.15)
+    meshes = [box((w, d, deck), (0, 0, z + deck / 2))]
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            c = (sx * (w / 2 - wheel * 1.5), sy * (d / 2 - 0.05))
+            meshes.append(cylinder(wheel, 0.04, _across(c[0], c[1] - 0.02, wheel), 12))
+            meshes.append(box((0.03, 0.03, z - wheel), (c[0], c[1], wheel + (z - wheel) / 2)))
+    hh, tube = rng.uniform(0.7, 1.0), 0.03
+    x = w / 2 - tube / 2
+    meshes += [box((tube, tube, hh), (x, sy * (d / 2 - tube), z + deck + hh / 2)) for sy in (-1, 1)]
+    meshes.append(cylinder(tube / 2, d, _across(x, -d / 2, z + deck + hh - tube / 2), 10))
+    if rng.random() < 0.5:  # a load on the deck
+        bw, bd, bh = rng.uniform(0.3, 0.8) * w, rng.uniform(0.5, 0.9) * d, rng.uniform(0.2, 0.6)
+        meshes.append(box((bw, bd, bh), (-w / 2 + bw / 2 + 0.02, 0, z + deck + bh / 2)))
+    return _part("cart", meshes)
+
+
+def make_bin(rng: np.random.Generator) -> Part:
+    """Open-top bin or tote: a floor and four walls, on feet or standing on its floor."""
+    w, d, h = rng.uniform(0.4, 1.2), rng.uniform(0.3, 1.0), rng.uniform(0.3, 0.9)
+    t, feet = rng.uniform(0.01, 0.04), rng.uniform(0.05, 0.15) if rng.random() < 0.5 else 0.0
+    meshes = [box((w, d, t), (0, 0, feet + t / 2))]
+    meshes += [box((w, t, h), (0, sy * (d - t) / 2, feet + h / 2)) for sy in (-1, 1)]
+    meshes += [box((t, d - 2 * t, h), (sx * (w - t) / 2, 0, feet + h / 2)) for sx in (-1, 1)]
+    if feet:
+        meshes += [box((0.05, 0.05, feet), (sx * (w / 2 - 0.05), sy * (d / 2 - 0.05), feet / 2))
+                   for sx in (-1, 1) for sy in (-1, 1)]  # fmt: skip
+    return _part("bin", meshes)
+
+
+def _across(x: float, y0: float, z: float) -> np.ndarray:
+    """Pose of a cylinder lying across: its axis along world +y from (x, y0, z)."""
+    return pose(np.pi / 2, np.pi / 2, (x, y0, z))  # local +z -> +x (pitch), then +x -> +y (yaw)
+
+
 KINDS: dict[str, Callable[[np.random.Generator], Part]] = {
     "machine_tool": make_machine_tool,
     "cabinet": make_cabinet,
@@ -242,3 +297,12 @@ KINDS: dict[str, Callable[[np.random.Generator], Part]] = {
     "pipe_rack": make_pipe_rack,
     "robot": make_robot,
 }
+
+# Equipment `dtpipe synth objects` and `dtpipe synth scene --kinds` can also make, for the equipment
+# classifier; left out of KINDS so that the seeded scenes and data sets stay as they are.
+MORE_KINDS: dict[str, Callable[[np.random.Generator], Part]] = {
+    "conveyor": make_conveyor,
+    "cart": make_cart,
+    "bin": make_bin,
+}
+ALL_KINDS = {**KINDS, **MORE_KINDS}

@@ -18,7 +18,8 @@ function fallback(why) {
 const metres = v => v.map(x => x.toFixed(2)).join(', ');
 
 function describe(info) {
-  const rows = [['name', info.name], ['kind', info.kind], ['role', info.role], ['class', info.class]];
+  const cls = info.class_score === undefined ? info.class : `${info.class} (${Math.round(info.class_score * 100)} %)`;
+  const rows = [['name', info.name], ['kind', info.kind], ['role', info.role], ['class', cls]];
   const b = info.bbox;
   if (b && b.center && b.size) {
     rows.push(['centre (m)', metres(b.center)]);
