@@ -170,12 +170,19 @@ def _grid(o3d: Any, points: np.ndarray, voxel: float, eye: np.ndarray | None) ->
     return _Grid(pts, np.asarray(pc.normals).copy(), _Nearest(o3d, pts))
 
 
-def _supported(points: np.ndarray, centres: np.ndarray, voxel: float) -> np.ndarray:
-    """Which of `centres` (m, 3) lie in a `voxel` cube (the grid anchored at the origin) that holds
-    two or more of `points` (n, 3) -> bool (m,)."""
-    _, cell = voxel_index(np.vstack([points, centres]).astype(np.float64), voxel)
-    held = np.bincount(cell[: len(points)], minlength=cell.max() + 1)
-    return held[cell[len(points) :]] >= 2
+def _held(points: np.ndarray, eye: np.ndarray | None, voxel: float) -> np.ndarray:
+    """Which of a scan's points (n, 3) have company: another return in their `voxel` cube (the grid
+    anchored at the origin) -> bool (n,). A lone return is a stray (an outlier, a mixed pixel) where
+    the scan is dense; where it is not (far from the scanner `eye`, 1 m range bands in which fewer
+    than half the points have company) every point counts. With no scanner, the test holds over the
+    whole scan or not at all."""
+    _, cell = voxel_index(points.astype(np.float64), voxel)
+    held = np.bincount(cell)[cell] >= 2
+    if eye is None:
+        return held if held.mean() >= 0.5 else np.ones(len(points), bool)
+    band = np.linalg.norm(points - eye, axis=1).astype(np.int64)
+    share = np.bincount(band, weights=held) / np.maximum(np.bincount(band), 1)
+    return held | (share[band] < 0.5)
 
 
 def _evaluate(src: np.ndarray, target: _Grid, T: np.ndarray, dist: float) -> _Fit:
@@ -403,8 +410,8 @@ class Scan:
     fine: _Grid | None = None
     features: tuple[np.ndarray, _Nearest] | None = None
     free: _FreeSpace | None = None
+    held: np.ndarray | None = None
     sample: np.ndarray | None = None
-    surface: np.ndarray | None = None
 
     @property
     def name(self) -> str:
@@ -432,15 +439,25 @@ class Registration:
 
     # ---- per-scan data
 
+    def points(self, s: Scan) -> np.ndarray:
+        """The scan's points that have company (`_held` on the fine grid): what every grid is built
+        from. Strays left in would weigh most in scans thinned while read (ingest.voxel), which keep
+        every lone return but thin the surfaces, and mislead features, top views and free space."""
+        if s.held is None:
+            S = _sensor(s.cloud)
+            eye = None if S is None else S[:3, 3]
+            s.held = s.cloud.points[_held(s.cloud.points, eye, self.config.fine_voxel)]
+        return s.held
+
     def coarse(self, s: Scan) -> _Grid:
         if s.coarse is None:
             S = _sensor(s.cloud)
-            s.coarse = _grid(self.o3d, s.cloud.points, self.config.voxel, None if S is None else S[:3, 3])
+            s.coarse = _grid(self.o3d, self.points(s), self.config.voxel, None if S is None else S[:3, 3])
         return s.coarse
 
     def fine(self, s: Scan) -> _Grid:
         if s.fine is None:
-            s.fine = _grid(self.o3d, s.cloud.points, self.config.fine_voxel, None)
+            s.fine = _grid(self.o3d, self.points(s), self.config.fine_voxel, None)
         return s.fine
 
     def sample(self, s: Scan) -> np.ndarray:
@@ -449,16 +466,6 @@ class Registration:
             pts = self.fine(s).points
             s.sample = pts[:: -(-len(pts) // FINE_SAMPLE)] if len(pts) > FINE_SAMPLE else pts
         return s.sample
-
-    def surface(self, s: Scan) -> np.ndarray:
-        """The sample's points from fine voxels of two or more returns, where most are (a lone stray
-        return is no surface): what the conflict tests move. A scan thinned while read (ingest.voxel)
-        keeps its strays and loses surface points; strays all sit in free space and would weigh more."""
-        if s.surface is None:
-            pts = self.sample(s)
-            held = _supported(s.cloud.points, pts, self.config.fine_voxel)
-            s.surface = pts[held] if held.mean() >= 0.5 else pts
-        return s.surface
 
     def features(self, s: Scan) -> tuple[np.ndarray, _Nearest]:
         if s.features is None:
@@ -481,8 +488,8 @@ class Registration:
             if s.free is None:
                 s.free = _FreeSpace(_moved(self.fine(s).points, np.linalg.inv(S)))
         tol = 2 * self.config.voxel
-        a = sj.free.conflicts(_moved(self.surface(si), np.linalg.inv(T @ Sj)), tol)  # type: ignore[union-attr]
-        b = si.free.conflicts(_moved(self.surface(sj), np.linalg.inv(Si) @ T), tol)  # type: ignore[union-attr]
+        a = sj.free.conflicts(_moved(self.sample(si), np.linalg.inv(T @ Sj)), tol)  # type: ignore[union-attr]
+        b = si.free.conflicts(_moved(self.sample(sj), np.linalg.inv(Si) @ T), tol)  # type: ignore[union-attr]
         return (a + b) / 2
 
     # ---- shared steps

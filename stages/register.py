@@ -7,7 +7,9 @@
 - `icp`: start from those poses and refine each scan by point-to-plane ICP onto the scans before it
   (the first one stays put), then, with `refine`, once more onto all the others.
 - `tls`, for static multi-station scans with no usable poses: every pair of scans is registered
-  globally. Candidate alignments come from FPFH features on the `voxel` grid matched both ways
+  globally, on grids built from the returns that have company (another return within the
+  `fine_voxel` cube, where the scan is that dense): lone strays, which a scan thinned while read
+  keeps while its surfaces thin, would mislead every step below. Candidate alignments come from FPFH features on the `voxel` grid matched both ways
   (mutual filter) and a seeded RANSAC with edge-length and distance checks, and, for `levelled`
   scans, from a search over every yaw of the top views of their vertical structure (walls, machine
   sides). Each candidate is refined by point-to-plane ICP on the coarse grid and scored by its
@@ -52,7 +54,7 @@ from dtpipe.stage import In, StageConfig
 from dtpipe.stages import _o3d
 from dtpipe.stages._registration import Registration, Scan, pose_matrix
 
-VERSION = 4
+VERSION = 5
 TAKES = (In(Collection[PointCloud], "scans"),)
 GIVES = PointCloud
 

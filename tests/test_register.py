@@ -114,6 +114,39 @@ def test_tls_recovers_synthetic_station_poses_without_any_guess(workshop, regist
         assert angle < 0.2 and shift < 0.02, f"{s.name}: {angle:.3f} deg, {shift * 1000:.1f} mm"
 
 
+def _thinned(c: PointCloud, voxel: float) -> PointCloud:
+    """The first point per `voxel` cube, as ingest.voxel keeps them: surfaces thinned, strays kept."""
+    from dtpipe.stages._grid import voxel_index
+
+    _, cell = voxel_index(c.points.astype(np.float64), voxel)
+    return c.select(np.sort(np.unique(cell, return_index=True)[1]))
+
+
+def test_tls_registers_scans_thinned_while_read(workshop):
+    """Thinned at 6 cm as ingest.voxel thins, lone strays weigh as much as whole surface patches
+    near the scanner; registration builds its grids from returns that have company."""
+    _, truth, scans = workshop
+    thin = [_thinned(s, 0.06) for s in scans]
+    assert sum(map(len, thin)) < 0.6 * sum(map(len, scans))
+    merged = register(thin, method="tls")
+    for i, s in enumerate(thin[1:], 1):
+        angle, shift = error(relative(merged, "station_1", s.name), np.linalg.inv(truth[0]) @ truth[i])
+        assert angle < 0.2 and shift < 0.02, f"{s.name}: {angle:.3f} deg, {shift * 1000:.1f} mm"
+
+
+def test_lone_returns_count_only_where_the_scan_is_dense():
+    from dtpipe.stages._registration import _held
+
+    rng = np.random.default_rng(0)
+    near = np.c_[rng.uniform(0, 4, (80000, 2)), np.full(80000, 1.0)]  # a dense patch 1-5.7 m away
+    far = np.c_[rng.uniform(20, 24, (300, 2)), np.full(300, 1.0)]  # a sparse one 20-24 m away
+    strays = rng.uniform(0.5, 2.5, (100, 3)) + [0, 0, 1.5]  # lone returns in the near free space
+    pts = np.vstack([near, far, strays])
+    held = _held(pts, np.zeros(3), 0.05)
+    assert held[:80000].mean() > 0.99 and held[80000:80300].all() and held[80300:].mean() < 0.1
+    assert _held(far, None, 0.05).all()  # no scanner, mostly lone: every point counts
+
+
 def test_tls_output_contract(workshop, registered):
     _, _, scans = workshop
     assert len(registered) == sum(len(s) for s in scans)
