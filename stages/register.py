@@ -24,7 +24,8 @@
 - `kiss-icp`, for sequential frames of a moving LiDAR: KISS-ICP registers the frames in order
   (deskewing off, `kiss_voxel_size` map voxels); each frame is then checked against the previous one.
 - `auto`: the given poses when every scan has one (file or pipeline; refined by `icp` when `refine`
-  is on, else used as they are), `kiss-icp` for more than `sequence_above` scans, `tls` otherwise.
+  is on, else used as they are), `kiss-icp` for the frames of a recording (scans with a time stamp)
+  or more than `sequence_above` scans, `tls` otherwise.
 
 The world frame is the first scan's frame, at that scan's given pose (identity when it has none).
 Fitness is the share of a scan's `fine_voxel` points with a neighbour within `max_correspondence`
@@ -86,7 +87,7 @@ PoseNumbers = Annotated[list[float], AfterValidator(_pose_numbers)]
 class Config(StageConfig):
     method: Literal["auto", "tls", "kiss-icp", "icp", "none"] = Field(
         "auto",
-        description="auto: given poses, else kiss-icp above sequence_above scans, else tls; tls: global registration and a pose graph; kiss-icp: sequential LiDAR frames; icp: refine the given poses; none: use them as they are.",
+        description="auto: given poses, else kiss-icp for a recording's frames or above sequence_above scans, else tls; tls: global registration and a pose graph; kiss-icp: sequential LiDAR frames; icp: refine the given poses; none: use them as they are.",
     )
     poses: dict[str, PoseNumbers] = Field(
         default_factory=dict,
@@ -205,7 +206,9 @@ def _resolve(config: Config, scans: list[PointCloud]) -> str:
         return config.method
     if all(s.pose_source in KNOWN or s.name in config.poses for s in scans):
         return "icp" if config.refine else "none"
-    return "kiss-icp" if len(scans) > config.sequence_above else "tls"
+    if len(scans) > config.sequence_above or (len(scans) > 1 and all("time" in s.meta for s in scans)):
+        return "kiss-icp"  # many scans, or frames of a recording (each with its time stamp)
+    return "tls"
 
 
 def run(inputs: tuple[Collection[PointCloud]], config: Config) -> PointCloud:

@@ -280,6 +280,16 @@ def test_kiss_icp_with_its_default_voxel_tracks_mobile_lidar_frames_indoors(work
 # ---- config and bad input
 
 
+def test_auto_takes_a_recordings_frames_however_few_for_a_sequence():
+    from dtpipe.stages.register import Config, _resolve
+
+    frames = [cloud(np.zeros((10, 3)), f"walk_{k:06d}").replace(meta={"time": 0.1 * k}) for k in range(3)]
+    stations = [cloud(np.zeros((10, 3)), f"station_{k}") for k in range(3)]
+    assert _resolve(Config(), frames) == "kiss-icp" and _resolve(Config(), stations) == "tls"
+    assert _resolve(Config(), frames[:1]) == "tls"  # one frame is no sequence
+    assert _resolve(Config(sequence_above=2), stations) == "kiss-icp"
+
+
 def test_pipeline_poses_are_checked_in_the_config():
     config = registry.get("register").config
     with pytest.raises(ConfigError, match=r"poses\.station_2.*expected 16 numbers .* or 4 .*got 3"):
