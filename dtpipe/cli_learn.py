@@ -1,4 +1,5 @@
-"""`dtpipe train`, `dtpipe finetune` and `dtpipe eval completion`: the learned completion's commands."""
+"""The learned models' commands: `dtpipe train`, `dtpipe finetune`, `dtpipe objects` and `dtpipe eval
+completion` for completion; `dtpipe train-classifier` and `dtpipe eval classes` for equipment classes."""
 
 from __future__ import annotations
 
@@ -385,7 +386,7 @@ ViewsArg = Annotated[
     typer.Argument(help="Folders of views with index.json (`dtpipe synth objects`).", show_default=False),
 ]
 PerObjectOpt = Annotated[
-    int, typer.Option("--per-object", min=1, help="Samples an object gives: 1-3 of its views merged, thinned, turned.")
+    int, typer.Option("--per-object", min=1, help="Samples an object gives: 1-4 of its views merged, thinned, turned.")
 ]
 
 
@@ -401,8 +402,10 @@ def train_classifier_command(
     ] = 0.5,
     seed: SeedOpt = 0,
 ) -> None:
-    """Train the equipment classifier the segment stage uses (its `classifier` parameter) on views of
-    objects whose classes are known: procedural ones, or your own CAD meshes (`--meshes`).
+    """Train the equipment classifier that segment's `classifier` parameter takes.
+
+    On views of objects whose classes are known: procedural ones, or your own CAD meshes (`dtpipe
+    synth objects --meshes`, a mesh's class from its manifest, sub-folder or file name).
 
     [bold]Example[/]
 
@@ -457,9 +460,10 @@ def eval_classes(
     seed: SeedOpt = 0,
     json_out: Annotated[bool, typer.Option("--json", help="Print the scores as one JSON document.")] = False,
 ) -> None:
-    """Score the equipment classifier on views of objects of known class: per class, how many samples
-    it names right, leaves 'unknown' or names wrong. A class the model does not know (after
-    --alias) is right when it is left 'unknown'.
+    """Score the equipment classifier on views of objects of known class.
+
+    Per class, how many samples it names right, leaves 'unknown' or names wrong. A class the model
+    does not know (after --alias) is right when it is left 'unknown'.
 
     [bold]Example[/]
 

@@ -22,8 +22,8 @@ to be the same for the box turned by 180 degrees (|x|, |y|):
 - per height quarter: the share of a 3 x 3 grid over the folded plan (|x|, |y|) it fills, and its
   spread along x and y.
 
-**Classes** are those of dtpipe's procedural equipment (`dtpipe.synth.shapes.KINDS`) unless a model
-was trained on others. `predict` gives the most likely class and its probability (the mean of the
+**Classes** are those of the views a model was trained on; the shipped model's are dtpipe's ten
+procedural kinds (`dtpipe.synth.shapes.ALL_KINDS`). `predict` gives the most likely class and its probability (the mean of the
 ensemble's softmax); below the model's `min_score` the label is `UNKNOWN`.
 
 **The network** is an ensemble of small MLPs (features standardised, two hidden layers, ReLU),
