@@ -335,6 +335,8 @@ class _Completer:
             pc = _o3d.cloud(points)
             pc.estimate_normals(_o3d.o3d().geometry.KDTreeSearchParamKNN(16))
             normals = np.asarray(pc.normals)
+        elif normals is None:  # a candidate with nothing to add
+            points, normals = np.zeros((0, 3)), np.zeros((0, 3))
         normals = np.asarray(normals, np.float64).reshape(-1, 3)
         if parts and self.views is not None and len(points):
             keep = self._plausible_parts(world, points, normals, parts[0])

@@ -64,6 +64,19 @@ def test_completion_keeps_every_observed_point_and_adds_only_far_predictions(mod
     assert out.intensity.shape == (len(out),) and out.sensor_index.shape == (len(out),)
 
 
+def test_a_candidate_that_adds_nothing_is_weighed_not_a_crash(model_file, monkeypatch):
+    """A completion with no points and no normals (as FMPNet's consensus can give on a sliver):
+    the self-check weighs it like any other; the 300M-point site stopped here."""
+    from dtpipe.stages import _priors
+
+    monkeypatch.setitem(_priors.PRIORS, "mirror", lambda points, spacing: (np.zeros((0, 3)), None))
+    pts = half_box()
+    cloud = PointCloud(pts, sensors=np.eye(4)[None], sensor_names=("st",), name="object_01",
+                       meta={"kind": "object"})  # fmt: skip
+    out = run(cloud, model=model_file, candidates=["mirror", "box"])
+    assert out.meta["completion"]["method"] != "mirror" and len(out) >= len(pts)
+
+
 def test_free_space_keeps_only_what_the_scanner_could_not_have_seen():
     """A scanner 1.6 m above the origin saw two faces and the top of a box: a point behind them is
     hidden; a point in front of them, or beside the box where the scanner's rays passed it, was seen."""
