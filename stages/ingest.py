@@ -14,6 +14,10 @@ Files are read a chunk of points at a time (`dtpipe.io.stream_scans`), and `voxe
 thin each scan while it streams, so that what ingest holds is bounded by what it keeps, not by the
 files: a 40M-point station read with `voxel: 0.01` never holds more than its kept points and one
 chunk. Kept points are the scan's own returns, in float64 until the site's origin is taken off.
+Thinning keeps one point of each surface patch but every lone stray (an outlier has a voxel to
+itself), so `drop_strays` drops a voxel's single return when the voxels around it hold no surface,
+out to the range where the scan's rays are close enough to tell (`_Voxels.strays`): on a
+300M-point site the strays had grown to a fog that denoise could not clear.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from dtpipe.artifacts import Collection, PointCloud, ScanFiles
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig
 
-VERSION = 3
+VERSION = 4
 TAKES = (In(ScanFiles, "files"),)
 GIVES = Collection[PointCloud]
 
@@ -54,6 +58,10 @@ class Config(StageConfig):
         None,
         gt=0,
         description="Keep one point per cube of this size (m) of each scan, the first the scan returned, while reading it; null keeps every point.",
+    )
+    drop_strays: bool = Field(
+        True,
+        description="With voxel, for a scan seen from its scanner: drop a point that was the only return in its cube with none in the 26 cubes around it, out to the range where the scan's rays are half a cube apart, or none there with several, out to an eighth (outliers, mixed pixels: thinning would otherwise keep them all).",
     )
     max_points: int | None = Field(
         None,
@@ -91,6 +99,11 @@ def memory(inputs: tuple[ScanFiles], config: Config) -> tuple[int, str, str]:
             "set ingest.voxel (e.g. 0.01) or ingest.max_points to thin each scan while it is read")  # fmt: skip
 
 
+# drop_strays: out to the range where a scan's rays are a voxel / ANY_NEIGHBOUR apart, a surface,
+# however grazed, leaves a return in a voxel beside each of its returns; out to a voxel /
+# SEVERAL_NEIGHBOUR, a voxel beside each with several returns
+ANY_NEIGHBOUR, SEVERAL_NEIGHBOUR = 2.0, 8.0
+STEP_SAMPLE = 1_000_000  # returns of a scan's first chunk that measure its angular step
 VOXEL_BITS = 21  # per axis in a packed voxel key: a scan may span 2^21 voxels (21 km at 1 cm)
 
 
@@ -169,6 +182,7 @@ def run(inputs: tuple[ScanFiles], config: Config) -> Collection[PointCloud]:
             )
         )
         thinned = f" of {s.read:,} read" if s.read - dropped != len(pts) else ""
+        thinned += f", {s.strays:,} lone returns dropped" if s.strays else ""
         log.info("%s: scan '%s', %s points%s%s", fname, name, f"{len(pts):,}", thinned,
                  f" ({dropped:,} NaN/Inf dropped)" if dropped else "")  # fmt: skip
     if origin.any():
@@ -191,6 +205,7 @@ class _Kept:
     time: float | None = None  # a recording's frame: when it was taken, seconds
     read: int = 0
     dropped: int = 0
+    strays: int = 0  # lone returns dropped (voxel with drop_strays)
 
     def take(self, index: np.ndarray) -> _Kept:
         pick = lambda a: None if a is None else a[index]  # noqa: E731
@@ -223,12 +238,16 @@ def _read(chunks, scale: float, config: Config, seed: tuple[int, ...], source: s
     voxels = _Voxels(config.voxel, source) if config.voxel else None
     parts: list[_Kept] = []
     held = after_thinning = read = dropped = 0
+    step = None  # the scan's angular step (radians), for drop_strays
     for raw in chunks:
+        seen_from = config.drop_strays and (raw.pose is not None or config.sensor_at_origin)
         ok = np.isfinite(raw.points).all(axis=1)
         part = _Kept(raw.name, raw.pose, raw.points[ok] * scale, None if raw.intensity is None else raw.intensity[ok],
                      None if raw.colors is None else raw.colors[ok], time=raw.time)  # fmt: skip
         read, dropped = read + len(ok), dropped + int((~ok).sum())
         if voxels is not None:
+            if step is None and seen_from and len(part.points) > 1:
+                step = _angular_step(part.points[:STEP_SAMPLE])
             part = part.take(voxels.first(part.points, raw.name))
         elif config.max_points is not None:
             part = replace(part, key=draw.random(len(part.points))).thin(config.max_points)
@@ -238,6 +257,9 @@ def _read(chunks, scale: float, config: Config, seed: tuple[int, ...], source: s
             parts = [_Kept.join(parts).thin(config.max_points)]
             held = after_thinning = len(parts[0].points)
     kept = _Kept.join(parts)
+    if voxels is not None and step is not None and len(kept.points):
+        stray = voxels.strays(kept.points, step)
+        kept = replace(kept.take(np.flatnonzero(~stray)), strays=int(stray.sum()))
     if config.max_points is not None:
         if voxels is not None:  # the cap over what the voxels kept
             kept = replace(kept, key=draw.random(len(kept.points)))
@@ -245,27 +267,74 @@ def _read(chunks, scale: float, config: Config, seed: tuple[int, ...], source: s
     return replace(kept, key=None, read=read, dropped=dropped)
 
 
+# Packed-key steps to the 26 voxels around one (an axis's borrow at the grid's edge only ever
+# finds a voxel that is not a neighbour, which keeps a point that might have gone).
+_NEIGHBOURS = [
+    (dx << (2 * VOXEL_BITS)) + (dy << VOXEL_BITS) + dz
+    for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if dx or dy or dz
+]  # fmt: skip
+
+
+def _angular_step(points: np.ndarray) -> float | None:
+    """A scan's angular step (radians) from points (n, 3) around its scanner at the origin: the
+    median angle between consecutive returns, which a scanner writes ray after ray (returns in
+    another order give a larger step: fewer points are tested). None when no two differ."""
+    d = points / np.maximum(np.linalg.norm(points, axis=1, keepdims=True), 1e-12)
+    gap = np.linalg.norm(np.diff(d, axis=0), axis=1)
+    gap = gap[gap > 0]
+    return float(np.median(gap)) if len(gap) else None
+
+
 class _Voxels:
-    """The voxels of one scan seen so far: which of a chunk's points is the first of its voxel.
-    A voxel's key is floor(p / size) per axis, relative to the scan's first voxel, VOXEL_BITS bits
-    each, packed in one int64; the keys seen are held sorted."""
+    """The voxels of one scan seen so far: which of a chunk's points is the first of its voxel, and
+    how many returns each voxel has had (1, or 2 for more). A voxel's key is floor(p / size) per
+    axis, relative to the scan's first voxel, VOXEL_BITS bits each, packed in one int64; the keys
+    seen are held sorted (9 bytes a voxel with its count)."""
 
     def __init__(self, size: float, source: str) -> None:
         self.size, self.source, self.origin = size, source, None
         self.seen = np.zeros(0, np.int64)
+        self.count = np.zeros(0, np.uint8)
 
     def first(self, points: np.ndarray, scan: str) -> np.ndarray:
         """(m,) sorted indices of the points whose voxel no earlier point (this chunk's or before) held."""
         key = self._keys(points, scan)
-        unique, first = np.unique(key, return_index=True)
+        unique, first, n = np.unique(key, return_index=True, return_counts=True)
+        n = np.minimum(n, 2).astype(np.uint8)
         at = np.searchsorted(self.seen, unique)
         new = (
             self.seen[np.minimum(at, len(self.seen) - 1)] != unique
             if len(self.seen)
             else np.ones(len(unique), bool)
         )
+        self.count[at[~new]] = 2  # seen before, and again now
         self.seen = np.insert(self.seen, at[new], unique[new])
+        self.count = np.insert(self.count, at[new], n[new])
         return np.sort(first[new])
+
+    def strays(self, points: np.ndarray, step: float) -> np.ndarray:
+        """Which kept points (n, 3), each the first of its voxel, are strays -> bool (n,), for a scan
+        whose rays are `step` radians apart from its scanner at the points' origin: the only
+        return in their voxel with no return in the 26 voxels around it, out to the range where
+        the rays are half a voxel apart, or with none there holding several, out to where they are
+        an eighth of one. There a surface, however grazed, leaves returns beside its returns (and
+        close in, several in each voxel); an outlier or a mixed pixel has none, or a fog of lone
+        ones near the scanner, where strays are densest. Farther out every point counts."""
+        key = self._keys(points, "")
+        lone = self.count[np.searchsorted(self.seen, key)] == 1
+        r = np.linalg.norm(points, axis=1)
+        at = np.flatnonzero(lone & (r * step * ANY_NEIGHBOUR <= self.size))
+        near_any, near_several = np.zeros(len(at), bool), np.zeros(len(at), bool)
+        for offset in _NEIGHBOURS:
+            q = key[at] + offset
+            j = np.minimum(np.searchsorted(self.seen, q), len(self.seen) - 1)
+            hit = self.seen[j] == q
+            near_any |= hit
+            near_several |= hit & (self.count[j] >= 2)
+        close = r[at] * step * SEVERAL_NEIGHBOUR <= self.size
+        stray = np.zeros(len(key), bool)
+        stray[at[~near_any | (~near_several & close)]] = True
+        return stray
 
     def _keys(self, points: np.ndarray, scan: str) -> np.ndarray:
         cell = np.floor(points / self.size).astype(np.int64)

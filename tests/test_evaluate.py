@@ -95,9 +95,14 @@ def test_a_run_thinned_at_ingest_is_scored_against_the_points_it_kept(site):
     assert kept < 0.8 * read  # thinned: the truth's labels had to be matched to the points kept
     assert thin["registration"]["max_translation_m"] < 1e-5
     assert thin["segmentation"]["found"] == thin["segmentation"]["placed"] == 2
-    # isolated outliers have a voxel each: nearly all survive thinning, and denoise still removes them
-    assert 0.9 * good["denoise"]["outliers"]["before"] < thin["denoise"]["outliers"]["before"]
-    assert thin["denoise"]["outliers"]["before"] <= good["denoise"]["outliers"]["before"]
+    # isolated outliers have a voxel each: nearly all would survive thinning, and denoise removes them
+    every = run_and_score(root, "thin_all", "--set", "ingest.voxel=0.05", "--set", "ingest.drop_strays=false")
+    assert 0.9 * good["denoise"]["outliers"]["before"] < every["denoise"]["outliers"]["before"]
+    assert every["denoise"]["outliers"]["before"] <= good["denoise"]["outliers"]["before"]
+    assert every["denoise"]["outliers_removed"] > 0.9 and every["denoise"]["surface_kept"] > 0.98
+    # ingest drops those with no return around them where the scan is dense; the surface stays
+    assert thin["denoise"]["outliers"]["before"] < 0.85 * every["denoise"]["outliers"]["before"]
+    assert thin["denoise"]["surface"]["before"] > 0.995 * every["denoise"]["surface"]["before"]
     assert thin["denoise"]["outliers_removed"] > 0.9 and thin["denoise"]["surface_kept"] > 0.98
 
 

@@ -315,12 +315,66 @@ def test_ingest_voxel_keeps_the_first_point_of_each_voxel_however_the_file_is_ch
     pts[::97] = np.nan  # dropped first, then thinned
     monkeypatch.setattr(dtpipe.io.stream_scans, "__defaults__", (chunk, None))  # what ingest reads with
     files = scan_files(tmp_path, [raw(pts, intensity=np.arange(6000, dtype=np.float32))])
-    (cloud,) = call("ingest", files, voxel=0.25)
+    (cloud,) = call("ingest", files, voxel=0.25, drop_strays=False)
     finite = pts[np.isfinite(pts).all(axis=1)]
     want = _first_per_voxel(finite, 0.25)
     np.testing.assert_allclose(cloud.points, finite[want], atol=1e-6)
     np.testing.assert_array_equal(cloud.intensity, np.arange(6000)[np.isfinite(pts).all(axis=1)][want])
     assert len(cloud) == len(want) < 600  # 8 ** 3 = 512 voxels
+
+
+def _grid(x: float, half: float, step: float) -> np.ndarray:
+    """Points on the plane at `x`, a square of side 2 * half, `step` apart: (n, 3)."""
+    t = np.arange(-half, half + step / 2, step)
+    y, z = np.meshgrid(t, t, indexing="ij")
+    return np.column_stack([np.full(y.size, x), y.ravel(), z.ravel()])
+
+
+@pytest.mark.parametrize("chunk", [10**9, 1000, 333])  # a voxel's returns split across chunks
+def test_ingest_voxel_drops_lone_returns_where_the_scan_is_dense_and_keeps_sparse_far_surfaces(
+    tmp_path, monkeypatch, chunk
+):
+    import dtpipe.io
+
+    monkeypatch.setattr(dtpipe.io.stream_scans, "__defaults__", (chunk, None))
+    near = _grid(2.01, 0.4975, 0.005)  # 200 x 200 returns, 100 in each 5 cm voxel, 2.0-2.3 m away
+    strays = _grid(2.51, 0.4, 0.2) + 0.025  # 25, one to a voxel, in the same 1 m range band
+    # a pole (or a surface met at a grazing angle) in that band: one return a voxel, each beside the next
+    pole = np.column_stack([np.full(17, 2.81), np.full(17, 0.31), np.arange(17) * 0.06 - 0.49])
+    far = _grid(12.01, 3.0, 0.1)  # 61 x 61, 10 cm apart: every 5 cm voxel holds one return
+    # a fog of strays close to the scanner, in pairs of lone returns side by side, 1.3 m out
+    fog = np.array([[1.225, y, 0.325] for y in np.arange(-0.375, 0.4, 0.25)])
+    fog = np.concatenate([fog, fog + [0, 0.05, 0]])
+    pts = np.concatenate([near[:20000], strays, far, fog, pole, near[20000:]])
+    files = scan_files(tmp_path, [raw(pts)])
+    (cloud,) = call("ingest", files, voxel=0.05)
+    want = np.concatenate([near[_first_per_voxel(near, 0.05)], far, pole])
+    assert len(cloud) == 400 + len(far) + 17 == len(want)
+    np.testing.assert_allclose(np.sort(cloud.points, axis=0), np.sort(want, axis=0), atol=1e-6)
+    (every,) = call("ingest", files, voxel=0.05, drop_strays=False)
+    assert len(every) == len(cloud) + 25 + len(fog)
+    # the far wall is beyond the range where rays 2.5 mm apart at 2 m are half a voxel apart (10 m):
+    # shuffled, the same returns measure a coarser step, and fewer strays go
+    (tmp_path / "shuffled").mkdir()
+    shuffled_files = scan_files(tmp_path / "shuffled", [raw(pts[np.random.default_rng(0).permutation(len(pts))])])
+    (shuffled,) = call("ingest", shuffled_files, voxel=0.05)
+    assert len(cloud) <= len(shuffled) <= len(every)
+    # a merged cloud with no scanner: no rays to judge by, every point counts
+    (merged,) = call("ingest", files, voxel=0.05, sensor_at_origin=False)
+    assert len(merged) == len(every)
+
+
+def test_ingest_measures_a_scans_angular_step_from_its_ray_order():
+    from stages.ingest import _angular_step
+
+    az, el = np.meshgrid(np.radians(np.arange(0, 360, 0.5)), np.radians(np.arange(-60, 60, 0.5)), indexing="ij")
+    az, el = az.ravel(), el.ravel()  # azimuth-major: a column of elevations after another
+    d = np.column_stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    pts = d * np.random.default_rng(0).uniform(2, 10, (len(d), 1))  # ranges have no say
+    step = _angular_step(pts)
+    assert step == pytest.approx(np.radians(0.5), rel=0.01)
+    assert _angular_step(pts[np.random.default_rng(1).permutation(len(pts))]) > 10 * step
+    assert _angular_step(np.ones((5, 3))) is None
 
 
 def test_ingest_max_points_draws_evenly_and_reproducibly_across_chunks(tmp_path, monkeypatch):
