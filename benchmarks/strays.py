@@ -43,7 +43,8 @@ def kept_labels(path: Path, labels: np.ndarray, **config) -> tuple[np.ndarray, f
     """The labels of the points ingest keeps of the station, and its angular step (radians)."""
     from stages import ingest
 
-    kept = ingest._read(labelled(path, labels), 1.0, ingest.Config(**config), seed=(0,), source=path.name)
+    cfg = ingest.Config(**config)
+    kept = ingest._read(labelled(path, labels), 1.0, cfg, cfg.voxel, seed=(0,), source=path.name)
     first = next(labelled(path, labels)).points
     first = first[np.isfinite(first).all(axis=1)][: ingest.STEP_SAMPLE]
     return kept.intensity.astype(np.int64), ingest._angular_step(first)

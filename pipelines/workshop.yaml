@@ -10,6 +10,7 @@ units: m
 output: out
 stages:
   - type: ingest
+    voxel: auto              # files of more than 2M points (dense TLS stations) thinned to 2 cm as they stream
   - type: register           # file poses when every scan has one, else FPFH + RANSAC + ICP + pose graph
   - type: downsample         # random sampling, as in the paper
     ratio: 0.5

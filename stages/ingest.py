@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, replace
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import Field
@@ -54,10 +54,9 @@ class Config(StageConfig):
         description="When a file records no scanner pose, assume the scanner stood at its origin (false for merged, pre-registered clouds).",
     )
     min_points: int = Field(1, ge=1, description="Fail on a scan with fewer valid points than this.")
-    voxel: float | None = Field(
+    voxel: Annotated[float, Field(gt=0)] | Literal["auto"] | None = Field(
         None,
-        gt=0,
-        description="Keep one point per cube of this size (m) of each scan, the first the scan returned, while reading it; null keeps every point.",
+        description="Keep one point per cube of this size (m) of each scan, the first the scan returned, while reading it; auto: 2 cm in files of more than 2 million points (dense TLS stations), every point of smaller ones; null keeps every point.",
     )
     drop_strays: bool = Field(
         True,
@@ -82,19 +81,17 @@ CHUNK_BYTES = 100  # bytes per point of the chunk being read
 def memory(inputs: tuple[ScanFiles], config: Config) -> tuple[int, str, str]:
     """Bytes at the peak, from the files' headers: every point kept (no voxel or max_points), at
     most max_points of each scan, or, with voxel (whose yield no header tells), one chunk."""
-    from dtpipe.io import CHUNK_POINTS, count_points
+    from dtpipe.io import CHUNK_POINTS
 
     (files,) = inputs
-    counts = [count_points(f.path) for f in files.files]
-    known = [c if c is not None else f.size // 12 for c, f in zip(counts, files.files, strict=True)]
+    known = [_points_in(f) for f in files.files]
     points = sum(known)
     chunk = min(CHUNK_POINTS, max(known, default=0)) * CHUNK_BYTES
-    if config.voxel is not None:
-        kept = 0
-    elif config.max_points is not None:
-        kept = sum(min(c, config.max_points) for c in known)  # a file of several scans: at most this
-    else:
-        kept = points
+    kept = 0
+    for f, n in zip(files.files, known, strict=True):
+        if _voxel_for(config, f, n) is not None:
+            continue
+        kept += n if config.max_points is None else min(n, config.max_points)  # several scans: at most
     return (kept * KEPT_PER_POINT + chunk, f"{points:,} points in {len(files.files)} file(s)",
             "set ingest.voxel (e.g. 0.01) or ingest.max_points to thin each scan while it is read")  # fmt: skip
 
@@ -105,6 +102,25 @@ def memory(inputs: tuple[ScanFiles], config: Config) -> tuple[int, str, str]:
 ANY_NEIGHBOUR, SEVERAL_NEIGHBOUR = 2.0, 8.0
 STEP_SAMPLE = 1_000_000  # returns of a scan's first chunk that measure its angular step
 VOXEL_BITS = 21  # per axis in a packed voxel key: a scan may span 2^21 voxels (21 km at 1 cm)
+AUTO_ABOVE, AUTO_VOXEL = 2_000_000, 0.02  # voxel auto: files of more points are thinned at 2 cm
+
+
+def _points_in(f) -> int:
+    """Points in a scan file (a `ScanFile`), from its header; a text file's, its size / 12."""
+    from dtpipe.io import count_points
+
+    n = count_points(f.path)
+    return n if n is not None else f.size // 12
+
+
+def _voxel_for(config: Config, f, points: int) -> float | None:
+    """The voxel the file `f` of `points` points is thinned at (m), or None to keep every point.
+    Auto thins big files, not a recording's frames (kiss-icp keeps its own voxel map)."""
+    from dtpipe.io import is_recording
+
+    if config.voxel == "auto":
+        return AUTO_VOXEL if points > AUTO_ABOVE and not is_recording(f.path) else None
+    return config.voxel
 
 
 def run(inputs: tuple[ScanFiles], config: Config) -> Collection[PointCloud]:
@@ -117,7 +133,15 @@ def run(inputs: tuple[ScanFiles], config: Config) -> Collection[PointCloud]:
                        fix="remove ingest.topic, or add the recording to the inputs")  # fmt: skip
     raw = []  # (file name, _Kept)
     for f in progress.track(files.files, note="reading"):
-        scans = [_read(chunks, scale, config, seed=(config.seed, len(raw), k), source=f.name)
+        voxel = _voxel_for(config, f, _points_in(f)) if config.voxel == "auto" else config.voxel
+        if config.voxel == "auto" and voxel is not None:
+            log.info(
+                "%s: more than %s points: thinned at %g m (ingest.voxel auto)",
+                f.name,
+                f"{AUTO_ABOVE:,}",
+                voxel,
+            )
+        scans = [_read(chunks, scale, config, voxel, seed=(config.seed, len(raw), k), source=f.name)
                  for k, chunks in enumerate(stream_scans(f.path, topic=config.topic))]  # fmt: skip
         if all(s.time is not None for s in scans):  # a recording's frames in the order they were taken
             scans.sort(key=lambda s: s.time)
@@ -230,12 +254,14 @@ class _Kept:
         return self.take(np.sort(np.argpartition(self.key, max_points - 1)[:max_points]))
 
 
-def _read(chunks, scale: float, config: Config, seed: tuple[int, ...], source: str) -> _Kept:
+def _read(
+    chunks, scale: float, config: Config, voxel: float | None, seed: tuple[int, ...], source: str
+) -> _Kept:
     """One scan, streamed: each chunk's finite points kept, thinned to the first point of each
-    voxel, or to max_points, as it goes. Holds what is kept (and for max_points alone at most twice
-    that, between thinnings), the voxels seen (8 bytes each) and a chunk."""
+    `voxel` (m; None: none), or to max_points, as it goes. Holds what is kept (and for max_points
+    alone at most twice that, between thinnings), the voxels seen (9 bytes each) and a chunk."""
     draw = np.random.default_rng(list(seed))
-    voxels = _Voxels(config.voxel, source) if config.voxel else None
+    voxels = _Voxels(voxel, source) if voxel else None
     parts: list[_Kept] = []
     held = after_thinning = read = dropped = 0
     step = None  # the scan's angular step (radians), for drop_strays

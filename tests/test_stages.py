@@ -364,6 +364,26 @@ def test_ingest_voxel_drops_lone_returns_where_the_scan_is_dense_and_keeps_spars
     assert len(merged) == len(every)
 
 
+def test_ingest_voxel_auto_thins_big_files_and_reads_small_ones_whole(tmp_path, monkeypatch):
+    import sys
+
+    from dtpipe.registry import get
+
+    ingest = sys.modules[get("ingest").run.__module__]  # the module the registry runs
+    monkeypatch.setattr(ingest, "AUTO_ABOVE", 3000)  # 2 million points, scaled down
+    pts = np.round(np.random.default_rng(3).uniform(0, 0.2, (6000, 3)), 4)  # 1000 voxels of 2 cm
+    big, small = raw(pts, name="big"), raw(pts[:2000], name="small")
+    files = scan_files(tmp_path, [big, small])
+    a, b = call("ingest", files, voxel="auto", drop_strays=False)
+    assert len(a) == len(_first_per_voxel(pts, ingest.AUTO_VOXEL)) < 1100  # thinned at 2 cm
+    assert len(b) == 2000  # every point
+    cfg = get("ingest").config
+    estimate, what, _ = ingest.memory((files,), cfg(voxel="auto"))
+    assert estimate < ingest.memory((files,), cfg())[0] and "8,000 points in 2 file(s)" == what
+    with pytest.raises(ValueError):
+        cfg(voxel="often")
+
+
 def test_ingest_measures_a_scans_angular_step_from_its_ray_order():
     from stages.ingest import _angular_step
 
