@@ -25,7 +25,7 @@
   (deskewing off, `kiss_voxel_size` map voxels); each frame is then checked against the previous one.
 - `auto`: the given poses when every scan has one (file or pipeline; refined by `icp` when `refine`
   is on, else used as they are), `kiss-icp` for the frames of a recording (scans with a time stamp)
-  or more than `sequence_above` scans when it is set, `tls` otherwise.
+  or more than `sequence_above` scans, `tls` otherwise.
 
 The world frame is the first scan's frame, at that scan's given pose (identity when it has none).
 Fitness is the share of a scan's `fine_voxel` points with a neighbour within `max_correspondence`
@@ -87,7 +87,7 @@ PoseNumbers = Annotated[list[float], AfterValidator(_pose_numbers)]
 class Config(StageConfig):
     method: Literal["auto", "tls", "kiss-icp", "icp", "none"] = Field(
         "auto",
-        description="auto: given poses, else kiss-icp for a recording's frames (or above sequence_above scans), else tls; tls: global registration and a pose graph; kiss-icp: sequential LiDAR frames; icp: refine the given poses; none: use them as they are.",
+        description="auto: given poses, else kiss-icp for a recording's frames or above sequence_above scans, else tls; tls: global registration and a pose graph; kiss-icp: sequential LiDAR frames; icp: refine the given poses; none: use them as they are.",
     )
     poses: dict[str, PoseNumbers] = Field(
         default_factory=dict,
@@ -131,10 +131,8 @@ class Config(StageConfig):
     min_points: int = Field(
         100, ge=10, description="Fail on a scan with fewer points than this (every method but none)."
     )
-    sequence_above: int | None = Field(
-        None,
-        ge=1,
-        description="auto: more scans than this, without poses or time stamps (LiDAR frames saved as files), are a sequence for kiss-icp; null: only a recording's frames are (a TLS survey of any size goes to tls).",
+    sequence_above: int = Field(
+        10, ge=1, description="auto: more scans than this, without poses, are a LiDAR sequence for kiss-icp."
     )
     kiss_max_range: float = Field(
         100.0, gt=0, description="kiss-icp: ignore points farther than this, metres."
@@ -208,9 +206,8 @@ def _resolve(config: Config, scans: list[PointCloud]) -> str:
         return config.method
     if all(s.pose_source in KNOWN or s.name in config.poses for s in scans):
         return "icp" if config.refine else "none"
-    many = config.sequence_above is not None and len(scans) > config.sequence_above
-    if many or (len(scans) > 1 and all("time" in s.meta for s in scans)):
-        return "kiss-icp"  # frames of a recording (each with its time stamp), or as many as the user said
+    if len(scans) > config.sequence_above or (len(scans) > 1 and all("time" in s.meta for s in scans)):
+        return "kiss-icp"  # many scans, or frames of a recording (each with its time stamp)
     return "tls"
 
 

@@ -287,9 +287,7 @@ def test_auto_takes_a_recordings_frames_however_few_for_a_sequence():
     stations = [cloud(np.zeros((10, 3)), f"station_{k}") for k in range(3)]
     assert _resolve(Config(), frames) == "kiss-icp" and _resolve(Config(), stations) == "tls"
     assert _resolve(Config(), frames[:1]) == "tls"  # one frame is no sequence
-    assert _resolve(Config(sequence_above=2), stations) == "kiss-icp"  # frames saved as files
-    survey = [cloud(np.zeros((10, 3)), f"station_{k}") for k in range(30)]
-    assert _resolve(Config(), survey) == "tls"  # thirty unposed TLS stations are no sequence
+    assert _resolve(Config(sequence_above=2), stations) == "kiss-icp"
 
 
 def test_pipeline_poses_are_checked_in_the_config():

@@ -331,15 +331,16 @@ def _grid(x: float, half: float, step: float) -> np.ndarray:
 
 
 @pytest.mark.parametrize("chunk", [10**9, 1000, 333])  # a voxel's returns split across chunks
-def test_ingest_voxel_drops_lone_returns_where_the_scan_is_dense_and_keeps_sparse_far_surfaces(
+def test_ingest_voxel_drops_lone_returns_where_the_rays_are_dense_and_keeps_sparse_far_surfaces(
     tmp_path, monkeypatch, chunk
 ):
     import dtpipe.io
 
     monkeypatch.setattr(dtpipe.io.stream_scans, "__defaults__", (chunk, None))
     near = _grid(2.01, 0.4975, 0.005)  # 200 x 200 returns, 100 in each 5 cm voxel, 2.0-2.3 m away
-    strays = _grid(2.51, 0.4, 0.2) + 0.025  # 25, one to a voxel, in the same 1 m range band
-    # a pole (or a surface met at a grazing angle) in that band: one return a voxel, each beside the next
+    # rays 2.5 mm apart at 2 m: tested out to 10 m (half a voxel apart), and for company of several to 2.5 m
+    strays = _grid(2.51, 0.4, 0.2) + 0.025  # 25, one to a voxel, 20 cm apart, 2.5-2.7 m out
+    # a pole (or a surface met at a grazing angle) 2.8 m out: one return a voxel, each beside the next
     pole = np.column_stack([np.full(17, 2.81), np.full(17, 0.31), np.arange(17) * 0.06 - 0.49])
     far = _grid(12.01, 3.0, 0.1)  # 61 x 61, 10 cm apart: every 5 cm voxel holds one return
     # a fog of strays close to the scanner, in pairs of lone returns side by side, 1.3 m out
