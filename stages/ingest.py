@@ -80,7 +80,8 @@ CHUNK_BYTES = 100  # bytes per point of the chunk being read
 
 def memory(inputs: tuple[ScanFiles], config: Config) -> tuple[int, str, str]:
     """Bytes at the peak, from the files' headers: every point kept (no voxel or max_points), at
-    most max_points of each scan, or, with voxel (whose yield no header tells), one chunk."""
+    most max_points of each scan, or, for a file thinned by voxel (whose yield no header tells; auto
+    by its count), one chunk."""
     from dtpipe.io import CHUNK_POINTS
 
     (files,) = inputs
@@ -113,14 +114,16 @@ def _points_in(f) -> int:
     return n if n is not None else f.size // 12
 
 
-def _voxel_for(config: Config, f, points: int) -> float | None:
-    """The voxel the file `f` of `points` points is thinned at (m), or None to keep every point.
-    Auto thins big files, not a recording's frames (kiss-icp keeps its own voxel map)."""
+def _voxel_for(config: Config, f, points: int | None = None) -> float | None:
+    """The voxel the file `f` (of `points` points; None: counted from its header when needed) is
+    thinned at (m), or None to keep every point. Auto thins big files, not a recording's frames
+    (kiss-icp keeps its own voxel map)."""
     from dtpipe.io import is_recording
 
-    if config.voxel == "auto":
-        return AUTO_VOXEL if points > AUTO_ABOVE and not is_recording(f.path) else None
-    return config.voxel
+    if config.voxel != "auto":
+        return config.voxel
+    points = _points_in(f) if points is None else points
+    return AUTO_VOXEL if points > AUTO_ABOVE and not is_recording(f.path) else None
 
 
 def run(inputs: tuple[ScanFiles], config: Config) -> Collection[PointCloud]:
@@ -133,7 +136,7 @@ def run(inputs: tuple[ScanFiles], config: Config) -> Collection[PointCloud]:
                        fix="remove ingest.topic, or add the recording to the inputs")  # fmt: skip
     raw = []  # (file name, _Kept)
     for f in progress.track(files.files, note="reading"):
-        voxel = _voxel_for(config, f, _points_in(f)) if config.voxel == "auto" else config.voxel
+        voxel = _voxel_for(config, f)
         if config.voxel == "auto" and voxel is not None:
             log.info(
                 "%s: more than %s points: thinned at %g m (ingest.voxel auto)",
