@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from typing import Annotated, Literal
 
 import numpy as np
@@ -53,7 +54,10 @@ from dtpipe.artifacts import Collection, PointCloud
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig
 from dtpipe.stages import _o3d
-from dtpipe.stages._registration import Registration, Scan, pose_matrix
+from dtpipe.stages.registration.geometry import pose_matrix
+from dtpipe.stages.registration.methods import icp, kiss, tls
+from dtpipe.stages.registration.scans import Scan
+from dtpipe.stages.registration.shared import Registration
 
 VERSION = 5
 TAKES = (In(Collection[PointCloud], "scans"),)
@@ -198,7 +202,11 @@ def memory(inputs: tuple[Collection[PointCloud]], config: Config) -> tuple[int, 
     """Bytes at the peak: the merged cloud and the moves that make it (registration itself works on
     `voxel` and `fine_voxel` copies, bounded by the site's size, not its points)."""
     n = sum(len(s) for s in inputs[0])
-    return n * PER_POINT, f"{n:,} points", "thin the scans while they are read (ingest.voxel) or raise the budget"
+    return (
+        n * PER_POINT,
+        f"{n:,} points",
+        "thin the scans while they are read (ingest.voxel) or raise the budget",
+    )
 
 
 def _resolve(config: Config, scans: list[PointCloud]) -> str:
@@ -211,9 +219,53 @@ def _resolve(config: Config, scans: list[PointCloud]) -> str:
     return "tls"
 
 
+def _given(reg: Registration) -> dict[int, np.ndarray]:
+    """The poses the scans start from (their own, or the pipeline's)."""
+    return {k: s.pose for k, s in enumerate(reg.scans)}
+
+
+# A method (`none` too, and every method for a single scan) -> {scan index: pose (4, 4)}, filling in
+# the registration's pairs, refinement and failures.
+METHODS: dict[str, Callable[[Registration], dict[int, np.ndarray]]] = {
+    "none": _given,
+    "tls": tls.register,
+    "icp": icp.register,
+    "kiss-icp": kiss.register,
+}
+
+
 def run(inputs: tuple[Collection[PointCloud]], config: Config) -> PointCloud:
     (collection,) = inputs
     items = list(collection)
+    _check_scans(items, config)
+    method = _resolve(config, items)
+    if method != "none":
+        _check_points(items, config)
+    given = [pose_matrix(config.poses[s.name]) if s.name in config.poses else s.pose for s in items]
+    reg = Registration(
+        _o3d.o3d() if method != "none" else None,
+        config,
+        [Scan(s, T) for s, T in zip(items, given, strict=True)],
+    )
+    poses = METHODS["none" if len(items) == 1 else method](reg)
+    _fail_or_drop(items, reg.failed, config)
+    keep = sorted(poses)
+    report = {
+        "method": method,
+        "requested": config.method,
+        "poses": {items[k].name: poses[k].tolist() for k in keep},
+        "pairs": reg.pairs,
+        "refinement": reg.refinement,
+        "dropped": [items[k].name for k in sorted(reg.failed)],
+    }
+    merged = merge([items[k] for k in keep], [poses[k] for k in keep], meta={"registration": report})
+    progress.report(1.0, "merged")
+    log.info("%s: merged %d of %d scans, %d points", method, len(keep), len(items), len(merged))
+    return merged
+
+
+def _check_scans(items: list[PointCloud], config: Config) -> None:
+    """BadInput unless there are scans, on one local origin, and `poses` names only them."""
     if not items:
         raise BadInput("scans", "no scans to register", fix="check the pipeline's inputs")
     for s in items[1:]:
@@ -232,32 +284,23 @@ def run(inputs: tuple[Collection[PointCloud]], config: Config) -> PointCloud:
             expected=f"one of {', '.join(names)}",
             fix="use the scan names that ingest logs",
         )
-    method = _resolve(config, items)
-    if method != "none":
-        for s in items:
-            if len(s) < config.min_points:
-                raise BadInput(
-                    s.name,
-                    f"{len(s)} points, too few to register",
-                    expected=f">= {config.min_points}",
-                    fix="check the scan, or lower register.min_points",
-                )
-    given = [pose_matrix(config.poses[s.name]) if s.name in config.poses else s.pose for s in items]
-    reg = Registration(
-        _o3d.o3d() if method != "none" else None,
-        config,
-        [Scan(s, T) for s, T in zip(items, given, strict=True)],
-    )
-    if method == "none" or len(items) == 1:
-        poses = dict(enumerate(given))
-    elif method == "tls":
-        poses = reg.tls()
-    elif method == "icp":
-        poses = reg.icp()
-    else:
-        poses = reg.kiss()
 
-    for k, why in sorted(reg.failed.items()):
+
+def _check_points(items: list[PointCloud], config: Config) -> None:
+    """BadInput for the first scan with fewer than `min_points` points."""
+    for s in items:
+        if len(s) < config.min_points:
+            raise BadInput(
+                s.name,
+                f"{len(s)} points, too few to register",
+                expected=f">= {config.min_points}",
+                fix="check the scan, or lower register.min_points",
+            )
+
+
+def _fail_or_drop(items: list[PointCloud], failed: dict[int, str], config: Config) -> None:
+    """BadInput for the first scan that did not register, or, with on_failure drop, a warning for each."""
+    for k, why in sorted(failed.items()):
         if config.on_failure == "fail":
             raise BadInput(
                 items[k].name,
@@ -265,16 +308,3 @@ def run(inputs: tuple[Collection[PointCloud]], config: Config) -> PointCloud:
                 fix="raise overlap, lower register.min_fitness, or set register.on_failure: drop",
             )
         log.warning("%s dropped: cannot be registered: %s", items[k].name, why)
-    keep = sorted(poses)
-    report = {
-        "method": method,
-        "requested": config.method,
-        "poses": {items[k].name: poses[k].tolist() for k in keep},
-        "pairs": reg.pairs,
-        "refinement": reg.refinement,
-        "dropped": [items[k].name for k in sorted(reg.failed)],
-    }
-    merged = merge([items[k] for k in keep], [poses[k] for k in keep], meta={"registration": report})
-    progress.report(1.0, "merged")
-    log.info("%s: merged %d of %d scans, %d points", method, len(keep), len(items), len(merged))
-    return merged

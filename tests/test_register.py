@@ -135,7 +135,7 @@ def test_tls_registers_scans_thinned_while_read(workshop):
 
 
 def test_lone_returns_count_only_where_the_scan_is_dense():
-    from dtpipe.stages._registration import _held
+    from dtpipe.stages.registration.scans import company as _held
 
     rng = np.random.default_rng(0)
     near = np.c_[rng.uniform(0, 4, (80000, 2)), np.full(80000, 1.0)]  # a dense patch 1-5.7 m away
