@@ -155,8 +155,8 @@ def integrity(repeat: int) -> None:
         everything = [(e, f) for e in entries for f in e.status["files"]]
         rec_bytes = sum(e.status["files"][f][0] for e, f in records)
         all_bytes = sum(e.status["files"][f][0] for e, f in everything)
-        t_rec = timed(lambda: [store._read(e, f, keep=False) for e, f in records])
-        t_all = timed(lambda: [store._read(e, f, keep=False) for e, f in everything])
+        t_rec = timed(lambda: [store.read(e, f, keep=False) for e, f in records])
+        t_all = timed(lambda: [store.read(e, f, keep=False) for e, f in everything])
     print("## Checking cache entries on read (XXH3-128), the example workshop\n")
     print("| what | bytes | check s | share of the cold run |")
     print("|---|---:|---:|---:|")
@@ -181,7 +181,7 @@ def integrity(repeat: int) -> None:
         entry = store.put("bench", "0" * 64, cloud, {}, {})
         size = entry.size
         t_load = timed(lambda: np.asarray(store.load(entry).points).sum())
-        t_check = timed(lambda: [store._read(entry, f, keep=False) for f in entry.status["files"]])
+        t_check = timed(lambda: [store.read(entry, f, keep=False) for f in entry.status["files"]])
     print(f"## A {n:,}-point cloud entry ({size / 1e6:.0f} MB: points, normals, intensity, colours)\n")
     print("| what | s |")
     print("|---|---:|")

@@ -122,9 +122,9 @@ def test_a_blob_path_leading_out_of_its_entry_is_never_followed(toy_pipeline):
     data = json.dumps(index).encode()
     (sample.path / "artifact.json").write_bytes(data)
     status = json.loads((sample.path / "status.json").read_text())
-    from dtpipe.cache import _HashingWriter
+    from dtpipe.cache import HashingWriter
 
-    w = _HashingWriter()
+    w = HashingWriter()
     w.write(data)
     status["files"]["artifact.json"] = [len(data), w.hexdigest()]
     (sample.path / "status.json").write_text(json.dumps(status))
