@@ -1,5 +1,5 @@
-"""The learned models' commands: `dtpipe train`, `dtpipe finetune`, `dtpipe objects` and `dtpipe eval
-completion` for completion; `dtpipe train-classifier` and `dtpipe eval classes` for equipment classes."""
+"""The learned models' commands: `dtpipe train`, `dtpipe finetune` and `dtpipe objects` for completion,
+`dtpipe train-classifier` for equipment classes (`dtpipe eval` scores both)."""
 
 from __future__ import annotations
 
@@ -9,17 +9,11 @@ from typing import Annotated
 
 import typer
 
-from dtpipe.cli import _console, guarded
-from dtpipe.cli_data import _bad, _progress, eval_app
+from dtpipe.cli.common import DataArg, PerObjectOpt, TrainSeedOpt, ViewsArg, bad, console, guarded, progress
 from dtpipe.completion import ABLATIONS
 
-DataArg = Annotated[
-    Path,
-    typer.Argument(
-        help="Folder of pairs with index.json (`dtpipe synth objects`), or of partial scans (`dtpipe objects`).",
-        show_default=False,
-    ),
-]
+app = typer.Typer()  # no name: its commands join dtpipe's top level
+
 OutOpt = Annotated[
     Path, typer.Option("--out", "-o", help="Folder for the model, its training state and loss curves.")
 ]
@@ -27,9 +21,6 @@ StepsOpt = Annotated[
     int, typer.Option("--steps", min=1, help="Optimiser steps (a rerun with more steps resumes).")
 ]
 BatchOpt = Annotated[int, typer.Option("--batch", min=1, help="Clouds a step (the paper: 8).")]
-SeedOpt = Annotated[
-    int, typer.Option("--seed", help="Seed of initialisation, batches, splits and augmentation.")
-]
 SidedOpt = Annotated[
     float,
     typer.Option(
@@ -57,7 +48,7 @@ def _pairs(data: Path, exclude: list[str]):
     if exclude:
         unknown = sorted(set(exclude) - set(pairs.objects))
         if unknown:
-            raise _bad("--exclude", ", ".join(unknown), f"objects of {data}/index.json")
+            raise bad("--exclude", ", ".join(unknown), f"objects of {data}/index.json")
         pairs, _ = pairs.split(set(exclude))
     return pairs
 
@@ -65,18 +56,18 @@ def _pairs(data: Path, exclude: list[str]):
 def _run(pairs, out: Path, config, label: str) -> None:
     from dtpipe.completion.train import train
 
-    con = _console()
+    con = console()
     con.print(
         f"[bold]{label}[/] · {len(pairs)} pairs · {config.steps} steps of {config.batch} · out {out}",
         soft_wrap=True,
     )
-    with _progress(con, "training") as bar:
+    with progress(con, "training") as bar:
         task = bar.add_task("", total=config.steps)
 
-        def progress(step: int, total: int, parts: dict) -> None:
+        def on_step(step: int, total: int, parts: dict) -> None:
             bar.update(task, completed=step, description=" ".join(f"{k} {v:.4g}" for k, v in parts.items()))
 
-        desc = train(pairs, out, config, progress=progress)
+        desc = train(pairs, out, config, progress=on_step)
     last = desc["final_loss"] or {}
     con.print(f"{desc['steps']} steps in {desc['seconds']:.0f} s; last losses " +
               ", ".join(f"{k} {v:.4g}" for k, v in last.items() if k not in ("step", "epoch", "lr", "seconds")))  # fmt: skip
@@ -85,6 +76,8 @@ def _run(pairs, out: Path, config, label: str) -> None:
     )
 
 
+@app.command("train")
+@guarded
 def train_command(
     data: DataArg,
     out: OutOpt = Path("model"),
@@ -99,7 +92,7 @@ def train_command(
     steps: StepsOpt = 10_000,
     batch: BatchOpt = 8,
     lr: Annotated[float, typer.Option("--lr", min=0.0, help="AdamW learning rate.")] = 1e-4,
-    seed: SeedOpt = 0,
+    seed: TrainSeedOpt = 0,
     sided: SidedOpt = 0.0,
     exclude: ExcludeOpt = [],  # noqa: B006
     without: Annotated[
@@ -142,6 +135,8 @@ def _levels(text: str) -> tuple[int, ...]:
     return tuple(sorted(set(out)))
 
 
+@app.command("finetune")
+@guarded
 def finetune_command(
     data: DataArg,
     init: Annotated[
@@ -168,7 +163,7 @@ def finetune_command(
     ] = 1e-4,
     steps: StepsOpt = 2000,
     batch: BatchOpt = 8,
-    seed: SeedOpt = 0,
+    seed: TrainSeedOpt = 0,
     sided: SidedOpt = 0.0,
     exclude: ExcludeOpt = [],  # noqa: B006
 ) -> None:
@@ -184,7 +179,7 @@ def finetune_command(
     try:
         frozen = _levels(freeze)
     except ValueError:
-        raise _bad("--freeze", freeze, "levels 1-6 as a list or ranges, e.g. 1-3") from None
+        raise bad("--freeze", freeze, "levels 1-6 as a list or ranges, e.g. 1-3") from None
     rates: dict[str, float] = {}
     try:
         for item in filter(None, level_lr.split(",")):
@@ -192,7 +187,7 @@ def finetune_command(
             for lvl in ["fpn"] if key == "fpn" else _levels(key):
                 rates[str(lvl)] = float(value)
     except ValueError:
-        raise _bad("--level-lr", level_lr, "LEVELS=LR pairs, e.g. 4-5=1e-5,6=1e-4,fpn=1e-4") from None
+        raise bad("--level-lr", level_lr, "LEVELS=LR pairs, e.g. 4-5=1e-5,6=1e-4,fpn=1e-4") from None
     stem = init / "model" if init.is_dir() else init
     try:
         config = TrainConfig(
@@ -204,98 +199,8 @@ def finetune_command(
     _run(_pairs(data, exclude), out, config, f"fine-tune {stem}")
 
 
-def _fmt_row(m: dict) -> list[str]:
-    return [f"{m['cd_l2']:.1f}", f"{m['cd_l1']:.1f}", f"{m['ucd_l2']:.1f}"]
-
-
-def _change(name: str, value: float, baseline: float) -> str:
-    """'CD-l2 42.0% lower' (or higher) of a model's mean against a baseline's."""
-    gain = 1 - value / baseline if baseline else 0.0
-    return f"{name} {abs(gain):.1%} {'lower' if gain >= 0 else 'higher'}"
-
-
-@eval_app.command("completion")
+@app.command("objects")
 @guarded
-def eval_completion(
-    data: DataArg,
-    model: Annotated[
-        str, typer.Option("--model", help="A trained model (its .json/.safetensors or folder), or 'shipped'.")
-    ] = "shipped",
-    json_out: Annotated[
-        Path | None, typer.Option("--json", help="Also write the table as JSON here.", show_default=False)
-    ] = None,
-    save: Annotated[
-        Path | None, typer.Option("--save", help="Write each prediction as DIR/<i>.npy.", show_default=False)
-    ] = None,
-    only: Annotated[
-        list[str],
-        typer.Option("--only", help="Score only this object's pairs (repeatable).", show_default=False),
-    ] = [],  # noqa: B006
-) -> None:
-    """Score a completion model per class (CD-l2, CD-l1, UCD-l2 x 1e4) next to the identity and mirror baselines.
-
-    "model" is the completion as the complete stage adds it (the scan, plus the predicted points
-    its scanner could not have seen); "network" is the network's output as it stands.
-
-    [bold]Example[/]
-
-      dtpipe eval completion test-pairs --model models/finetuned --json table.json
-    """
-    from rich import box
-    from rich.table import Table
-
-    from dtpipe.completion import checkpoint
-    from dtpipe.completion.data import PairSet
-    from dtpipe.completion.evaluate import WHO, score
-
-    pairs = PairSet.load(data, set(only) if only else None)
-    path = Path(model)
-    if model == "shipped":
-        from dtpipe.completion.shipped import SHIPPED
-
-        path = SHIPPED
-        if not SHIPPED.with_suffix(".json").is_file():
-            raise _bad(
-                "--model",
-                "shipped",
-                "a model you trained: no model is shipped in this installation yet (make weights trains one)",
-            )
-    net, doc = checkpoint.load(path / "model" if path.is_dir() else path)
-    con = _console()
-    with _progress(con, "completing") as bar:
-        task = bar.add_task("", total=len(pairs))
-        result = score(net, pairs, save=save, progress=lambda done, total: bar.update(task, completed=done))
-    result["model"] = {"path": str(path), "weights_sha256": doc["weights_sha256"]}
-    t = Table(
-        title=f"{data} ({result['pairs']} pairs), x 1e4",
-        caption=result["convention"],
-        title_justify="left",
-        caption_justify="left",
-        box=box.SIMPLE_HEAD,
-        pad_edge=False,
-    )
-    for name, justify in (("class", "left"), ("n", "right"), ("", "left"), ("CD-l2", "right"),
-                          ("CD-l1", "right"), ("UCD-l2", "right")):  # fmt: skip
-        t.add_column(name, justify=justify, no_wrap=True)
-    whos = [w for w in WHO if w in result["mean"]]
-    for r in [*result["rows"], {"class": "[bold]mean[/]", "n": result["pairs"], **result["mean"]}]:
-        if r is not result["rows"][0]:
-            t.add_section()
-        for i, who in enumerate(whos):
-            t.add_row(r["class"] if i == 0 else "", str(r["n"]) if i == 0 else "", who, *_fmt_row(r[who]))
-    con.print(t)
-    mean = result["mean"]
-    for who in ("identity", "mirror"):
-        con.print(f"model against the {who} baseline: " + ", ".join(
-            _change(name, mean["model"][k], mean[who][k])
-            for name, k in (("CD-l2", "cd_l2"), ("CD-l1", "cd_l1"), ("UCD-l2", "ucd_l2"))
-        ))  # fmt: skip
-    if json_out:
-        from dtpipe.atomic import write_atomic
-
-        write_atomic(json_out, (json.dumps(result, indent=1) + "\n").encode())
-
-
 def objects_command(
     runs: Annotated[
         list[Path],
@@ -313,7 +218,7 @@ def objects_command(
     min_points: Annotated[
         int, typer.Option("--min-points", min=1, help="Leave out objects the scans caught with fewer points.")
     ] = 200,
-    seed: SeedOpt = 0,
+    seed: TrainSeedOpt = 0,
     cache: Annotated[
         Path | None,
         typer.Option(
@@ -341,16 +246,16 @@ def objects_command(
     from dtpipe.completion.data import objects_of_run, write_partials
 
     if (out / "index.json").exists() and not force:
-        raise _bad(
+        raise bad(
             "--out", str(out), "a folder without partial scans; it holds index.json already (pass --force)"
         )
     found: list[tuple[str, list]] = []
     for label, run in _runs(runs):
         if any(label == seen for seen, _ in found):
-            raise _bad("RUNS", str(run), f"runs of distinct names; '{label}' comes twice")
+            raise bad("RUNS", str(run), f"runs of distinct names; '{label}' comes twice")
         found.append((label, objects_of_run(run, cache)))
     doc = write_partials(out, found, n_points=points, min_points=min_points, seed=seed)
-    con = _console()
+    con = console()
     t = Table(title=f"{len(doc['pairs'])} partial scans in {out}", title_justify="left", show_edge=False)
     for col in ("run", "objects", "kept", "left out (< --min-points)"):
         t.add_column(col, justify="left" if col == "run" else "right")
@@ -378,29 +283,26 @@ def _runs(paths: list[Path]):
                 if f.get("status") in ("ok", "cached"):
                     yield f["name"], path / f["name"]
         else:
-            raise _bad("RUNS", str(path), f"the OUTPUT folder of a run ({SUMMARY}) or of a batch ({STATE})")
+            raise bad("RUNS", str(path), f"the OUTPUT folder of a run ({SUMMARY}) or of a batch ({STATE})")
 
 
-ViewsArg = Annotated[
-    list[Path],
-    typer.Argument(help="Folders of views with index.json (`dtpipe synth objects`).", show_default=False),
-]
-PerObjectOpt = Annotated[
-    int, typer.Option("--per-object", min=1, help="Samples an object gives: 1-4 of its views merged, thinned, turned.")
-]
-
-
+@app.command("train-classifier")
+@guarded
 def train_classifier_command(
     data: ViewsArg,
-    out: Annotated[Path, typer.Option("--out", "-o", help="The model file to write (JSON).")] = Path("classes.json"),
+    out: Annotated[Path, typer.Option("--out", "-o", help="The model file to write (JSON).")] = Path(
+        "classes.json"
+    ),
     per_object: PerObjectOpt = 6,
     members: Annotated[int, typer.Option("--members", min=1, help="Networks in the ensemble.")] = 5,
     epochs: Annotated[int, typer.Option("--epochs", min=1, help="Full-batch steps per network.")] = 300,
     min_score: Annotated[
         float,
-        typer.Option("--min-score", min=0.0, max=1.0, help="Below this probability an object's class is 'unknown'."),
+        typer.Option(
+            "--min-score", min=0.0, max=1.0, help="Below this probability an object's class is 'unknown'."
+        ),
     ] = 0.5,
-    seed: SeedOpt = 0,
+    seed: TrainSeedOpt = 0,
 ) -> None:
     """Train the equipment classifier that segment's `classifier` parameter takes.
 
@@ -415,94 +317,22 @@ def train_classifier_command(
     """
     from dtpipe.stages._classes import train, training_set
 
-    con = _console()
-    with _progress(con, "features") as bar:
+    con = console()
+    with progress(con, "features") as bar:
         task = bar.add_task("", total=None)
         feats, labels, names = training_set(data, per_object=per_object, seed=seed,
                                             progress=lambda d, t: bar.update(task, completed=d, total=t))  # fmt: skip
     counts = {c: labels.count(c) for c in sorted(set(labels))}
     if len(counts) < 2:
-        raise _bad("DATA", " ".join(map(str, data)), f"views of at least two classes (found {', '.join(counts)})")
+        raise bad(
+            "DATA", " ".join(map(str, data)), f"views of at least two classes (found {', '.join(counts)})"
+        )
     trained = {"data": [p.name for p in data], "objects": len(set(names)), "samples": counts,
                "per_object": per_object, "members": members, "epochs": epochs, "seed": seed}  # fmt: skip
-    with _progress(con, "training") as bar:
+    with progress(con, "training") as bar:
         task = bar.add_task("", total=members * epochs)
         model = train(feats, labels, members=members, epochs=epochs, seed=seed, min_score=min_score,
                       trained=trained, progress=lambda d, t: bar.update(task, completed=d))  # fmt: skip
     model.save(out)
     con.print(f"{len(set(names))} objects, {len(labels)} samples of {len(counts)} classes "
               f"({', '.join(f'{c} {n}' for c, n in counts.items())}); model in [bold]{out}[/]", soft_wrap=True)  # fmt: skip
-
-
-def _aliases(values: list[str]) -> dict[str, str]:
-    out = {}
-    for v in values:
-        theirs, sep, ours = v.partition("=")
-        if not sep or not theirs or not ours:
-            raise _bad("--alias", v, "THEIRS=OURS, e.g. robot_arm=robot")
-        out[theirs] = ours
-    return out
-
-
-@eval_app.command("classes")
-@guarded
-def eval_classes(
-    data: ViewsArg,
-    classifier: Annotated[
-        str, typer.Option("--classifier", help="A model file (dtpipe train-classifier), or 'shipped'.")
-    ] = "shipped",
-    alias: Annotated[
-        list[str],
-        typer.Option("--alias", help="THEIRS=OURS: a data set's class that is the model's OURS (repeatable).",
-                     show_default=False),
-    ] = [],  # noqa: B006
-    per_object: PerObjectOpt = 6,
-    seed: SeedOpt = 0,
-    json_out: Annotated[bool, typer.Option("--json", help="Print the scores as one JSON document.")] = False,
-) -> None:
-    """Score the equipment classifier on views of objects of known class.
-
-    Per class, how many samples it names right, leaves 'unknown' or names wrong. A class the model
-    does not know (after --alias) is right when it is left 'unknown'.
-
-    [bold]Example[/]
-
-      dtpipe synth objects cad-views --meshes ../shared/data/meshes --views 6
-      dtpipe eval classes cad-views --alias robot_arm=robot --alias table_workbench=table
-    """
-    from rich import box
-    from rich.table import Table
-
-    from dtpipe.stages._classes import SHIPPED, UNKNOWN, Classifier, training_set
-
-    model = Classifier.load(SHIPPED if classifier == "shipped" else classifier)
-    same = _aliases(alias)
-    feats, labels, names = training_set(data, per_object=per_object, seed=seed)
-    probs = model.probabilities(feats)
-    best = probs.argmax(1)
-    said = [model.classes[b] if probs[i, b] >= model.min_score else UNKNOWN for i, b in enumerate(best)]
-    rows = []
-    for c in sorted(set(labels)):
-        want = same.get(c, c) if same.get(c, c) in model.classes else UNKNOWN
-        got = [s for s, y in zip(said, labels, strict=True) if y == c]
-        wrong = {s: got.count(s) for s in sorted(set(got)) if s not in (want, UNKNOWN)}
-        rows.append({"class": c, "expected": want, "samples": len(got), "objects": len({n for n, y in zip(names, labels, strict=True) if y == c}),
-                     "right": got.count(want), "unknown": got.count(UNKNOWN) if want != UNKNOWN else 0,
-                     "wrong": dict(sorted(wrong.items(), key=lambda kv: -kv[1]))})  # fmt: skip
-    total = sum(r["samples"] for r in rows)
-    result = {"classifier": str(SHIPPED if classifier == "shipped" else classifier), "classes": list(model.classes),
-              "min_score": model.min_score, "samples": total, "right": sum(r["right"] for r in rows),
-              "unknown": sum(r["unknown"] for r in rows), "rows": rows}  # fmt: skip
-    if json_out:
-        typer.echo(json.dumps(result, indent=1))
-        return
-    t = Table(title=f"{', '.join(map(str, data))}: {total} samples", title_justify="left", box=box.SIMPLE_HEAD)
-    for col in ("class", "expected", "objects", "samples", "right", "unknown", "wrong"):
-        t.add_column(col, justify="left" if col in ("class", "expected", "wrong") else "right", no_wrap=col != "wrong")
-    for r in rows:
-        t.add_row(r["class"], r["expected"], str(r["objects"]), str(r["samples"]), f"{r['right'] / r['samples']:.0%}",
-                  f"{r['unknown'] / r['samples']:.0%}", ", ".join(f"{k} {v}" for k, v in r["wrong"].items()))  # fmt: skip
-    con = _console()
-    con.print(t)
-    con.print(f"right {result['right'] / max(total, 1):.1%}, unknown {result['unknown'] / max(total, 1):.1%} "
-              f"of {total} samples")  # fmt: skip

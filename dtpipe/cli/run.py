@@ -1,159 +1,18 @@
-"""The `dtpipe` command line.
-
-Each command imports what it needs inside itself, so `dtpipe --help` answers at once. Library code
-raises typed errors (dtpipe.errors); this module alone prints them, as one line, and maps them to exit
-codes: 0 ok, 1 a stage failed, 2 usage, configuration or input error, 130 interrupted.
-"""
+"""`dtpipe run` and the commands around one run: validate its pipeline file, list the stages, write
+and serve its report, inspect its record."""
 
 from __future__ import annotations
 
 import functools
-import os
 import sys
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
-from dtpipe import __version__
+from dtpipe.cli.common import CacheOpt, JsonOpt, PipelineArg, SetOpt, console, guarded, open_cache, print_json
 
-app = typer.Typer(
-    name="dtpipe",
-    help="Factory scans to digital twins: register, clean, segment, complete, mesh and export, every step cached and recorded.",
-    rich_markup_mode="rich",
-    no_args_is_help=True,
-    pretty_exceptions_enable=False,
-    add_completion=True,  # --install-completion, --show-completion (bash, zsh, fish, PowerShell)
-    context_settings={"help_option_names": ["-h", "--help"]},
-)
-cache_app = typer.Typer(help="Inspect and trim the artefact cache.", no_args_is_help=True)
-app.add_typer(cache_app, name="cache")
-
-_state = {"debug": bool(os.environ.get("DTPIPE_DEBUG"))}
-
-
-def _console(stderr: bool = False):
-    from rich.console import Console
-
-    return Console(stderr=stderr, highlight=False)
-
-
-def _fail(message: str, code: int) -> typer.Exit:
-    _console(stderr=True).print(f"[bold red]error[/] {message}", soft_wrap=True)
-    return typer.Exit(code)
-
-
-def _json(doc: Any) -> None:
-    """Print `doc` as JSON on stdout, for scripts: nothing else goes there."""
-    import json
-
-    typer.echo(json.dumps(doc, indent=1))
-
-
-def guarded(fn):
-    """Turn dtpipe errors into one line on stderr and an exit code; --debug shows the traceback."""
-
-    @functools.wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from dtpipe.errors import DtpipeError, FileSystemError
-
-        try:
-            return fn(*args, **kwargs)
-        except (typer.Exit, typer.Abort, typer.BadParameter):  # typer prints usage errors, exit 2
-            raise
-        except DtpipeError as e:
-            if _state["debug"]:
-                raise
-            raise _fail(str(e), e.exit_code) from None
-        except OSError as e:  # permissions, a full or read-only disk: the file and what to do
-            if _state["debug"]:
-                raise
-            raise _fail(str(FileSystemError(e)), FileSystemError.exit_code) from None
-        except KeyboardInterrupt:
-            raise _fail("interrupted; finished stages are cached", 130) from None
-        except Exception as e:
-            if _state["debug"]:
-                raise
-            raise _fail(
-                f"internal error: {type(e).__name__}: {e} (run with --debug for the traceback)", 1
-            ) from None
-
-    return wrapper
-
-
-def _version(value: bool) -> None:
-    if not value:
-        return
-    import importlib
-    import importlib.metadata
-
-    typer.echo(f"dtpipe {__version__} (Python {sys.version.split()[0]})")
-    ok = True
-    for module, label in (("open3d", "open3d"), ("torch", "torch"), ("pxr.Usd", "usd-core (pxr)")):
-        try:
-            mod = importlib.import_module(module)
-            version = getattr(mod, "__version__", None) or importlib.metadata.version("usd-core")
-            extra = ""
-            if module == "torch":
-                extra = f", CUDA {'available: ' + mod.cuda.get_device_name(0) if mod.cuda.is_available() else 'not available'}"
-            typer.echo(f"  {label:<16} {version} ok{extra}")
-        except Exception as e:  # report every broken native part, then fail
-            ok = False
-            hint = " (install the system library: apt-get install libusb-1.0-0)" if "libusb" in str(e) else ""
-            typer.echo(f"  {label:<16} FAILED to load: {e}{hint}", err=True)
-    raise typer.Exit(0 if ok else 1)
-
-
-@app.callback()
-def _main(
-    version: Annotated[
-        bool,
-        typer.Option(
-            "--version",
-            callback=_version,
-            is_eager=True,
-            help="Show versions, check that open3d, torch and pxr load, and exit.",
-        ),
-    ] = False,
-    debug: Annotated[
-        bool,
-        typer.Option(
-            "--debug", help="Show full tracebacks instead of one-line errors (also after the command)."
-        ),
-    ] = False,
-) -> None:
-    if debug:
-        _state["debug"] = True
-
-
-PipelineArg = Annotated[Path, typer.Argument(help="Pipeline file (YAML).", show_default=False)]
-SetOpt = Annotated[
-    list[str],
-    typer.Option(
-        "--set", "-s", help="Override a parameter: TAG.PARAM=VALUE (repeatable).", show_default=False
-    ),
-]
-JsonOpt = Annotated[
-    bool, typer.Option("--json", help="Print JSON for scripts instead of tables (schemas: docs/cli-json.md).")
-]
-CacheOpt = Annotated[
-    Path | None,
-    typer.Option(
-        "--cache",
-        help="Cache folder (default: $DTPIPE_CACHE, the pipeline's 'cache', or ~/.cache/dtpipe).",
-        show_default=False,
-    ),
-]
-
-
-def _open_cache(flag: Path | None, pipeline_cache: Path | None = None):
-    from dtpipe.cache import Cache
-
-    if flag is not None:
-        return Cache(flag)
-    if os.environ.get("DTPIPE_CACHE"):
-        return Cache()
-    return Cache(pipeline_cache)
+app = typer.Typer()  # no name: its commands join dtpipe's top level
 
 
 @app.command()
@@ -223,9 +82,9 @@ def run(
     from dtpipe.display import Display, dry_run_table, summary_table
 
     pipe = config.load(pipeline, overrides=set_, output=output, inputs=input_ or None, memory=memory)
-    store = _open_cache(cache, pipe.cache)
+    store = open_cache(cache, pipe.cache)
     p = engine.plan(pipe, store, force=force, from_=from_, until=until)
-    con = _console()
+    con = console()
     if dry_run:
         con.print(dry_run_table(p))
         n = len(p.to_run)
@@ -295,7 +154,7 @@ def report_cmd(
     from dtpipe.cache import Cache
 
     path, notes = report.write(output, Cache(cache) if cache is not None else None)
-    con = _console()
+    con = console()
     for note in notes:
         con.print(f"[yellow]left out[/] {escape(note)}", soft_wrap=True)
     con.print(f"Wrote [bold]{escape(str(path))}[/]", soft_wrap=True)
@@ -352,7 +211,7 @@ def view(
             ) from None
         raise FileSystemError(e) from None
     url = f"http://127.0.0.1:{server.server_address[1]}/report.html"
-    con = _console()
+    con = console()
     con.print(f"Serving [bold]{escape(str(output))}[/] at {url} (Ctrl-C stops)", soft_wrap=True)
     sys.stdout.flush()
     if browser:
@@ -376,7 +235,7 @@ def validate(pipeline: PipelineArg, set_: SetOpt = []) -> None:  # noqa: B006
 
     pipe = config.load(pipeline, overrides=set_)
     chain = " -> ".join(n.tag for n in pipe.nodes)
-    _console().print(
+    console().print(
         f"[green]ok[/] {pipeline}: '{pipe.name}', {len(pipe.inputs)} input file(s), {len(pipe.nodes)} stages: {chain}"
     )
 
@@ -409,114 +268,11 @@ def stages(
         )
     types = [name] if name else registry.names()
     if as_json:
-        _json({"stages": [reference.stage_json(registry.get(t)) for t in types]})
+        print_json({"stages": [reference.stage_json(registry.get(t)) for t in types]})
         return
-    con = _console()
+    con = console()
     for t in types:
         con.print(stage_table(registry.get(t), full=name is not None))
-
-
-@cache_app.command("ls")
-@guarded
-def cache_ls(cache: CacheOpt = None, as_json: JsonOpt = False) -> None:
-    """List cache entries: stage, key, size, created and last use."""
-    import time
-
-    from rich.table import Table
-
-    from dtpipe.cache import human_size
-
-    store = _open_cache(cache)
-    entries = sorted(store.entries(), key=lambda e: e.last_used, reverse=True)
-    if as_json:
-        _json(
-            {
-                "root": str(store.root),
-                "bytes": sum(e.size for e in entries),
-                "entries": [e.as_json() for e in entries],
-            }
-        )
-        return
-    t = Table(
-        title=f"{store.root}: {len(entries)} entries, {human_size(sum(e.size for e in entries))}",
-        title_justify="left",
-    )
-    for col in ("stage", "tag", "key", "size", "created", "last used"):
-        t.add_column(col, justify="right" if col == "size" else "left")
-    fmt = "%Y-%m-%d %H:%M"
-    for e in entries:
-        t.add_row(
-            e.stage,
-            e.status.get("tag", ""),
-            e.key[:12],
-            human_size(e.size),
-            time.strftime(fmt, time.localtime(e.created)),
-            time.strftime(fmt, time.localtime(e.last_used)),
-        )
-    _console().print(t)
-
-
-@cache_app.command("gc")
-@guarded
-def cache_gc(
-    keep_last: Annotated[
-        int | None,
-        typer.Option(
-            "--keep-last", help="Keep entries used by the last N runs; delete the rest.", show_default=False
-        ),
-    ] = None,
-    max_size: Annotated[
-        str | None,
-        typer.Option(
-            "--max-size",
-            help="Then delete least recently used entries until the cache fits, e.g. 20G.",
-            show_default=False,
-        ),
-    ] = None,
-    cache: CacheOpt = None,
-) -> None:
-    """Delete cache entries: those no recent run used, or the least recently used beyond a size."""
-    from dtpipe.cache import human_size, parse_size
-
-    store = _open_cache(cache)
-    removed, freed = store.gc(keep_last=keep_last, max_size=parse_size(max_size) if max_size else None)
-    left = store.entries()
-    _console().print(
-        f"removed {len(removed)} entries ({human_size(freed)}); {len(left)} left ({human_size(sum(e.size for e in left))})"
-    )
-
-
-@cache_app.command("verify")
-@guarded
-def cache_verify(cache: CacheOpt = None) -> None:
-    """Re-hash every entry. A corrupt entry is reported and dropped with every entry built from it,
-    so the next run recomputes them."""
-    from rich.markup import escape
-    from rich.progress import track
-
-    store = _open_cache(cache)
-    entries = store.entries()
-    bad = []
-    con = _console()
-    for e in track(
-        entries, description="verifying", console=con, transient=True, disable=not con.is_terminal
-    ):
-        problem = store.verify(e)
-        if problem:
-            bad.append(e)
-            con.print(
-                f"[red]corrupt[/] {e.stage}/{e.key[:12]} ({e.status.get('tag', '')}): {escape(problem)}; it will be recomputed"
-            )
-    built = store.downstream(e.key for e in bad)
-    for e in built:
-        con.print(
-            f"[yellow]dropped[/] {e.stage}/{e.key[:12]} ({e.status.get('tag', '')}): built from a corrupt entry"
-        )
-    for e in bad + built:
-        store.invalidate(e)
-    con.print(f"{len(entries)} entries checked, {len(bad)} corrupt, {len(built)} built from them dropped")
-    if bad:
-        raise typer.Exit(1)
 
 
 @app.command()
@@ -535,9 +291,9 @@ def inspect(
 
     info = read_info(record)
     if as_json:
-        _json(info.as_json())
+        print_json(info.as_json())
         return
-    con = _console()
+    con = console()
     meta = info.metadata.get("dtpipe", {})
     if meta:
         con.print(
@@ -567,27 +323,3 @@ def inspect(
         con.print(
             f"status {summ['status']}, {summ['seconds']} s; ran {', '.join(json.loads(summ['ran'])) or 'nothing'}"
         )
-
-
-import dtpipe.cli_batch  # noqa: E402, F401 (registers `dtpipe batch`; uses `guarded` above)
-from dtpipe.cli_data import eval_app, synth_app  # noqa: E402 (they use `guarded` above)
-from dtpipe.cli_learn import finetune_command, objects_command, train_classifier_command, train_command  # noqa: E402
-
-app.command("train")(guarded(train_command))
-app.command("finetune")(guarded(finetune_command))
-app.command("objects")(guarded(objects_command))
-app.command("train-classifier")(guarded(train_classifier_command))
-app.add_typer(synth_app, name="synth")
-app.add_typer(eval_app, name="eval")
-
-
-def main() -> None:
-    # --debug may come anywhere on the line (dtpipe run x.yaml --debug), not only before the command.
-    if "--debug" in sys.argv[1:]:
-        _state["debug"] = True
-        sys.argv = [a for a in sys.argv if a != "--debug"]
-    app(prog_name="dtpipe")  # also under `python -m dtpipe`: help, errors and completion say dtpipe
-
-
-if __name__ == "__main__":
-    main()

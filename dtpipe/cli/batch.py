@@ -7,9 +7,11 @@ from typing import Annotated
 
 import typer
 
-from dtpipe.cli import CacheOpt, SetOpt, _console, _open_cache, app, guarded
+from dtpipe.cli.common import CacheOpt, SetOpt, console, guarded, open_cache
 
 FAILED_EXIT = 3
+
+app = typer.Typer()  # no name: its commands join dtpipe's top level
 
 
 @app.command()
@@ -89,12 +91,12 @@ def batch(
     from dtpipe import config
     from dtpipe.display import batch_table, preview_table
 
-    con = _console()
+    con = console()
     command = shlex.join(["dtpipe", *sys.argv[1:]]) if sys.argv[1:2] == ["batch"] else "dtpipe batch"
     found = b.jobs(root, pipeline, output, Path("."), pattern=pattern, overrides=set_, command=command)
     first = next((j for j in found if j.inputs), found[0])  # the pipeline checked once, on real scans
     pipe = config.load(pipeline, overrides=set_, output=first.output, inputs=first.inputs or None)
-    store = _open_cache(cache, pipe.cache)  # the pipeline may name the cache: known only now
+    store = open_cache(cache, pipe.cache)  # the pipeline may name the cache: known only now
     todo = [replace(j, cache=str(store.root), report=not no_report) for j in found]
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     if dry_run:

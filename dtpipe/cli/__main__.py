@@ -1,0 +1,3 @@
+from dtpipe.cli import main
+
+main()
