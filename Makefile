@@ -6,7 +6,7 @@ STAMP := $(VENV)/.dtpipe-setup
 # The example workshop: 5 procedural machines in a 10 x 7 m room, 4 TLS stations at 0.6 degrees.
 EXAMPLE_SCENE := --seed 7 --stations 4 --objects 5 --room 10x7 --resolution 0.6
 
-.PHONY: setup demo test test-quick bench docs weights classes clean
+.PHONY: setup demo test quick test-quick bench docs weights classes clean
 
 setup: $(STAMP)
 
@@ -20,12 +20,16 @@ demo: setup examples/scans/truth.json
 	$(BIN)/dtpipe run examples/workshop.yaml
 	$(BIN)/dtpipe eval run examples/out --truth examples/scans/truth.json
 
-# Every test, the slow ones included (CI runs this); test-quick leaves out those marked slow.
+# Every test, the slow ones included (CI runs this). quick, between commits: those not marked slow,
+# on two processes, each test file on one of them (its module fixtures built once); under 3 minutes
+# on 2 cores.
 test: setup
 	$(BIN)/python -m pytest -q -m "slow or not slow"
 
-test-quick: setup
-	$(BIN)/python -m pytest -q
+quick: setup
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+
+test-quick: quick
 
 bench: setup
 	$(BIN)/python benchmarks/engine.py

@@ -94,6 +94,7 @@ EXECUTORS = {
 
 
 @pytest.mark.parametrize("executor", list(EXECUTORS))
+@pytest.mark.slow
 def test_a_corrupt_scan_fails_its_folder_only_and_a_rerun_retries_only_it(tmp_path, executor):
     how = EXECUTORS[executor]
     archive = make_archive(tmp_path)
@@ -240,6 +241,7 @@ def test_file_parameters_given_with_set_reach_workers_as_absolute_paths(tmp_path
     assert node.config.model == tmp_path / "models" / "m.safetensors" and node.config.seed == 3
 
 
+@pytest.mark.slow
 def test_two_batches_at_once_on_one_cache_finish_with_identical_outputs(tmp_path):
     """Two `dtpipe batch` processes on the same folders and cache, started together, each with two
     workers: both succeed, every folder's exported cloud is the same bytes in both outputs, and
@@ -283,6 +285,7 @@ def _workers(pid: int) -> list[int]:
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds worker processes in /proc")
 @pytest.mark.parametrize("executor", ["processes", "dask"])
+@pytest.mark.slow
 def test_killing_a_worker_mid_batch_loses_no_finished_folder(tmp_path, executor):
     """SIGKILL one worker while folders are running. The pool fails the dead worker's folders and
     dtpipe retries them; Dask's nanny restarts the worker and the scheduler reruns its task. Either
@@ -365,6 +368,7 @@ def test_without_dask_the_scheduler_option_says_how_to_install_it(monkeypatch):
     pool.close()
 
 
+@pytest.mark.slow
 def test_a_dry_run_says_per_folder_what_would_run_and_runs_nothing(tmp_path):
     archive = make_archive(tmp_path, n=3, corrupt=None)
     r = dtpipe(tmp_path, "batch", str(archive), "-p", "light.yaml", "-o", "out", "--dry-run")

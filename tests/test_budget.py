@@ -92,6 +92,7 @@ PARAMS = {"radius": 0.05, "radius_per_m": 0.015, "grazing_reach": 3, "min_neighb
 
 
 @pytest.mark.parametrize("params", [PARAMS, {"radius": 0.1, "min_neighbors": 4}], ids=["by-range", "fixed"])
+@pytest.mark.slow
 def test_denoise_in_tiles_keeps_exactly_what_the_whole_cloud_does(params):
     stage = registry.get("denoise")
     cloud = room()
@@ -102,6 +103,7 @@ def test_denoise_in_tiles_keeps_exactly_what_the_whole_cloud_does(params):
         np.testing.assert_array_equal(tiled.points, whole.points)
 
 
+@pytest.mark.slow
 def test_denoise_tiles_itself_when_the_budget_cannot_hold_the_whole_cloud(caplog):
     stage = registry.get("denoise")
     cloud = room()

@@ -49,6 +49,7 @@ def test_degenerate_clouds_give_finite_features_and_a_class(points):
     assert label in (*probs, C.UNKNOWN) and 0 < score <= 1 and abs(sum(probs.values()) - 1) < 1e-9
 
 
+@pytest.mark.slow
 def test_the_shipped_model_names_views_it_was_not_trained_on(tmp_path):
     """Scans of freshly drawn equipment of every kind (seed 99: none of these objects was in the
     training views), as `dtpipe synth objects` makes them: at least 90 % named right, none of
@@ -72,6 +73,7 @@ def test_the_shipped_model_names_views_it_was_not_trained_on(tmp_path):
         assert right[np.array(labels) == k].mean() >= 2 / 3, k
 
 
+@pytest.mark.slow
 def test_training_learns_and_the_file_round_trips(tmp_path):
     rng = np.random.default_rng(0)
     feats = np.r_[rng.normal(0, 1, (60, C.N_FEATURES)), rng.normal(3, 1, (60, C.N_FEATURES))]

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from conftest import TOY_CHAIN
 
 from dtpipe import reference
@@ -49,6 +50,7 @@ def test_shell_completion_completes_commands():
     assert dtpipe(env=env).stdout.split() == ["verify"]
 
 
+@pytest.mark.slow
 def test_version_checks_the_native_parts():
     r = dtpipe("--version")
     assert r.returncode == 0, r.stdout + r.stderr
@@ -122,6 +124,7 @@ def test_input_flag_replaces_the_file_inputs(toy_pipeline):
     assert bad.returncode == 2 and "--input: inputs[0]: 'nothing/*.pcd' matches no file" in bad.stderr
 
 
+@pytest.mark.slow
 def test_json_for_scripts_follows_docs_cli_json(toy_pipeline, tmp_path):
     stages = json.loads(dtpipe("stages", "--json").stdout)["stages"]
     denoise = next(st for st in stages if st["type"] == "denoise")

@@ -151,6 +151,7 @@ def test_per_branch_regions_ask_the_seeded_queries_to_explain_the_scan_too():
     assert pooled["match"] < 0.2 * each["match"]  # pooled, the far half is never picked
 
 
+@pytest.mark.slow
 def test_losses_are_finite_weighted_and_reach_the_parameters():
     m = FMPNet(TINY)
     partial = torch.from_numpy(np.stack([box_surface(256, s) for s in range(2)]))

@@ -37,6 +37,7 @@ def unseen(tmp_path_factory):
     return PairSet.load(root)
 
 
+@pytest.mark.slow
 def test_the_shipped_model_completes_unseen_objects_better_than_their_scans(unseen):
     model, _ = checkpoint.load(SHIPPED)
     table = score(model, unseen)
@@ -53,6 +54,7 @@ def test_the_shipped_model_completes_unseen_objects_better_than_their_scans(unse
 HELD_OUT = ["kuka_kr6r900sixx", "ur10e", "ifra_conveyor", "aws_desk_c", "gz_cabinet"]  # docs/model-card.md
 
 
+@pytest.mark.slow
 def test_the_shipped_model_completes_held_out_cad_meshes_as_the_stage_adds_it(shared_data, tmp_path):
     """The CAD meshes no training step saw, three views each with a seed no training used: the
     completion as the complete stage adds it beats the identity in CD-l2 and CD-l1, in every class."""

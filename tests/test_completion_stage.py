@@ -43,6 +43,7 @@ def run(cloud: PointCloud, scene: PointCloud | None = None, **params) -> PointCl
     return stage.run((cloud, scene), stage.config.model_validate(params))
 
 
+@pytest.mark.slow
 def test_completion_keeps_every_observed_point_and_adds_only_far_predictions(model_file):
     pts = half_box()
     sensors = np.eye(4)[None]
@@ -101,6 +102,7 @@ def test_free_space_keeps_only_what_the_scanner_could_not_have_seen():
     assert _hidden(probes, PointCloud(pts, name="object_01")).all()
 
 
+@pytest.mark.slow
 def test_with_free_space_every_added_point_lies_behind_the_scanned_surface(model_file):
     pts = half_box(4000)
     cloud = PointCloud(pts, sensor_index=np.zeros(len(pts), np.uint16), sensors=HEAD[None],
@@ -123,6 +125,7 @@ def test_structure_and_tiny_objects_pass_through(model_file):
     assert run(few, model=model_file, min_points=64) is few
 
 
+@pytest.mark.slow
 def test_test_time_adaptation_changes_the_prediction_not_the_observed_points(model_file):
     cloud = PointCloud(half_box(), name="object_03", meta={"kind": "object"})
     plain = run(cloud, model=model_file, fill_distance=0.02, select="fmpnet")
@@ -165,6 +168,7 @@ def test_the_weights_file_is_in_the_cache_key_by_content(tmp_path, model_file):
     assert key() != first
 
 
+@pytest.mark.slow
 def test_completion_turns_with_the_object(model_file):
     """The stage aligns each footprint with the axes first: an object turned about Z is completed
     as the same object, turned."""
@@ -210,6 +214,7 @@ def scanned(parts: list[tuple], station=(0.0, 0.0, 1.6), res: float = 0.4, only:
     return cloud(mine, "object_01"), cloud(np.ones(len(world), bool), "scene"), s
 
 
+@pytest.mark.slow
 def test_the_self_check_completes_a_box_with_a_prior_and_records_every_score(model_file):
     # a 1.2 x 0.8 x 1.0 m cabinet 3 m away: its front, one side and its top are seen
     obj, scene, _ = scanned([((1.2, 0.8, 1.0), (3.0, 1.0, 0.5))])

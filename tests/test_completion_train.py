@@ -104,6 +104,7 @@ def test_schedules_follow_the_paper():
     assert schedules(c, 10_000) == (0.02, 0.01)
 
 
+@pytest.mark.slow
 def test_two_training_steps_write_a_model_that_loads_and_resumes(pairs, tiny, tmp_path):
     data = PairSet.load(pairs)
     desc = train(data, tmp_path, tiny)
@@ -142,6 +143,7 @@ def test_a_checkpoint_round_trips_exactly_and_refuses_damaged_weights(tmp_path):
     assert b"pickle" not in (tmp_path / "m.json").read_bytes()
 
 
+@pytest.mark.slow
 def test_finetuning_freezes_encoder_levels_and_sets_their_rates(pairs, tiny, tmp_path):
     from dataclasses import replace
 
@@ -172,6 +174,7 @@ def test_metrics_on_hand_made_clouds():
     assert m["cd_l1"].item() == pytest.approx((0.5 + 0) / 2 * 1e4)
 
 
+@pytest.mark.slow
 def test_score_puts_the_identity_next_to_the_model_and_saves_predictions(pairs, tmp_path):
     data = PairSet.load(pairs)
     result = score(FMPNet(TINY), data, batch=5, save=tmp_path)
@@ -189,6 +192,7 @@ def test_score_puts_the_identity_next_to_the_model_and_saves_predictions(pairs, 
     assert np.load(saved[0]).shape == (TINY.output_points, 3)
 
 
+@pytest.mark.slow
 def test_cli_trains_finetunes_and_scores(pairs, tmp_path, monkeypatch):
     monkeypatch.setitem(PRESETS, "small", TINY)  # the CLI's preset, shrunk
     from dataclasses import replace
@@ -214,6 +218,7 @@ def test_cli_trains_finetunes_and_scores(pairs, tmp_path, monkeypatch):
     assert bad.exit_code == 2 and "--freeze" in bad.output
 
 
+@pytest.mark.slow
 def test_ablations_switch_off_what_they_name(pairs, tiny, tmp_path):
     from dataclasses import replace
 

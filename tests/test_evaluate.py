@@ -58,6 +58,7 @@ def run_and_score(root: Path, out: str, *extra: str) -> dict:
     return json.loads((root / out / "eval.json").read_text())
 
 
+@pytest.mark.slow
 def test_a_faithful_run_scores_near_zero_error_and_finds_everything(site):
     root, truth = site
     ev = run_and_score(root, "good")
@@ -73,6 +74,7 @@ def test_a_faithful_run_scores_near_zero_error_and_finds_everything(site):
     assert "meshes" not in ev and not ev.get("skipped")  # no export stage: nothing to score
 
 
+@pytest.mark.slow
 def test_a_wrong_pose_shows_as_that_stations_error(site):
     root, truth = site
     t = np.array(truth["stations"][1]["pose"])
@@ -85,6 +87,7 @@ def test_a_wrong_pose_shows_as_that_stations_error(site):
     assert rows["station_2"]["translation_m"] == pytest.approx(0.05, abs=1e-4)
 
 
+@pytest.mark.slow
 def test_a_run_thinned_at_ingest_is_scored_against_the_points_it_kept(site):
     root, truth = site
     good = run_and_score(root, "good")  # cached after the first test
@@ -106,6 +109,7 @@ def test_a_run_thinned_at_ingest_is_scored_against_the_points_it_kept(site):
     assert thin["denoise"]["outliers_removed"] > 0.9 and thin["denoise"]["surface_kept"] > 0.98
 
 
+@pytest.mark.slow
 def test_a_weak_denoise_leaves_outliers_in(site):
     root, _ = site
     good = run_and_score(root, "good")["denoise"]  # cached after the first test
@@ -159,6 +163,7 @@ MESHED = PIPELINE + """\
 """
 
 
+@pytest.mark.slow
 def test_coverage_splits_seen_and_hidden_surface_and_compare_shows_two_runs(site):
     root, truth = site
     (root / "meshed.yaml").write_text(MESHED.replace("output: out", "output: meshed"))
@@ -187,6 +192,7 @@ def test_coverage_splits_seen_and_hidden_surface_and_compare_shows_two_runs(site
     assert sparse["coverage"]["equipment"]["all"]["2cm"] < eq["all"]["2cm"]  # fewer points, coarser meshes
 
 
+@pytest.mark.slow
 def test_eval_json_prints_what_eval_json_holds_and_nothing_else(site):
     root, _ = site
     run_and_score(root, "good")  # cached after the first test

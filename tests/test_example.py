@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 from validators import assert_clicks_name_each_object, assert_valid_glb, check_fbx_in_blender, check_twin
 
+pytestmark = pytest.mark.slow  # the example's whole pipeline runs once for the module
+
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "workshop.yaml"
 

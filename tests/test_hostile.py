@@ -763,7 +763,7 @@ def _(tmp):
     np.testing.assert_array_equal(_points(p), clean)
 
 
-@case("cache-a-blob-path-out-of-its-entry")
+@case("cache-a-blob-path-out-of-its-entry", slow=True)
 def _(tmp):
     p = project(tmp)
     p.dtpipe("run", "p.yaml")
@@ -790,7 +790,7 @@ def _(tmp):
     assert_one_line(p.dtpipe("run", "p.yaml"), 0)
 
 
-@case("cache-runs-json-of-the-wrong-shape")
+@case("cache-runs-json-of-the-wrong-shape", slow=True)
 def _(tmp):
     p = project(tmp)
     p.dtpipe("run", "p.yaml")
@@ -819,7 +819,7 @@ def _(tmp):
     assert_one_line(p.dtpipe("run", "p.yaml"), 2, str(p.cache))
 
 
-@case("output-summary-json-a-list")
+@case("output-summary-json-a-list", slow=True)
 def _(tmp):
     p = project(tmp)
     p.dtpipe("run", "p.yaml")
@@ -1024,6 +1024,7 @@ def test_kill_9_of_a_batch_then_a_rerun_finishes_it(tmp_path, toy):
 # -- batch
 
 
+@pytest.mark.slow
 def test_a_native_crash_costs_its_folder_only(tmp_path, toy):
     for i, n in enumerate((40, 777, 60)):  # site_1's scan makes toy_crash segfault
         d = tmp_path / "archive" / f"site_{i}"
@@ -1041,6 +1042,7 @@ def test_a_native_crash_costs_its_folder_only(tmp_path, toy):
     assert status == {"site_0": "ok", "site_1": "failed", "site_2": "ok"}
 
 
+@pytest.mark.slow
 def test_batch_goes_on_past_a_folder_with_a_name_that_is_not_utf8(tmp_path):
     from dtpipe.io import RawScan
 

@@ -50,6 +50,7 @@ def test_partials_are_written_in_the_models_frame_and_small_objects_left_out(tmp
     assert len(rest) == len(held) == 1 and held.complete is None
 
 
+@pytest.mark.slow
 def test_a_partial_only_folder_trains_self_supervised_but_not_supervised_and_is_not_scored(
     tmp_path, monkeypatch
 ):
@@ -109,6 +110,7 @@ def segmented_run(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_dtpipe_objects_collects_a_runs_segmented_objects(segmented_run, tmp_path):
     runner = CliRunner()
     r = runner.invoke(
@@ -140,6 +142,7 @@ def test_dtpipe_objects_collects_a_runs_segmented_objects(segmented_run, tmp_pat
     )
 
 
+@pytest.mark.slow
 def test_objects_of_a_failed_run_or_a_run_without_segment_are_refused(segmented_run, tmp_path):
     from dtpipe.completion.data import objects_of_run
 

@@ -49,6 +49,7 @@ def run_pipeline(name: str, root: Path, out: Path, *extra: str) -> dict:
     return json.loads((out / "summary.json").read_text())
 
 
+@pytest.mark.slow
 def test_workshop_pipeline_segments_meshes_and_exports_valid_usd_and_glb(site):
     import trimesh
 
@@ -103,6 +104,7 @@ def test_workshop_pipeline_segments_meshes_and_exports_valid_usd_and_glb(site):
     assert all(v.startswith("foxglove.") for v in topics.values())
 
 
+@pytest.mark.slow
 def test_workshop_pipeline_on_a_generated_scene_is_within_its_bounds_of_the_truth(site):
     """The regression suite of pipelines/workshop.yaml: `dtpipe eval run` on its twin of the site.
 
@@ -140,6 +142,7 @@ def test_register_only_pipeline_writes_the_cloud_and_the_station_poses(site):
         assert np.linalg.norm(got[:3, 3] - truth[:3, 3]) < 0.02
 
 
+@pytest.mark.slow
 def test_scan_to_mesh_pipeline_makes_one_scene_mesh(site):
     root, _, _ = site
     out = root / "scene"

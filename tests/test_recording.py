@@ -220,6 +220,7 @@ def dtpipe(*args: str, cwd: Path) -> subprocess.CompletedProcess:
                           env={**os.environ, "COLUMNS": "200"}, timeout=600)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_run_refuses_an_ambiguous_recording_and_a_topic_without_one(tmp_path):
     two_topic_bag(tmp_path / "bag", frames(2, seed=1), frames(2, seed=2))
     pipe = tmp_path / "p.yaml"

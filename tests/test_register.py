@@ -122,6 +122,7 @@ def _thinned(c: PointCloud, voxel: float) -> PointCloud:
     return c.select(np.sort(np.unique(cell, return_index=True)[1]))
 
 
+@pytest.mark.slow
 def test_tls_registers_scans_thinned_while_read(workshop):
     """Thinned at 6 cm as ingest.voxel thins, lone strays weigh as much as whole surface patches
     near the scanner; registration builds its grids from returns that have company."""
@@ -166,6 +167,7 @@ def test_tls_output_contract(workshop, registered):
     assert json.loads(json.dumps(registered.meta)) == registered.meta
 
 
+@pytest.mark.slow
 def test_tls_is_deterministic(workshop, registered):
     _, _, scans = workshop
     again = register(scans, method="tls")
@@ -174,6 +176,7 @@ def test_tls_is_deterministic(workshop, registered):
     assert again.meta == registered.meta
 
 
+@pytest.mark.slow
 def test_a_scan_that_overlaps_nothing_fails_naming_it_or_is_dropped(workshop, caplog):
     _, _, scans = workshop
     rng = np.random.default_rng(0)
@@ -255,6 +258,7 @@ def test_kiss_icp_tracks_a_short_sequence(workshop):
         assert angle < 1.0 and shift < 0.05, f"{f.name}: {angle:.3f} deg, {shift * 1000:.1f} mm"
 
 
+@pytest.mark.slow
 def test_kiss_icp_with_its_default_voxel_tracks_mobile_lidar_frames_indoors(workshop):
     """Forty deskewed frames of the 32-beam mobile LiDAR walked through the workshop, registered
     with kiss-icp's defaults. The map voxel comes from the frames' ranges (1 % of the 95th

@@ -80,6 +80,7 @@ def test_object_boxes_match_the_true_footprints(scanned):
         assert z["center"][2] - z["size"][2] / 2 < 0.15  # stands on the floor
 
 
+@pytest.mark.slow
 def test_each_machine_is_named_its_kind_and_each_plane_its_role(scanned):
     """The shipped classifier names the four machines of the scanned scene (none of which it was
     trained on) as they were placed; classifier null leaves objects without a class."""
@@ -126,6 +127,7 @@ def test_upright_box_of_a_rotated_box():
     assert abs(box["yaw_deg"] - 30) < 0.5
 
 
+@pytest.mark.slow
 def test_segment_is_deterministic_and_keeps_the_scanners(scanned):
     _, cloud = scanned
     a = segment(cloud)
@@ -135,6 +137,7 @@ def test_segment_is_deterministic_and_keeps_the_scanners(scanned):
     assert all(len(it.sensors) == 3 and it.sensor_index is not None for it in a)
 
 
+@pytest.mark.slow
 def test_structure_can_be_left_out_and_tiny_clouds_fail(scanned):
     _, cloud = scanned
     assert all(it.meta["kind"] == "object" for it in segment(cloud, keep_structure=False))

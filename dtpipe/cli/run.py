@@ -236,7 +236,8 @@ def validate(pipeline: PipelineArg, set_: SetOpt = []) -> None:  # noqa: B006
     pipe = config.load(pipeline, overrides=set_)
     chain = " -> ".join(n.tag for n in pipe.nodes)
     console().print(
-        f"[green]ok[/] {pipeline}: '{pipe.name}', {len(pipe.inputs)} input file(s), {len(pipe.nodes)} stages: {chain}"
+        f"[green]ok[/] {pipeline}: '{pipe.name}', {len(pipe.inputs)} input file(s), {len(pipe.nodes)} stages: {chain}",
+        soft_wrap=True,  # one line however long the path: scripts grep it
     )
 
 
