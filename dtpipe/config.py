@@ -574,100 +574,149 @@ def _wire(entries: list[Any], src: _Source) -> tuple[Node, ...]:
     """Validate each stage entry against its stage's Config and connect it to the earlier stages."""
     nodes: list[Node] = []
     by_tag: dict[str, Node] = {}
-    known = registry.names()
     for i, entry in enumerate(entries):
-        path = ("stages", i)
-        if not isinstance(entry, dict):
-            raise src.error(f"expected a mapping with a 'type', got {_fmt(entry)}", path, f"stages[{i}]")
-        type_ = entry.get("type")
-        tag = entry.get("tag", type_)
-        where = f"stages[{i}] ({tag})" if isinstance(tag, str) else f"stages[{i}]"
-        if type_ is None:
-            raise src.error(f"missing key 'type' (one of: {', '.join(known)})", path, where)
-        if not isinstance(type_, str) or type_ not in known:
-            hint = did_you_mean(str(type_), known) or f"; stage types are: {', '.join(known)}"
-            raise src.error(f"unknown stage type '{type_}'{hint}", path + ("type",), f"stages[{i}]")
-        if not isinstance(tag, str) or not TAG_RE.match(tag):
-            raise src.error(
-                f"'tag' must be letters, digits, '_' or '-', got {_fmt(tag)}", path + ("tag",), where
-            )
-        if tag in by_tag:
-            other = by_tag[tag].index
-            raise src.error(
-                f"tag '{tag}' is already used by stages[{other}]; give this stage its own 'tag'", path, where
-            )
-        stage = registry.get(type_)
-        params = {k: v for k, v in entry.items() if k not in STAGE_KEYS}
-        try:
-            config = stage.config.model_validate(params)
-        except ValidationError as e:
-            err = e.errors()[0]
-            valid = [*STAGE_KEYS[1:], *stage.config.model_fields]
-            loc = path + tuple(err["loc"])
-            raise src.error(_message(err, valid), loc, where, key=err["type"] == "extra_forbidden") from None
-
-        for name in stage.asset_fields:  # files named in stage parameters: relative to the pipeline file
-            value = getattr(config, name)
-            if value is not None:
-                base = src.base_of(path + (name,))
-                resolved = (base / Path(value).expanduser()).resolve()
-                if not resolved.is_file():
-                    raise src.error(
-                        f"'{name}': no such file '{value}' (looked in {base})", path + (name,), where
-                    )
-                config = config.model_copy(update={name: resolved})
+        path, where = ("stages", i), _label(entry, i)
+        _check_mapping(entry, i, src)
+        stage = _stage_of(entry, i, src, where)
+        tag = _tag_of(entry, src, path, where)
+        _check_new_tag(tag, by_tag, src, path, where)
+        config = _config_of(entry, stage, src, path, where)
+        config = _with_files(config, stage, src, path, where)
         ups = _inputs_of(entry, i, nodes, stage, src, where)
-        for up in ups:
-            if up not in by_tag:
-                later = [e.get("tag", e.get("type")) for e in entries[i:] if isinstance(e, dict)]
-                earlier = f"; earlier tags: {', '.join(by_tag) or 'none'}"
-                if up in later:
-                    why, hint = "comes later; inputs must name earlier stages", earlier
-                else:
-                    why, hint = "is not a tag of an earlier stage", did_you_mean(up, by_tag) or earlier
-                raise src.error(f"input '{up}' {why}{hint}", path + ("inputs",), where)
-        # Each input feeds the first free port that takes its type, collections first (so `inputs:
-        # [decimate, denoise]` and `inputs: [denoise, decimate]` wire the same way, and a collection
-        # mapped over is the stage's main input). A stage runs once per item of at most one
-        # Collection input, and never when it writes files (each item's run would write the same names).
-        links: list = [None] * len(ups)
-        ports: list = [None] * len(ups)
-        sink = stage.gives is Files
-        for k in sorted(range(len(ups)), key=lambda k: not is_collection(by_tag[ups[k]].gives)):
-            up = ups[k]
-            given = by_tag[up].gives
-            free = [j for j in range(len(stage.takes)) if j not in ports]
-            fits = [(j, connection(stage.takes[j].type, given)) for j in free]
-            j, link = next(
-                ((j, lk) for j, lk in fits if lk is not None and not (lk == "map" and ("map" in links or sink))),
-                (None, None),
-            )
-            if j is None:
-                mapped = any(lk == "map" for _, lk in fits)
-                extra = ""
-                if mapped:
-                    extra = (" (a stage that writes files takes it whole, not once per item; merge the items first, "
-                             "e.g. with register)" if sink else " (a stage runs once per item of one input only)")  # fmt: skip
-                takes = " or ".join(
-                    f"port '{stage.takes[m].name}' takes {type_name(stage.takes[m].type)}" for m in free
-                )
-                raise src.error(
-                    f"input '{up}' gives {type_name(given)}, but {takes}{extra}", path + ("inputs",), where
-                )
-            links[k] = link
-            ports[k] = j
-        for j, port in enumerate(stage.takes):
-            if not stage.is_source and not port.optional and j not in ports:
-                raise src.error(
-                    f"port '{port.name}' ({type_name(port.type)}) gets no input; name a stage that gives one in 'inputs'",
-                    path + ("inputs",),
-                    where,
-                )
+        _check_earlier(ups, entries, i, by_tag, src, where)
+        links, ports = _connect(ups, [by_tag[up].gives for up in ups], stage, src, path, where)
+        _check_fed(stage, ports, src, path, where)
         gives = Collection[stage.gives] if "map" in links else stage.gives  # type: ignore[valid-type]
         node = Node(i, tag, stage, config, tuple(ups), tuple(links), tuple(ports), gives, src.lines.of(path))
         nodes.append(node)
         by_tag[tag] = node
     return tuple(nodes)
+
+
+def _label(entry: Any, i: int) -> str:
+    """How errors name a stage entry: `stages[3] (denoise)`, or `stages[3]` while it has no usable tag."""
+    tag = entry.get("tag", entry.get("type")) if isinstance(entry, dict) else None
+    return f"stages[{i}] ({tag})" if isinstance(tag, str) else f"stages[{i}]"
+
+
+def _check_mapping(entry: Any, i: int, src: _Source) -> None:
+    if not isinstance(entry, dict):
+        raise src.error(f"expected a mapping with a 'type', got {_fmt(entry)}", ("stages", i), f"stages[{i}]")
+
+
+def _stage_of(entry: dict, i: int, src: _Source, where: str) -> Stage:
+    """The registered stage that the entry's `type` names."""
+    known = registry.names()
+    type_ = entry.get("type")
+    if type_ is None:
+        raise src.error(f"missing key 'type' (one of: {', '.join(known)})", ("stages", i), where)
+    if not isinstance(type_, str) or type_ not in known:
+        hint = did_you_mean(str(type_), known) or f"; stage types are: {', '.join(known)}"
+        raise src.error(f"unknown stage type '{type_}'{hint}", ("stages", i, "type"), f"stages[{i}]")
+    return registry.get(type_)
+
+
+def _tag_of(entry: dict, src: _Source, path: tuple, where: str) -> str:
+    """The entry's `tag` (default: its type)."""
+    tag = entry.get("tag", entry["type"])
+    if not isinstance(tag, str) or not TAG_RE.match(tag):
+        raise src.error(f"'tag' must be letters, digits, '_' or '-', got {_fmt(tag)}", path + ("tag",), where)
+    return tag
+
+
+def _check_new_tag(tag: str, by_tag: Mapping[str, Node], src: _Source, path: tuple, where: str) -> None:
+    if tag in by_tag:
+        other = by_tag[tag].index
+        raise src.error(
+            f"tag '{tag}' is already used by stages[{other}]; give this stage its own 'tag'", path, where
+        )
+
+
+def _config_of(entry: dict, stage: Stage, src: _Source, path: tuple, where: str) -> StageConfig:
+    """The entry's parameters validated against the stage's Config."""
+    params = {k: v for k, v in entry.items() if k not in STAGE_KEYS}
+    try:
+        return stage.config.model_validate(params)
+    except ValidationError as e:
+        err = e.errors()[0]
+        valid = [*STAGE_KEYS[1:], *stage.config.model_fields]
+        loc = path + tuple(err["loc"])
+        raise src.error(_message(err, valid), loc, where, key=err["type"] == "extra_forbidden") from None
+
+
+def _with_files(config: StageConfig, stage: Stage, src: _Source, path: tuple, where: str) -> StageConfig:
+    """`config` with the files its parameters name made absolute (relative to the pipeline file, or to
+    the command line for a --set value); each must exist."""
+    for name in stage.asset_fields:
+        value = getattr(config, name)
+        if value is not None:
+            base = src.base_of(path + (name,))
+            resolved = (base / Path(value).expanduser()).resolve()
+            if not resolved.is_file():
+                raise src.error(f"'{name}': no such file '{value}' (looked in {base})", path + (name,), where)
+            config = config.model_copy(update={name: resolved})
+    return config
+
+
+def _check_earlier(ups: list[str], entries: list[Any], i: int, by_tag: Mapping[str, Node], src: _Source,
+                   where: str) -> None:  # fmt: skip
+    """Each input names an earlier stage's tag."""
+    for up in ups:
+        if up not in by_tag:
+            later = [e.get("tag", e.get("type")) for e in entries[i:] if isinstance(e, dict)]
+            earlier = f"; earlier tags: {', '.join(by_tag) or 'none'}"
+            if up in later:
+                why, hint = "comes later; inputs must name earlier stages", earlier
+            else:
+                why, hint = "is not a tag of an earlier stage", did_you_mean(up, by_tag) or earlier
+            raise src.error(f"input '{up}' {why}{hint}", ("stages", i, "inputs"), where)
+
+
+def _connect(ups: list[str], given: list[ArtifactType], stage: Stage, src: _Source, path: tuple,
+             where: str) -> tuple[list, list]:  # fmt: skip
+    """Per input (tags `ups`, giving `given`): its link ("direct", "map" or "wrap") and the port it feeds.
+
+    Each input feeds the first free port that takes its type, collections first (so `inputs:
+    [decimate, denoise]` and `inputs: [denoise, decimate]` wire the same way, and a collection mapped
+    over is the stage's main input). A stage runs once per item of at most one Collection input, and
+    never when it writes files (each item's run would write the same names).
+    """
+    links: list = [None] * len(ups)
+    ports: list = [None] * len(ups)
+    sink = stage.gives is Files
+    for k in sorted(range(len(ups)), key=lambda k: not is_collection(given[k])):
+        free = [j for j in range(len(stage.takes)) if j not in ports]
+        fits = [(j, connection(stage.takes[j].type, given[k])) for j in free]
+        j, link = next(
+            ((j, lk) for j, lk in fits if lk is not None and not (lk == "map" and ("map" in links or sink))),
+            (None, None),
+        )
+        if j is None:
+            mapped = any(lk == "map" for _, lk in fits)
+            extra = ""
+            if mapped:
+                extra = (" (a stage that writes files takes it whole, not once per item; merge the items first, "
+                         "e.g. with register)" if sink else " (a stage runs once per item of one input only)")  # fmt: skip
+            takes = " or ".join(
+                f"port '{stage.takes[m].name}' takes {type_name(stage.takes[m].type)}" for m in free
+            )
+            raise src.error(
+                f"input '{ups[k]}' gives {type_name(given[k])}, but {takes}{extra}", path + ("inputs",), where
+            )
+        links[k] = link
+        ports[k] = j
+    return links, ports
+
+
+def _check_fed(stage: Stage, ports: list, src: _Source, path: tuple, where: str) -> None:
+    """Every required port of a non-source stage gets an input."""
+    for j, port in enumerate(stage.takes):
+        if not stage.is_source and not port.optional and j not in ports:
+            raise src.error(
+                f"port '{port.name}' ({type_name(port.type)}) gets no input; name a stage that gives one in 'inputs'",
+                path + ("inputs",),
+                where,
+            )
 
 
 def _inputs_of(entry: dict, i: int, nodes: list[Node], stage: Stage, src: _Source, where: str) -> list[str]:
