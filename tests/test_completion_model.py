@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -70,7 +69,7 @@ def test_the_encoder_takes_any_number_of_patches_and_the_pyramid_coarsens():
 
 @pytest.mark.parametrize("switch", ["geometric_attention", "pyramid", "cross_attention"])
 def test_each_ablation_switch_changes_the_network_and_still_runs(switch):
-    full, ablated = FMPNet(TINY), FMPNet(replace(TINY, **{switch: False}))
+    full, ablated = FMPNet(TINY), FMPNet(TINY.replace(**{switch: False}))
     x = torch.from_numpy(box_surface(256))[None].repeat(2, 1, 1)
     if switch == "pyramid":  # same weights, other wiring: the decoder's memory differs
         ablated.load_state_dict(full.state_dict())
@@ -146,7 +145,7 @@ def test_per_branch_regions_ask_the_seeded_queries_to_explain_the_scan_too():
     )
     m = Oracle(TINY, pred)
     assert m.branches(pred)[1].shape == (1, n_seeded, 3)
-    _, pooled = self_supervised(m, partial, replace(cfg, per_branch=False), torch.Generator().manual_seed(0))
+    _, pooled = self_supervised(m, partial, cfg.replace(per_branch=False), torch.Generator().manual_seed(0))
     _, each = self_supervised(m, partial, cfg, torch.Generator().manual_seed(0))
     assert pooled["match"] < 0.2 * each["match"]  # pooled, the far half is never picked
 

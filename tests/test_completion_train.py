@@ -113,9 +113,7 @@ def test_two_training_steps_write_a_model_that_loads_and_resumes(pairs, tiny, tm
     assert doc["weights_sha256"] == checkpoint.weights_sha256(tmp_path / "model.json")
     assert model.config == TINY and not model.training
     # resuming to 3 steps takes one more step from the saved state, not three from scratch
-    from dataclasses import replace
-
-    train(data, tmp_path, replace(tiny, steps=3))
+    train(data, tmp_path, tiny.replace(steps=3))
     history = json.loads((tmp_path / "curves.json").read_text())
     assert [h["step"] for h in history] == [1, 2, 3]
     again, _ = checkpoint.load(tmp_path / "model")
@@ -124,7 +122,7 @@ def test_two_training_steps_write_a_model_that_loads_and_resumes(pairs, tiny, tm
         for a, b in zip(model.state_dict().values(), again.state_dict().values(), strict=True)
     )
     with pytest.raises(BadInput, match="another configuration"):
-        train(data, tmp_path, replace(tiny, lr=1e-3))
+        train(data, tmp_path, tiny.replace(lr=1e-3))
 
 
 def test_a_checkpoint_round_trips_exactly_and_refuses_damaged_weights(tmp_path):
@@ -143,12 +141,10 @@ def test_a_checkpoint_round_trips_exactly_and_refuses_damaged_weights(tmp_path):
 
 
 def test_finetuning_freezes_encoder_levels_and_sets_their_rates(pairs, tiny, tmp_path):
-    from dataclasses import replace
-
     model = FMPNet(TINY)
     checkpoint.save(tmp_path / "pre" / "model", model)
-    config = replace(
-        tiny, init=str(tmp_path / "pre" / "model"), freeze=FINETUNE["freeze"], level_lr=FINETUNE["level_lr"]
+    config = tiny.replace(
+        init=str(tmp_path / "pre" / "model"), freeze=FINETUNE["freeze"], level_lr=FINETUNE["level_lr"]
     )
     groups = param_groups(FMPNet(TINY), config)
     assert sorted(g["lr"] for g in groups) == [1e-5, 1e-4]
@@ -191,11 +187,9 @@ def test_score_puts_the_identity_next_to_the_model_and_saves_predictions(pairs, 
 
 def test_cli_trains_finetunes_and_scores(pairs, tmp_path, monkeypatch):
     monkeypatch.setitem(PRESETS, "small", TINY)  # the CLI's preset, shrunk
-    from dataclasses import replace
-
     import dtpipe.completion.train as tr
 
-    monkeypatch.setattr(tr, "TrainConfig", lambda **kw: replace(TrainConfig(**kw), loss=LOSS, log_every=1))
+    monkeypatch.setattr(tr, "TrainConfig", lambda **kw: TrainConfig(**kw).replace(loss=LOSS, log_every=1))
     runner = CliRunner()
     r = runner.invoke(app, ["train", str(pairs), "--out", str(tmp_path / "pre"), "--steps", "2", "--batch", "4",
                             "--exclude", "tank_0"])  # fmt: skip
@@ -215,16 +209,14 @@ def test_cli_trains_finetunes_and_scores(pairs, tmp_path, monkeypatch):
 
 
 def test_ablations_switch_off_what_they_name(pairs, tiny, tmp_path):
-    from dataclasses import replace
-
-    ablated = replace(tiny, without=("pyramid", "normal-term"), steps=1)
+    ablated = tiny.replace(without=("pyramid", "normal-term"), steps=1)
     net = ablated.network()
     assert not net.pyramid and net.geometric_attention and net.cross_attention
     assert ablated.losses().normal == 0 and tiny.losses().normal == LOSS.normal
     desc = train(PairSet.load(pairs), tmp_path, ablated)
     model, _ = checkpoint.load(tmp_path / "model")
-    assert model.config == replace(TINY, pyramid=False) and "normal" not in desc["final_loss"]
+    assert model.config == TINY.replace(pyramid=False) and "normal" not in desc["final_loss"]
     with pytest.raises(ValueError, match="ablations"):
-        replace(tiny, without=("dropout",))
+        tiny.replace(without=("dropout",))
     bad = CliRunner().invoke(app, ["train", str(pairs), "--without", "dropout"])
     assert bad.exit_code == 2 and "without" in bad.output

@@ -25,7 +25,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from pydantic import Field
 
+from dtpipe.completion.frozen import FrozenConfig
 from dtpipe.errors import BadInput
 
 EVAL_CONVENTION = (
@@ -161,8 +163,7 @@ class PairSet:
                        tuple(self.objects[i] for i in idx), tuple(self.positions[i] for i in idx), sensors)  # fmt: skip
 
 
-@dataclass(frozen=True)
-class Augment:
+class Augment(FrozenConfig):
     """Paper 5.1's augmentation, in the model-input frame (Z up): mirror x and/or y, rotate about Z
     by a random multiple of 90 degrees (`right_angles`) plus up to +-`rotate_deg`, resample the
     points with replacement, add Gaussian noise.
@@ -172,12 +173,14 @@ class Augment:
     first). Measured, small preset, 300 steps: CD-l2 300 x 1e4 without rotation against 338 with
     rotations anywhere in +-180 degrees (identity 450)."""
 
-    mirror: float = 0.5  # probability, per axis
+    mirror: float = Field(0.5, description="Probability, per axis.")
     right_angles: bool = True
     rotate_deg: float = 10.0
     resample: bool = True
-    noise: float = 0.003  # sigma, in units of the longest side
-    scale: tuple[float, float] = (0.85, 1.15)  # per-axis stretch: the evaluation frame differs a little
+    noise: float = Field(0.003, description="Sigma, in units of the longest side.")
+    scale: tuple[float, float] = Field(
+        (0.85, 1.15), description="Per-axis stretch: the evaluation frame differs a little."
+    )
 
     def __call__(self, x: torch.Tensor, g: torch.Generator, y: torch.Tensor | None = None):
         """x (B, N, 3) normalised -> augmented x, renormalised to its bounding box; with y (B, P, 3)

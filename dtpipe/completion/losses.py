@@ -29,18 +29,18 @@ CD-L1 is ops.chamfer(..., "l1"): half the sum of the two mean unsquared nearest 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from pydantic import Field, model_validator
 
 from dtpipe.completion import ops
+from dtpipe.completion.frozen import FrozenConfig
 from dtpipe.completion.model import FMPNet
 
 
-@dataclass(frozen=True)
-class LossConfig:
-    """Weights (paper Table 2) and the patch split. JSON-able, saved with every checkpoint."""
+class LossConfig(FrozenConfig):
+    """Weights (paper Table 2) and the patch split, saved with every checkpoint."""
 
     recon: float = 1.0
     match: float = 1000.0
@@ -49,13 +49,18 @@ class LossConfig:
     visible: int = 20
     completion: int = 40
     latent_patches: int = 4
-    region_ratio: int = 2  # predicted points a region: region_ratio x group_size
-    per_branch: bool = True  # recon and match on input-started and seeded queries' points separately
-    sided: float = 0.0  # share of samples whose hidden patches are one side of the scan, not a random pick
+    region_ratio: int = Field(2, description="Predicted points a region: region_ratio x group_size.")
+    per_branch: bool = Field(
+        True, description="Recon and match on input-started and seeded queries' points separately."
+    )
+    sided: float = Field(
+        0.0, description="Share of samples whose hidden patches are one side of the scan, not a random pick."
+    )
     normal_k: int = 32
     normal_support: int = 16
 
-    def __post_init__(self) -> None:
+    @model_validator(mode="after")
+    def _check(self) -> LossConfig:
         if min(self.recon, self.match, self.latent, self.normal) < 0:
             raise ValueError(
                 f"loss weights must be >= 0, got {self.recon}, {self.match}, {self.latent}, {self.normal}"
@@ -65,6 +70,10 @@ class LossConfig:
         if self.visible < 1 or self.completion < 0 or self.latent_patches < 0:
             raise ValueError(f"need visible >= 1, completion >= 0, latent_patches >= 0; got "
                              f"{self.visible}, {self.completion}, {self.latent_patches}")  # fmt: skip
+        return self
+
+
+DEFAULT = LossConfig()  # the paper's
 
 
 def _regions(pred: torch.Tensor, centres: torch.Tensor, k: int) -> torch.Tensor:
@@ -105,7 +114,7 @@ def normal_consistency(pred: torch.Tensor, k: int = 32, support: int = 16) -> to
     return (1 - cos.mean(-1)).mean()
 
 
-def self_supervised(model: FMPNet, partial: torch.Tensor, config: LossConfig = LossConfig(),
+def self_supervised(model: FMPNet, partial: torch.Tensor, config: LossConfig = DEFAULT,
                     generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:  # fmt: skip
     """The total loss of one batch of partial scans (B, N, 3), and each weighted term."""
     c = config
@@ -156,7 +165,7 @@ def self_supervised(model: FMPNet, partial: torch.Tensor, config: LossConfig = L
 
 
 def supervised(model: FMPNet, partial: torch.Tensor, complete: torch.Tensor,
-               config: LossConfig = LossConfig()) -> tuple[torch.Tensor, dict[str, float]]:  # fmt: skip
+               config: LossConfig = DEFAULT) -> tuple[torch.Tensor, dict[str, float]]:  # fmt: skip
     """For comparison, with complete shapes (B, P, 3): CD-L1 of the prediction of the whole partial
     against them (weight `recon`), plus the normal term."""
     pred = model(partial)

@@ -44,43 +44,50 @@ loss. Sizes are in `FMPNetConfig`; `PRESETS` has `paper` and `small`.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
 
 import torch
 import torch.nn.functional as F
+from pydantic import Field, model_validator
 from torch import nn
 
 from dtpipe.completion import ops
+from dtpipe.completion.frozen import FrozenConfig
 
 
-@dataclass(frozen=True)
-class FMPNetConfig:
-    """Sizes and switches of an FMPNet. JSON-able (`asdict`), saved with every checkpoint."""
+class FMPNetConfig(FrozenConfig):
+    """Sizes and switches of an FMPNet, saved with every checkpoint (`to_dict`)."""
 
-    n_points: int = 2048  # input points (the encoder takes any number at least `groups`)
-    groups: int = 64  # G: patches (tokens) of a full input
-    group_size: int = 32  # M: points a patch
-    width: int = 384  # token channels; a level outputs 2 x width
-    embed: tuple[int, int, int] = (128, 256, 512)  # patch mini-PointNet: 3 -> a -> b, then 2b -> c -> width
-    levels: int = 6  # geometric attention layers = pyramid levels
-    level_ratios: tuple[float, ...] = (1.0, 1.0, 0.75, 0.5, 0.375, 0.25)  # tokens kept per level
-    knn: int = 16  # token neighbours of the geometric attention layer
+    n_points: int = Field(2048, description="Input points (the encoder takes any number at least `groups`).")
+    groups: int = Field(64, description="G: patches (tokens) of a full input.")
+    group_size: int = Field(32, description="M: points a patch.")
+    width: int = Field(384, description="Token channels; a level outputs 2 x width.")
+    embed: tuple[int, int, int] = Field(
+        (128, 256, 512), description="Patch mini-PointNet: 3 -> a -> b, then 2b -> c -> width."
+    )
+    levels: int = Field(6, description="Geometric attention layers = pyramid levels.")
+    level_ratios: tuple[float, ...] = Field(
+        (1.0, 1.0, 0.75, 0.5, 0.375, 0.25), description="Tokens kept per level."
+    )
+    knn: int = Field(16, description="Token neighbours of the geometric attention layer.")
     heads: int = 6
-    fpn: int = 256  # pyramid channels (Table 1), and the decoder's width
+    fpn: int = Field(256, description="Pyramid channels (Table 1), and the decoder's width.")
     decoder_depth: int = 8
     decoder_heads: int = 8
     mlp_ratio: float = 4.0
-    global_dim: int = 1024  # query generator's hidden width
-    input_queries: int = 64  # queries starting on FPS samples of the input
-    predicted_queries: int = 64  # queries starting on a fixed spread of seeds
+    global_dim: int = Field(1024, description="Query generator's hidden width.")
+    input_queries: int = Field(64, description="Queries starting on FPS samples of the input.")
+    predicted_queries: int = Field(64, description="Queries starting on a fixed spread of seeds.")
     points_per_query: int = 16
-    centre_range: float = 0.75  # predicted query centres lie within +-this (the input is normalised to +-0.5)
-    offset_range: float = 0.25  # a query's points lie within +-this of its centre
-    geometric_attention: bool = True  # ablation switches (paper Table 7)
-    pyramid: bool = True
-    cross_attention: bool = True
+    centre_range: float = Field(
+        0.75, description="Predicted query centres lie within +-this (the input is normalised to +-0.5)."
+    )
+    offset_range: float = Field(0.25, description="A query's points lie within +-this of its centre.")
+    geometric_attention: bool = Field(True, description="Ablation switch (paper Table 7).")
+    pyramid: bool = Field(True, description="Ablation switch (paper Table 7).")
+    cross_attention: bool = Field(True, description="Ablation switch (paper Table 7).")
 
-    def __post_init__(self) -> None:
+    @model_validator(mode="after")
+    def _check(self) -> FMPNetConfig:
         q = self.input_queries + self.predicted_queries
         problems = []
         if len(self.level_ratios) != self.levels:
@@ -103,27 +110,11 @@ class FMPNetConfig:
             )
         if problems:
             raise ValueError("FMPNetConfig: " + "; ".join(problems))
+        return self
 
     @property
     def output_points(self) -> int:
         return (self.input_queries + self.predicted_queries) * self.points_per_query
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["level_ratios"], d["embed"] = list(self.level_ratios), list(self.embed)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> FMPNetConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"FMPNetConfig: unknown keys {unknown}")
-        d = dict(d)
-        for key in ("level_ratios", "embed"):
-            if key in d:
-                d[key] = tuple(d[key])
-        return cls(**d)
 
 
 PRESETS: dict[str, FMPNetConfig] = {

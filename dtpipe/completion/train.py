@@ -23,13 +23,14 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
+from pydantic import Field, model_validator
 
 from dtpipe.completion import ABLATIONS, checkpoint
 from dtpipe.completion.data import Augment, PairSet, box_frame, normalise
+from dtpipe.completion.frozen import FrozenConfig
 from dtpipe.completion.losses import LossConfig, self_supervised, supervised
 from dtpipe.completion.model import PRESETS, FMPNet, FMPNetConfig, set_bn_momentum
 from dtpipe.errors import BadInput
@@ -37,15 +38,19 @@ from dtpipe.errors import BadInput
 MODES = ("self-supervised", "supervised")
 
 
-@dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(FrozenConfig):
+    """A training run: network preset (or `init`), schedules, fine-tuning, augmentation and losses.
+    Saved with every checkpoint; resuming needs the same one (`steps` and logging aside)."""
+
     preset: str = "small"
     mode: str = "self-supervised"
     steps: int = 10_000
     batch: int = 8
     lr: float = 1e-4
     weight_decay: float = 1e-4
-    lr_decay: float = 0.9  # factor every `lr_every` epochs (smoothly), floored at `lr_floor`
+    lr_decay: float = Field(
+        0.9, description="Factor every `lr_every` epochs (smoothly), floored at `lr_floor`."
+    )
     lr_every: float = 20.0
     lr_floor: float = 0.02
     bn_momentum: float = 0.9
@@ -55,14 +60,17 @@ class TrainConfig:
     seed: int = 0
     log_every: int = 10
     checkpoint_every: int = 250
-    init: str | None = None  # a model to start from (fine-tuning)
-    freeze: tuple[int, ...] = ()  # encoder levels kept fixed
-    level_lr: dict[str, float] = field(default_factory=dict)  # "1".."6" or "fpn" -> learning rate
-    without: tuple[str, ...] = ()  # ablations (ABLATIONS), for a new model
+    init: str | None = Field(None, description="A model to start from (fine-tuning).")
+    freeze: tuple[int, ...] = Field((), description="Encoder levels kept fixed.")
+    level_lr: dict[str, float] = Field(
+        default_factory=dict, description='"1".."6" or "fpn" -> learning rate.'
+    )
+    without: tuple[str, ...] = Field((), description="Ablations (ABLATIONS), for a new model.")
     augment: Augment = Augment()
     loss: LossConfig = LossConfig()
 
-    def __post_init__(self) -> None:
+    @model_validator(mode="after")
+    def _check(self) -> TrainConfig:
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.init is None and self.preset not in PRESETS:
@@ -81,21 +89,16 @@ class TrainConfig:
             raise ValueError(
                 "an ablated network is trained from scratch: without takes only normal-term with init"
             )
+        return self
 
     def network(self) -> FMPNetConfig:
         """The preset's network with this config's ablations applied."""
         off = set(self.without)
-        return replace(PRESETS[self.preset], geometric_attention="geometric-attention" not in off,
-                       pyramid="pyramid" not in off, cross_attention="cross-attention" not in off)  # fmt: skip
+        return PRESETS[self.preset].replace(geometric_attention="geometric-attention" not in off,
+                                            pyramid="pyramid" not in off, cross_attention="cross-attention" not in off)  # fmt: skip
 
     def losses(self) -> LossConfig:
-        return replace(self.loss, normal=0.0) if "normal-term" in self.without else self.loss
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["freeze"], d["without"] = list(self.freeze), list(self.without)
-        d["augment"]["scale"] = list(self.augment.scale)
-        return d
+        return self.loss.replace(normal=0.0) if "normal-term" in self.without else self.loss
 
 
 # Paper Table 4: encoder levels 1-3 frozen, 4-5 at 1e-5, level 6 and the pyramid at 1e-4.
@@ -312,8 +315,7 @@ def train(data: PairSet, out: str | Path, config: TrainConfig,
 
 def with_finetune_defaults(config: TrainConfig) -> TrainConfig:
     """`config` with the paper's Table 4 freezing and per-level learning rates where it sets none."""
-    return replace(
-        config,
+    return config.replace(
         freeze=config.freeze or FINETUNE["freeze"],
         level_lr=config.level_lr or dict(FINETUNE["level_lr"]),
     )
