@@ -91,7 +91,9 @@ import os
 import re
 import tempfile
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -108,6 +110,31 @@ NEIGHBOUR_GAP = (0.3, 2.5)  # m between a neighbour's footprint and the object's
 SENSOR_CLEARANCE = 0.5  # m from a station to any neighbour's footprint
 NEIGHBOUR_FACING = 0.5  # probability that a neighbour is placed on the station's side of the object
 _NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*")
+
+
+@dataclass(frozen=True)
+class ViewSpec:
+    """How each partial view is scanned (see the module docstring); `make_pairs` and `object_pairs`
+    take one as `spec`, or its fields as keywords.
+
+    noise : the scanner's noise model, default `Noise()`; `Noise.ideal()` for exact hits
+    distance : station's horizontal distance from the object's footprint, metres (min, max)
+    height : station height above the floor, metres (min, max)
+    oversample : target object hits per scan, as a multiple of n_points
+    min_visible, attempts : a view needs this many object points, trying at most this many stations
+    """
+
+    noise: Noise | None = None
+    distance: tuple[float, float] = (1.5, 5.0)
+    height: tuple[float, float] = (0.5, 2.0)
+    oversample: float = 3.0
+    min_visible: int = 64
+    attempts: int = 20
+
+
+def _spec_of(spec: ViewSpec | None, options: Mapping[str, Any]) -> ViewSpec:
+    """`spec` (default: all defaults) with the fields in `options` changed."""
+    return replace(spec or ViewSpec(), **options)
 
 
 # --- the object ---------------------------------------------------------------------------------
@@ -354,12 +381,7 @@ def _partial_view(
     n_points: int,
     ss: np.random.SeedSequence,
     neighbours: int = 2,
-    noise: Noise | None = None,
-    distance: tuple[float, float] = (1.5, 5.0),
-    height: tuple[float, float] = (0.5, 2.0),
-    oversample: float = 3.0,
-    min_visible: int = 64,
-    attempts: int = 20,
+    spec: ViewSpec = ViewSpec(),
     view: int = 0,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """One simulated scan of `target` (see the module docstring).
@@ -367,7 +389,7 @@ def _partial_view(
     Returns points (n_points, 3) float32 and the station position (3,) float64, both in the
     object's frame, and the raw number of object points before resampling.
     """
-    noise = Noise() if noise is None else noise
+    noise = Noise() if spec.noise is None else spec.noise
     rng_scene, rng_pose = (
         np.random.default_rng(np.random.SeedSequence(ss.entropy, spawn_key=(*ss.spawn_key, j)))
         for j in (0, 1)
@@ -381,17 +403,17 @@ def _partial_view(
     h_t = (target.hi - target.lo)[:2] / 2
     centre_w = transform(T_obj, target.centre[None])[0]
     best = 0
-    for _ in range(attempts):
+    for _ in range(spec.attempts):
         # The station comes from its own stream, before any neighbour: the same for any `neighbours`.
         a = float(rng_pose.uniform(0, 2 * np.pi))
-        gap, z = float(rng_pose.uniform(*distance)), float(rng_pose.uniform(*height))
+        gap, z = float(rng_pose.uniform(*spec.distance)), float(rng_pose.uniform(*spec.height))
         scan_seed = int(rng_pose.integers(2**62))
         u_obj = np.array([math.cos(a - yaw), math.sin(a - yaw)])
         s_obj = np.array([*(target.centre[:2] + _at_gap(u_obj, h_t, gap)), z])
         s_w = transform(T_obj, s_obj[None])[0]
         others = _neighbours(target, yaw, neighbours, rng_scene, s_w, centre_w)
         scene = Scene((obj, *others), (floor,), np.array([[-100.0, -100.0, 0.0], [100.0, 100.0, 5.0]]))
-        step = _step_deg(target, s_obj, oversample * n_points)
+        step = _step_deg(target, s_obj, spec.oversample * n_points)
         if step is None:
             continue
         res, band = step
@@ -401,7 +423,7 @@ def _partial_view(
         sc = scan(scene, station, tls=tls, noise=noise, seed=scan_seed)
         pts = sc.points[sc.object_index == 0]
         best = max(best, len(pts))
-        if len(pts) < min_visible:
+        if len(pts) < spec.min_visible:
             continue
         local = np.einsum("ij,jk->ik", pts + s_w - T_obj[:3, 3], T_obj[:3, :3])  # sensor axes = world axes
         m = len(local)
@@ -410,8 +432,8 @@ def _partial_view(
         else:
             idx = np.concatenate([np.arange(m), np.sort(rng_pose.choice(m, n_points - m, replace=True))])
         return local[idx].astype(np.float32), s_obj, m
-    raise ValueError(f"object {target.name!r}, view {view}: no station of {attempts} saw at least "
-                     f"{min_visible} of its points (best {best}); use fewer neighbours, a smaller "
+    raise ValueError(f"object {target.name!r}, view {view}: no station of {spec.attempts} saw at least "
+                     f"{spec.min_visible} of its points (best {best}); use fewer neighbours, a smaller "
                      "min_visible or check the mesh")  # fmt: skip
 
 
@@ -434,12 +456,8 @@ def make_pairs(
     neighbours: int = 2,
     progress: Callable[[int, int], object] | None = None,
     *,
-    noise: Noise | None = None,
-    distance: tuple[float, float] = (1.5, 5.0),
-    height: tuple[float, float] = (0.5, 2.0),
-    oversample: float = 3.0,
-    min_visible: int = 64,
-    attempts: int = 20,
+    spec: ViewSpec | None = None,
+    **options: Any,
 ) -> list[dict]:
     """Write a complete cloud and `views` partial scans per source object under `out`.
 
@@ -447,11 +465,8 @@ def make_pairs(
     views : partial scans per object; seed : int >= 0
     n_points : points per cloud; neighbours : at most this many occluding neighbours per view
     progress : called as progress(done, total) after each pair
-    noise : the scanner's noise model, default `Noise()`; `Noise.ideal()` for exact hits
-    distance : station's horizontal distance from the object's footprint, metres (min, max)
-    height : station height above the floor, metres (min, max)
-    oversample : target object hits per scan, as a multiple of n_points
-    min_visible, attempts : a view needs this many object points, trying at most this many stations
+    spec : how each view is scanned (`ViewSpec`, default its defaults); `options` are `ViewSpec`
+        fields that change it, e.g. ``make_pairs(out, sources, 8, 0, noise=Noise.ideal())``
 
     Returns one index entry per pair, in (object, view) order: ``{"partial": "<obj>/view_<k>.npy",
     "complete": "<obj>/complete.npy", "class": part.kind, "object": name, "view": k, "sensor":
@@ -459,6 +474,7 @@ def make_pairs(
     Objects are independent: `object_pairs(out, i, *sources[i], ...)` writes the same files for
     object i alone, for an executor that spreads objects over processes.
     """
+    spec = _spec_of(spec, options)
     names = [n for n, _ in sources]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
@@ -474,9 +490,7 @@ def make_pairs(
             progress(done, total)
 
     for i, (name, part) in enumerate(sources):
-        entries += object_pairs(out, i, name, part, views, seed, n_points, neighbours, tick, noise=noise,
-                                distance=distance, height=height, oversample=oversample,
-                                min_visible=min_visible, attempts=attempts)  # fmt: skip
+        entries += object_pairs(out, i, name, part, views, seed, n_points, neighbours, tick, spec=spec)
     return entries
 
 
@@ -491,30 +505,14 @@ def object_pairs(
     neighbours: int = 2,
     on_pair: Callable[[], object] | None = None,
     *,
-    noise: Noise | None = None,
-    distance: tuple[float, float] = (1.5, 5.0),
-    height: tuple[float, float] = (0.5, 2.0),
-    oversample: float = 3.0,
-    min_visible: int = 64,
-    attempts: int = 20,
+    spec: ViewSpec | None = None,
+    **options: Any,
 ) -> list[dict]:
     """The pairs of one object, ``sources[index]`` of a `make_pairs` call with the same arguments:
     writes ``out/<name>/...`` and returns its index entries. `on_pair()` is called after each pair."""
     out = Path(out)
-    if views < 1 or n_points < 1 or neighbours < 0 or min_visible < 1 or attempts < 1 or oversample <= 0:
-        raise ValueError(f"need views >= 1, n_points >= 1, neighbours >= 0, min_visible >= 1, attempts >= 1, "
-                         f"oversample > 0; got {views}, {n_points}, {neighbours}, {min_visible}, {attempts}, "
-                         f"{oversample}")  # fmt: skip
-    if (
-        not isinstance(seed, int | np.integer)
-        or seed < 0
-        or not isinstance(index, int | np.integer)
-        or index < 0
-    ):
-        raise ValueError(f"seed and index must be ints >= 0, got {seed!r}, {index!r}")
-    for lo_hi, what in ((distance, "distance"), (height, "height")):
-        if not 0 <= lo_hi[0] <= lo_hi[1]:
-            raise ValueError(f"{what} must be (min, max) with 0 <= min <= max, got {lo_hi}")
+    spec = _spec_of(spec, options)
+    _check_sizes(views, n_points, neighbours, seed, index, spec)
     _check_name(name)
     target = _Target(name, part)
     folder = out / name
@@ -527,8 +525,7 @@ def object_pairs(
     entries = []
     for k in range(views):
         ss = np.random.SeedSequence(seed, spawn_key=(index, 1 + k))
-        pts, sensor, m = _partial_view(target, n_points, ss, neighbours, noise, distance, height,
-                                       oversample, min_visible, attempts, k)  # fmt: skip
+        pts, sensor, m = _partial_view(target, n_points, ss, neighbours, spec, k)
         rel = f"{name}/view_{k:0{width}d}.npy"
         _save(out / rel, pts)
         entries.append({
@@ -538,6 +535,25 @@ def object_pairs(
         if on_pair is not None:
             on_pair()
     return entries
+
+
+def _check_sizes(views: int, n_points: int, neighbours: int, seed: int, index: int, spec: ViewSpec) -> None:
+    """`object_pairs`' counts, seed and ranges; ValueError naming what is wrong."""
+    min_visible, attempts, oversample = spec.min_visible, spec.attempts, spec.oversample
+    if views < 1 or n_points < 1 or neighbours < 0 or min_visible < 1 or attempts < 1 or oversample <= 0:
+        raise ValueError(f"need views >= 1, n_points >= 1, neighbours >= 0, min_visible >= 1, attempts >= 1, "
+                         f"oversample > 0; got {views}, {n_points}, {neighbours}, {min_visible}, {attempts}, "
+                         f"{oversample}")  # fmt: skip
+    if (
+        not isinstance(seed, int | np.integer)
+        or seed < 0
+        or not isinstance(index, int | np.integer)
+        or index < 0
+    ):
+        raise ValueError(f"seed and index must be ints >= 0, got {seed!r}, {index!r}")
+    for lo_hi, what in ((spec.distance, "distance"), (spec.height, "height")):
+        if not 0 <= lo_hi[0] <= lo_hi[1]:
+            raise ValueError(f"{what} must be (min, max) with 0 <= min <= max, got {lo_hi}")
 
 
 def _check_name(name: object) -> None:
