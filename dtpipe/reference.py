@@ -12,7 +12,7 @@ from typing import Any
 from dtpipe import registry
 from dtpipe.artifacts import type_name
 from dtpipe.config import PipelineFile, RecordOptions
-from dtpipe.stage import _param
+from dtpipe.stage import Param
 
 
 def default_text(v: Any) -> str:
@@ -61,11 +61,11 @@ def markdown() -> str:
         "",
         "## Top level",
         "",
-        *_params_table([_param(n, f) for n, f in PipelineFile.model_fields.items()]),
+        *_params_table([Param.from_field(n, f) for n, f in PipelineFile.model_fields.items()]),
         "",
         "### `record`",
         "",
-        *_params_table([_param(n, f) for n, f in RecordOptions.model_fields.items()]),
+        *_params_table([Param.from_field(n, f) for n, f in RecordOptions.model_fields.items()]),
         "",
         "## Stages",
         "",

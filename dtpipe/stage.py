@@ -133,6 +133,29 @@ class Param:
     doc: str
     required: bool
 
+    @classmethod
+    def from_field(cls, name: str, f: FieldInfo) -> Param:
+        """How a pydantic field `name` shows: its type, default, bounds and description."""
+        bounds = []
+        for m in f.metadata:
+            for attr, sym in _BOUNDS.items():
+                if isinstance(m, annotated_types.BaseMetadata) and getattr(m, attr, None) is not None:
+                    bounds.append(f"{sym} {getattr(m, attr)}")
+            if isinstance(m, annotated_types.MinLen):
+                bounds.append("non-empty" if m.min_length == 1 else f"at least {m.min_length} items")
+        extra = f.json_schema_extra if isinstance(f.json_schema_extra, dict) else {}
+        if "shown_default" in extra:  # a default computed where dtpipe is installed, e.g. a shipped file
+            default = extra["shown_default"]
+        elif f.default_factory is not None:
+            default = f.default_factory()  # type: ignore[call-arg]
+            if isinstance(default, BaseModel):
+                default = default.model_dump()
+        else:
+            default = None if f.default is PydanticUndefined else f.default
+        return cls(
+            name, _type_str(f.annotation), default, ", ".join(bounds), f.description or "", f.is_required()
+        )
+
 
 @dataclass(frozen=True)
 class Stage:
@@ -168,7 +191,7 @@ class Stage:
         return marker.files(path) if marker is not None else [path]
 
     def parameters(self) -> list[Param]:
-        return [_param(name, f) for name, f in self.config.model_fields.items()]
+        return [Param.from_field(name, f) for name, f in self.config.model_fields.items()]
 
     def signature(self) -> str:
         ins = ", ".join(f"{p.name}: {type_name(p.type)}{'?' if p.optional else ''}" for p in self.takes)
@@ -259,25 +282,3 @@ def _type_str(annotation: Any) -> str:
 
 
 _BOUNDS = {"gt": ">", "ge": ">=", "lt": "<", "le": "<="}
-
-
-def _param(name: str, f: FieldInfo) -> Param:
-    bounds = []
-    for m in f.metadata:
-        for attr, sym in _BOUNDS.items():
-            if isinstance(m, annotated_types.BaseMetadata) and getattr(m, attr, None) is not None:
-                bounds.append(f"{sym} {getattr(m, attr)}")
-        if isinstance(m, annotated_types.MinLen):
-            bounds.append("non-empty" if m.min_length == 1 else f"at least {m.min_length} items")
-    extra = f.json_schema_extra if isinstance(f.json_schema_extra, dict) else {}
-    if "shown_default" in extra:  # a default computed where dtpipe is installed, e.g. a shipped file
-        default = extra["shown_default"]
-    elif f.default_factory is not None:
-        default = f.default_factory()  # type: ignore[call-arg]
-        if isinstance(default, BaseModel):
-            default = default.model_dump()
-    else:
-        default = None if f.default is PydanticUndefined else f.default
-    return Param(
-        name, _type_str(f.annotation), default, ", ".join(bounds), f.description or "", f.is_required()
-    )
