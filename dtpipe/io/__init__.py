@@ -6,7 +6,9 @@ chunk of points at a time, through the format's streaming reader where `STREAMS`
 by laspy's chunk iterator, E57 by libE57's reader, binary PLY and PCD by plain reads), else by
 slicing the whole read. The format modules are imported only when a file of their type is read or
 written, and they import laspy / pye57 / lzf inside the functions that need them, so
-`import dtpipe.io` costs numpy only.
+`import dtpipe.io` costs numpy only. What the format modules share lives beside them: `RawScan`
+(`rawscan`), poses as quaternions (`poses`) and `require` for an optional dependency (`optional`);
+this module re-exports them.
 
 Every file that cannot be read raises `dtpipe.errors.BadInput` naming the file.
 """
@@ -17,12 +19,14 @@ import importlib
 import struct
 import warnings
 from collections.abc import Iterator
-from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from dtpipe.errors import BadInput, MissingDependency
+from dtpipe.errors import BadInput
+from dtpipe.io.optional import require
+from dtpipe.io.poses import pose_from_quaternion, pose_or_none, quaternion_from_pose
+from dtpipe.io.rawscan import RawScan, chunks
 
 __all__ = [
     "SUFFIXES",
@@ -40,32 +44,6 @@ __all__ = [
     "stream_scans",
     "write_scan",
 ]
-
-
-@dataclass(frozen=True, eq=False)
-class RawScan:
-    """One scan as stored in a file, before any cleaning. Coordinates in the file's units."""
-
-    points: np.ndarray  # (n, 3) float64, as in the file (NaN/Inf kept; organized clouds keep NaN pixels)
-    intensity: np.ndarray | None  # (n,) float32, as in the file (no rescaling)
-    colors: np.ndarray | None  # (n, 3) uint8
-    pose: np.ndarray | None  # (4, 4) float64 sensor -> file world frame; None if the file records none
-    name: str  # E57 scan name if set, else file stem (+ "_<i>" for several scans)
-    grid: tuple[int, int] | None  # (rows, cols) for organized clouds, row-major; else None
-    time: float | None = None  # a recording's frame: acquisition time, seconds (its header stamp)
-
-    def __post_init__(self) -> None:
-        n = len(self.points)
-        if self.points.shape != (n, 3):
-            raise ValueError(f"RawScan.points must be (n, 3), got {self.points.shape}")
-        if self.intensity is not None and self.intensity.shape != (n,):
-            raise ValueError(f"RawScan.intensity must be ({n},), got {self.intensity.shape}")
-        if self.colors is not None and self.colors.shape != (n, 3):
-            raise ValueError(f"RawScan.colors must be ({n}, 3), got {self.colors.shape}")
-        if self.pose is not None and self.pose.shape != (4, 4):
-            raise ValueError(f"RawScan.pose must be (4, 4), got {self.pose.shape}")
-        if self.grid is not None and self.grid[0] * self.grid[1] != n:
-            raise ValueError(f"RawScan.grid {self.grid} does not hold {n} points")
 
 
 # suffix -> (module in dtpipe.io, reader, writer). Readers take a Path and return a RawScan or,
@@ -165,19 +143,6 @@ def _guarded(path: Path, read):
         raise BadInput(str(path), f"cannot parse file: {type(err).__name__}: {err}") from err
 
 
-def _chunks(scan: RawScan, chunk: int) -> Iterator[RawScan]:
-    """A whole scan as RawScans of at most `chunk` points (the grid does not survive slicing)."""
-    n = len(scan.points)
-    if n <= chunk:
-        yield scan
-        return
-    for i in range(0, n, chunk):
-        part = slice(i, i + chunk)
-        yield replace(scan, points=scan.points[part], grid=None,
-                      intensity=None if scan.intensity is None else scan.intensity[part],
-                      colors=None if scan.colors is None else scan.colors[part])  # fmt: skip
-
-
 def stream_scans(
     path: str | Path, chunk: int = CHUNK_POINTS, topic: str | None = None
 ) -> Iterator[Iterator[RawScan]]:
@@ -208,7 +173,7 @@ def stream_scans(
                 yield _guarded_iter(path, scan)
             return
     for scan in read_scans(path):
-        yield _chunks(scan, chunk)
+        yield chunks(scan, chunk)
 
 
 def _guarded_iter(path: Path, chunks: Iterator[RawScan]) -> Iterator[RawScan]:
@@ -258,55 +223,6 @@ def write_scan(path: str | Path, scan: RawScan, **options) -> None:
     _lookup(path, 2)(path, scan, **options)
 
 
-def require(module: str, package: str):
-    """Import an optional dependency, or fail saying how to install it."""
-    try:
-        return importlib.import_module(module)
-    except ImportError as err:
-        raise MissingDependency(
-            f"reading/writing this file type needs '{module}': pip install {package}"
-        ) from err
-
-
-def pose_from_quaternion(q_wxyz, translation) -> np.ndarray:
-    """(4, 4) float64 rigid transform from a quaternion (w, x, y, z), normalised here, and (3,) t."""
-    w, x, y, z = np.asarray(q_wxyz, dtype=np.float64) / np.linalg.norm(q_wxyz)
-    pose = np.eye(4)
-    pose[:3, :3] = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    pose[:3, 3] = translation
-    return pose
-
-
-def quaternion_from_pose(pose: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """Unit quaternion (4,) (w, x, y, z) with w >= 0 and translation (3,) of a (4, 4) pose.
-
-    None gives the identity. Uses Shepperd's method, stable for every rotation.
-    """
-    if pose is None:
-        return np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3)
-    r = np.asarray(pose, dtype=np.float64)[:3, :3]
-    trace = np.trace(r)
-    if trace > 0:
-        s = 2.0 * np.sqrt(1.0 + trace)
-        q = [s / 4, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(r)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + r[i, i] - r[j, j] - r[k, k])
-        q = np.empty(4)
-        q[0] = (r[k, j] - r[j, k]) / s
-        q[1 + i] = s / 4
-        q[1 + j] = (r[j, i] + r[i, j]) / s
-        q[1 + k] = (r[k, i] + r[i, k]) / s
-    q = np.asarray(q, dtype=np.float64)
-    q /= np.linalg.norm(q)
-    return (q if q[0] >= 0 else -q), np.array(pose, dtype=np.float64)[:3, 3].copy()
-
-
 # The most a coordinate written as float32 may move (metres): float32 keeps it within 0.06 mm up to
 # 1 km from the origin; survey coordinates 98 km out would move up to 4 mm, so they go out as double.
 FLOAT32_TOLERANCE = 1e-4
@@ -320,8 +236,3 @@ def coordinate_dtype(points: np.ndarray, tolerance: float = FLOAT32_TOLERANCE) -
         return "<f4"
     lost = np.abs(finite.astype(np.float32).astype(np.float64) - finite).max()
     return "<f4" if lost <= tolerance else "<f8"
-
-
-def pose_or_none(pose: np.ndarray) -> np.ndarray | None:
-    """`pose`, or None when it is the identity (files write an identity pose to mean "none")."""
-    return None if np.allclose(pose, np.eye(4), rtol=0, atol=1e-12) else pose

@@ -35,7 +35,9 @@ from pathlib import Path
 import numpy as np
 
 from dtpipe.errors import BadInput
-from dtpipe.io import RawScan, _chunks, pose_from_quaternion, pose_or_none, require
+from dtpipe.io.optional import require
+from dtpipe.io.poses import pose_from_quaternion, pose_or_none
+from dtpipe.io.rawscan import RawScan, chunks
 
 POINTCLOUD2 = ("sensor_msgs/msg/PointCloud2", "sensor_msgs/PointCloud2")
 FOXGLOVE = "foxglove.PointCloud"
@@ -97,7 +99,7 @@ def stream_recording(path: Path, chunk: int, topic: str | None = None) -> Iterat
             scan = (_foxglove if msgtype == FOXGLOVE else _pointcloud2)(msg, f"{_stem(path)}_{k:06d}", where)
             if scan.time is None:
                 scan = replace(scan, time=stamp / 1e9)
-            yield _chunks(scan, chunk)
+            yield chunks(scan, chunk)
 
 
 def topics(path: Path) -> dict[str, tuple[str, int]]:
