@@ -45,12 +45,12 @@ from dtpipe.synth.scanner import (
     MIXED,
     OUTLIER,
     STRUCTURE,
+    Caster,
     Noise,
     Scan,
-    _Caster,
-    _outliers,
-    _returns,
     directions,
+    grid_returns,
+    outliers,
 )
 from dtpipe.synth.scene import Scene
 
@@ -228,7 +228,7 @@ def sweep(
         frames = int(np.floor(dur * hz + 1e-9))
     elif isinstance(frames, bool) or not isinstance(frames, int | np.integer) or frames < 0:
         raise ValueError(f"frames must be None or an integer >= 0, got {frames!r}")
-    caster = _Caster(scene)  # also rejects an empty scene
+    caster = Caster(scene)  # also rejects an empty scene
 
     el, az = lidar.grid()
     rows, cols = len(el), len(az)
@@ -253,14 +253,14 @@ def sweep(
             rng = _frame_seed(seed, int(k))
             sl = slice(f * n, (f + 1) * n)
             origins = np.repeat(P[f, None, :, :3, 3], rows, axis=0).reshape(n, 3)
-            ret = _returns((t[sl], gid[sl], nrm[sl]), d_world[f], (rows, cols), caster, noise, rng,
+            ret = grid_returns((t[sl], gid[sl], nrm[sl]), d_world[f], (rows, cols), caster, noise, rng,
                            lidar.min_range, lidar.max_range, origins=origins)  # fmt: skip
             keep = ret.keep
             points = flat_body[keep] * ret.r[keep, None]
             inten, label, when = ret.intensity[keep], ret.label[keep], times[f][col_of_ray[keep]]
 
             r_max = lidar.max_range if ret.r_max is None else ret.r_max
-            extra = _outliers(rng, len(points), noise, (el[0], el[-1]), lidar.min_range, r_max)
+            extra = outliers(rng, len(points), noise, (el[0], el[-1]), lidar.min_range, r_max)
             if extra is not None:
                 col = np.rint(extra[1] / (2 * np.pi) * cols).astype(np.int64) % cols
                 points = np.vstack([points, extra[0]])

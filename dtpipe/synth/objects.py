@@ -98,7 +98,7 @@ from typing import Any
 import numpy as np
 
 from dtpipe.synth.scanner import TLS, Noise, scan
-from dtpipe.synth.scene import FLOOR_THICKNESS, Scene, SceneObject, _overlaps
+from dtpipe.synth.scene import FLOOR_THICKNESS, Scene, SceneObject, overlaps
 from dtpipe.synth.shapes import KINDS, Part, box, pose, transform
 
 FORMAT = 1  # index.json "format"
@@ -325,7 +325,7 @@ def _neighbours(
             T = pose(psi, t=(c[0], c[1], 0.0))
             r = T[:2, :2]
             if (
-                any(_overlaps(c, r, h + pad, *q) for q in rects)
+                any(overlaps(c, r, h + pad, *q) for q in rects)
                 or _rect_gap(sensor[:2], c, r, h) < SENSOR_CLEARANCE
                 or _segment_hits_box(sensor, centre, T, lo, hi)
             ):

@@ -19,8 +19,8 @@ on a 2-core CPU a 5-object workshop scans in ~0.25-0.35 s end to end (2.3-3.6 M 
 cast itself is ~40 ms, the rest is numpy noise modelling). `test_scan_speed_and_outputs_are_finite`
 in tests/test_synth.py prints the figure for the machine it runs on.
 
-The ray cast (`_Caster`: world-frame rays against one RaycastingScene) and the noise model on a
-(rows, cols) ray grid (`_returns`, `_outliers`) are shared with the moving LiDAR in `lidar`.
+The ray cast (`Caster`: world-frame rays against one RaycastingScene) and the noise model on a
+(rows, cols) ray grid (`grid_returns`, `outliers`) are shared with the moving LiDAR in `lidar`.
 """
 
 from __future__ import annotations
@@ -132,7 +132,7 @@ def _edges(t: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarra
     return a[keep], b[keep]
 
 
-class _Caster:
+class Caster:
     """The scene's meshes in one world-frame RaycastingScene, with per-geometry labels and
     reflectivities; built once and cast many times."""
 
@@ -178,7 +178,7 @@ class _Caster:
 
 
 @dataclass(frozen=True, eq=False)
-class _Returns:
+class Returns:
     """What the rays of one scan grid return: `keep` (n,) bool rays giving a point, `r` (n,) its
     noisy range along the ray, `intensity` (n,), `label` (n,) int32, `r_max` the farthest valid
     hit (None when nothing was hit)."""
@@ -190,19 +190,19 @@ class _Returns:
     r_max: float | None
 
 
-def _returns(
+def grid_returns(
     hits: tuple[np.ndarray, np.ndarray, np.ndarray],
     d: np.ndarray,
     shape: tuple[int, int],
-    caster: _Caster,
+    caster: Caster,
     noise: Noise,
     rng: np.random.Generator,
     min_range: float,
     max_range: float,
     origins: np.ndarray | None = None,
-) -> _Returns:
+) -> Returns:
     """Steps 1-4 and 6 of the noise model for the rays of a (rows, cols) grid, row-major, azimuth
-    wrapping along cols. `hits` from `_Caster.cast`; `d` (n, 3) float64 unit directions and
+    wrapping along cols. `hits` from `Caster.cast`; `d` (n, 3) float64 unit directions and
     `origins` (n, 3) (None: one common origin) in the frame of the hits' normals."""
     t, gid, nrm = hits
     n = t.size
@@ -259,10 +259,10 @@ def _returns(
     # 4. range noise
     r = r_true + eps_range * (noise.range_sigma + noise.range_sigma_per_m * r_true)
     r_max = float(np.nanmax(t)) if np.any(valid) else None
-    return _Returns(valid & (r > 0), r, intensity, label, r_max)
+    return Returns(valid & (r > 0), r, intensity, label, r_max)
 
 
-def _outliers(
+def outliers(
     rng: np.random.Generator,
     n_returns: int,
     noise: Noise,
@@ -288,7 +288,7 @@ def scan(scene: Scene, pose: np.ndarray, tls: TLS = TLS(), noise: Noise = Noise(
     pose = np.asarray(pose, np.float64)
     if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
         raise ValueError(f"pose must be a finite (4, 4) sensor->world matrix, got shape {pose.shape}")
-    caster = _Caster(scene)
+    caster = Caster(scene)
     rng = np.random.default_rng(seed)
 
     el, az = tls.grid()
@@ -296,13 +296,13 @@ def scan(scene: Scene, pose: np.ndarray, tls: TLS = TLS(), noise: Noise = Noise(
     shape = d.shape[:2]
     d = d.reshape(-1, 3)
     d_world = np.einsum("ij,kj->ik", d, pose[:3, :3])  # not BLAS: its threads stall a busy 2-core CPU
-    ret = _returns(caster.cast(pose[:3, 3], d_world), d_world, shape, caster, noise, rng,
+    ret = grid_returns(caster.cast(pose[:3, 3], d_world), d_world, shape, caster, noise, rng,
                    tls.min_range, tls.max_range)  # fmt: skip
     keep = ret.keep
     points, inten, label = d[keep] * ret.r[keep, None], ret.intensity[keep], ret.label[keep]
 
     r_max = tls.max_range if ret.r_max is None else ret.r_max
-    out = _outliers(rng, len(points), noise, (el[0], el[-1]), tls.min_range, r_max)
+    out = outliers(rng, len(points), noise, (el[0], el[-1]), tls.min_range, r_max)
     if out is not None:
         points = np.vstack([points, out[0]])
         inten = np.concatenate([inten, out[2]])

@@ -54,7 +54,7 @@ class Scene:
     bounds: np.ndarray
 
 
-def _overlaps(c1, r1, h1, c2, r2, h2) -> bool:
+def overlaps(c1, r1, h1, c2, r2, h2) -> bool:
     """Separating-axis test for two oriented rectangles (centre, rotation, half extents)."""
     d = c2 - c1
     for axis in (*r1.T, *r2.T):
@@ -167,7 +167,7 @@ def make_workshop(
                 continue
             if i not in against:
                 c = rng.uniform(-room, room)
-            if not any(_overlaps(c, r, h, *p) for p in placed):
+            if not any(overlaps(c, r, h, *p) for p in placed):
                 placed.append((c, r, h))
                 poses[i] = pose(yaw, t=(c[0], c[1], 0.0))
                 break
