@@ -99,11 +99,25 @@ def _f_score(precision: dict, recall: dict) -> dict[str, float | None]:
     return out
 
 
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """(n, 3) points uniform by area on a triangle mesh (vertices (v, 3), faces (f, 3)), seeded."""
+    rng = np.random.default_rng(seed)
+    tri = np.asarray(vertices, np.float64)[np.asarray(faces)]
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if len(tri) == 0 or area.sum() <= 0:
+        return np.zeros((0, 3))
+    pick = rng.choice(len(tri), size=n, p=area / area.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1
+    u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
+    t = tri[pick]
+    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+
+
 def score(surfaces: Sequence, twin: Sequence[TwinMesh], truth_meshes: Sequence[tuple[np.ndarray, np.ndarray]],
           seed: int = 0) -> dict[str, Any]:  # fmt: skip
     """Coverage and accuracy of `twin` against the true `surfaces` (`visibility.Surface`) and
     meshes (vertices (v, 3), faces (f, 3)), all in the truth's world frame; see the module docstring."""
-    from dtpipe.evaluate import sample_surface
     from dtpipe.synth.visibility import distance, mesh_area, raycaster
 
     to_twin = raycaster([(m.vertices, m.faces) for m in twin])

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from dtpipe.coverage import TwinMesh, sample_surface, score
 from dtpipe.errors import BadInput
 
 EVAL_FORMAT = 1
@@ -58,21 +59,6 @@ def _translate(t) -> np.ndarray:
 
 def _apply(T: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.einsum("ij,kj->ik", np.asarray(v, np.float64), T[:3, :3]) + T[:3, 3]
-
-
-def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
-    """(n, 3) points uniform by area on a triangle mesh (vertices (v, 3), faces (f, 3)), seeded."""
-    rng = np.random.default_rng(seed)
-    tri = np.asarray(vertices, np.float64)[np.asarray(faces)]
-    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    if len(tri) == 0 or area.sum() <= 0:
-        return np.zeros((0, 3))
-    pick = rng.choice(len(tri), size=n, p=area / area.sum())
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1
-    u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
-    t = tri[pick]
-    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
 
 
 def distance_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -357,8 +343,6 @@ def evaluate(
 
 def _coverage(meshes: list, samples: list, true_meshes: list, to_run: np.ndarray) -> dict:
     """`coverage.score` of the run's meshes against the truth's surfaces split seen / hidden."""
-    from dtpipe.coverage import TwinMesh, score
-
     to_truth = np.linalg.inv(to_run)
     twin = [TwinMesh(m.name, m.meta.get("kind", "object"), m.meta.get("role"),
                      _apply(to_truth, _apply(m.pose, m.vertices)), np.asarray(m.faces))
