@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from dtpipe.errors import BadInput
+from dtpipe.stages._boxes import upright_box
 
 FORMAT = 1
 SAMPLE = 2048  # points a feature vector is computed from
@@ -56,8 +57,6 @@ def upright(points: np.ndarray) -> np.ndarray:
     """`points` (n, 3) in the frame of their upright box (`TRIM` of the points outside each side):
     (n, 3) with x along the footprint's long side, x and y from the rectangle's centre, z from the
     lowest point."""
-    from dtpipe.stages.segment import upright_box
-
     box = upright_box(points, TRIM)
     a = np.radians(box["yaw_deg"])
     c, s = np.cos(a), np.sin(a)
