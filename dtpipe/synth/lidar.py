@@ -27,12 +27,9 @@ no roll or pitch). `walk_path` makes a closed, smoothed loop along the outline o
 free floor, keeping a clearance from every object footprint and from the walls.
 
 Speed: the scene is built into one world-frame RaycastingScene per sweep and the rays of ~16
-frames go in one `cast_rays` call. A 32-ring, 0.35 degree (1029-column) frame is 32,928 rays; on
-this 2-core CPU the 192 frames of a `walk_path` loop (27 m at 1.4 m/s) through the 5-object
-`make_workshop(7)` sweep at 2.5-3.4 M rays/s end to end with the default `Noise` (75-105
-frames/s, ~10x the sensor's real time at 10 Hz; 3.4-4.3 M rays/s with `Noise.ideal()`); the
-cast is a quarter to a third of that time, the per-frame noise model the rest.
-`test_sweep_speed` in tests/test_lidar.py prints the figure for the machine it runs on.
+frames go in one `cast_rays` call. A 32-ring, 0.35 degree (1029-column) frame is 32,928 rays;
+docs/synthetic-data.md (Speed) gives the timings, and `test_sweep_speed` in tests/test_lidar.py
+prints the figure for the machine it runs on.
 """
 
 from __future__ import annotations

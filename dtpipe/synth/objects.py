@@ -68,19 +68,9 @@ Not modelled: walls, objects touching each other, beam divergence and spot size,
 
 Speed
 -----
-Measured on the project's 2-core VM, shared with other jobs (load 2-4), with open3d 0.20,
-procedural objects, n_points 2048 and neighbours 2:
-
-- 100 pairs in 8-10 s, and 1,000 pairs (125 objects x 8 views) in 90 s (measured with
-  ``OPENBLAS_NUM_THREADS=1``; the scanner now rotates its rays without BLAS, whose threads made
-  this 2.5x slower on a busy 2-core machine).
-
-The 16 CAD meshes in shared/data/meshes (4 views each) take 0.2-0.5 s per pair. The 15 cm
-Robotiq gripper takes 1.4 s per pair because it hits the `MAX_RAYS` cap.
-
 Nearly all the time is spent in `scan`: the cast plus the noise model over every ray of the
-360 degree sweep, of which the object gets about 2 %. The complete cloud takes 20-130 ms per
-object.
+360 degree sweep, of which the object gets about 2 %; an object a few degrees wide hits the
+`MAX_RAYS` cap and takes longest. docs/synthetic-data.md (Speed) gives the timings.
 """
 
 from __future__ import annotations

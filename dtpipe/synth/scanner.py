@@ -15,9 +15,8 @@ On top of the exact hits it models, in this order:
 6. intensity: reflectivity * cos(incidence) * exp(-range / 60 m), with 2 % noise, in 0..1.
 
 Speed: one `cast_rays` call per 2 M rays. The default 0.25 degree grid is 1440 x 561 = 808k rays;
-on a 2-core CPU a 5-object workshop scans in ~0.25-0.35 s end to end (2.3-3.6 M rays/s; the
-cast itself is ~40 ms, the rest is numpy noise modelling). `test_scan_speed_and_outputs_are_finite`
-in tests/test_synth.py prints the figure for the machine it runs on.
+docs/synthetic-data.md (Speed) gives the timings, and `test_scan_speed_and_outputs_are_finite` in
+tests/test_synth.py prints the figure for the machine it runs on.
 
 The ray cast (`Caster`: world-frame rays against one RaycastingScene) and the noise model on a
 (rows, cols) ray grid (`grid_returns`, `outliers`) are shared with the moving LiDAR in `lidar`.
