@@ -27,12 +27,9 @@ no roll or pitch). `walk_path` makes a closed, smoothed loop along the outline o
 free floor, keeping a clearance from every object footprint and from the walls.
 
 Speed: the scene is built into one world-frame RaycastingScene per sweep and the rays of ~16
-frames go in one `cast_rays` call. A 32-ring, 0.35 degree (1029-column) frame is 32,928 rays; on
-this 2-core CPU the 192 frames of a `walk_path` loop (27 m at 1.4 m/s) through the 5-object
-`make_workshop(7)` sweep at 2.5-3.4 M rays/s end to end with the default `Noise` (75-105
-frames/s, ~10x the sensor's real time at 10 Hz; 3.4-4.3 M rays/s with `Noise.ideal()`); the
-cast is a quarter to a third of that time, the per-frame noise model the rest.
-`test_sweep_speed` in tests/test_lidar.py prints the figure for the machine it runs on.
+frames go in one `cast_rays` call. A 32-ring, 0.35 degree (1029-column) frame is 32,928 rays;
+docs/synthetic-data.md (Speed) gives the timings, and `test_sweep_speed` in tests/test_lidar.py
+prints the figure for the machine it runs on.
 """
 
 from __future__ import annotations
@@ -45,12 +42,12 @@ from dtpipe.synth.scanner import (
     MIXED,
     OUTLIER,
     STRUCTURE,
+    Caster,
     Noise,
     Scan,
-    _Caster,
-    _outliers,
-    _returns,
     directions,
+    grid_returns,
+    outliers,
 )
 from dtpipe.synth.scene import Scene
 
@@ -228,7 +225,7 @@ def sweep(
         frames = int(np.floor(dur * hz + 1e-9))
     elif isinstance(frames, bool) or not isinstance(frames, int | np.integer) or frames < 0:
         raise ValueError(f"frames must be None or an integer >= 0, got {frames!r}")
-    caster = _Caster(scene)  # also rejects an empty scene
+    caster = Caster(scene)  # also rejects an empty scene
 
     el, az = lidar.grid()
     rows, cols = len(el), len(az)
@@ -253,14 +250,14 @@ def sweep(
             rng = _frame_seed(seed, int(k))
             sl = slice(f * n, (f + 1) * n)
             origins = np.repeat(P[f, None, :, :3, 3], rows, axis=0).reshape(n, 3)
-            ret = _returns((t[sl], gid[sl], nrm[sl]), d_world[f], (rows, cols), caster, noise, rng,
+            ret = grid_returns((t[sl], gid[sl], nrm[sl]), d_world[f], (rows, cols), caster, noise, rng,
                            lidar.min_range, lidar.max_range, origins=origins)  # fmt: skip
             keep = ret.keep
             points = flat_body[keep] * ret.r[keep, None]
             inten, label, when = ret.intensity[keep], ret.label[keep], times[f][col_of_ray[keep]]
 
             r_max = lidar.max_range if ret.r_max is None else ret.r_max
-            extra = _outliers(rng, len(points), noise, (el[0], el[-1]), lidar.min_range, r_max)
+            extra = outliers(rng, len(points), noise, (el[0], el[-1]), lidar.min_range, r_max)
             if extra is not None:
                 col = np.rint(extra[1] / (2 * np.pi) * cols).astype(np.int64) % cols
                 points = np.vstack([points, extra[0]])
