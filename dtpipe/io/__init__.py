@@ -26,7 +26,7 @@ import numpy as np
 from dtpipe.errors import BadInput
 from dtpipe.io.optional import require
 from dtpipe.io.poses import pose_from_quaternion, pose_or_none, quaternion_from_pose
-from dtpipe.io.rawscan import RawScan, chunks
+from dtpipe.io.rawscan import RawScan, chunks, coordinate_dtype
 
 __all__ = [
     "SUFFIXES",
@@ -221,18 +221,3 @@ def write_scan(path: str | Path, scan: RawScan, **options) -> None:
     """
     path = Path(path)
     _lookup(path, 2)(path, scan, **options)
-
-
-# The most a coordinate written as float32 may move (metres): float32 keeps it within 0.06 mm up to
-# 1 km from the origin; survey coordinates 98 km out would move up to 4 mm, so they go out as double.
-FLOAT32_TOLERANCE = 1e-4
-
-
-def coordinate_dtype(points: np.ndarray, tolerance: float = FLOAT32_TOLERANCE) -> str:
-    """'<f4' when every finite coordinate of `points` survives float32 within `tolerance` (m), else '<f8'."""
-    finite = np.asarray(points, dtype=np.float64)
-    finite = finite[np.isfinite(finite)]
-    if not finite.size:
-        return "<f4"
-    lost = np.abs(finite.astype(np.float32).astype(np.float64) - finite).max()
-    return "<f4" if lost <= tolerance else "<f8"

@@ -16,7 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from dtpipe.errors import BadInput
-from dtpipe.io import RawScan, pose_from_quaternion, pose_or_none, quaternion_from_pose, require
+from dtpipe.io.optional import require
+from dtpipe.io.poses import pose_from_quaternion, pose_or_none, quaternion_from_pose
+from dtpipe.io.rawscan import RawScan
 
 _CARTESIAN = ("cartesianX", "cartesianY", "cartesianZ")
 _SPHERICAL = ("sphericalRange", "sphericalAzimuth", "sphericalElevation")

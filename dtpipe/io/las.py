@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from dtpipe.errors import BadInput
-from dtpipe.io import RawScan, require
+from dtpipe.io.optional import require
+from dtpipe.io.rawscan import RawScan
 
 
 def read_las(path: Path) -> RawScan:

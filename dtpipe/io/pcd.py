@@ -15,7 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from dtpipe.errors import BadInput
-from dtpipe.io import RawScan, coordinate_dtype, lzf, pose_from_quaternion, pose_or_none, quaternion_from_pose
+from dtpipe.io import lzf
+from dtpipe.io.poses import pose_from_quaternion, pose_or_none, quaternion_from_pose
+from dtpipe.io.rawscan import RawScan, coordinate_dtype
 
 _DATA_MODES = ("ascii", "binary", "binary_compressed")
 # (TYPE, SIZE) -> numpy dtype; PCD data is little-endian.

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from dtpipe.errors import BadInput
-from dtpipe.io import FLOAT32_TOLERANCE, RawScan, coordinate_dtype
+from dtpipe.io.rawscan import FLOAT32_TOLERANCE, RawScan, coordinate_dtype
 
 _TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",

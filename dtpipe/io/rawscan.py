@@ -1,4 +1,5 @@
-"""`RawScan`: one scan as a file holds it, before any cleaning, and `chunks` to cut it into pieces."""
+"""`RawScan`: one scan as a file holds it, before any cleaning; `chunks` to cut it into pieces, and
+`coordinate_dtype` to write its coordinates no coarser than they were measured."""
 
 from __future__ import annotations
 
@@ -45,3 +46,18 @@ def chunks(scan: RawScan, chunk: int) -> Iterator[RawScan]:
         yield replace(scan, points=scan.points[part], grid=None,
                       intensity=None if scan.intensity is None else scan.intensity[part],
                       colors=None if scan.colors is None else scan.colors[part])  # fmt: skip
+
+
+# The most a coordinate written as float32 may move (metres): float32 keeps it within 0.06 mm up to
+# 1 km from the origin; survey coordinates 98 km out would move up to 4 mm, so they go out as double.
+FLOAT32_TOLERANCE = 1e-4
+
+
+def coordinate_dtype(points: np.ndarray, tolerance: float = FLOAT32_TOLERANCE) -> str:
+    """'<f4' when every finite coordinate of `points` survives float32 within `tolerance` (m), else '<f8'."""
+    finite = np.asarray(points, dtype=np.float64)
+    finite = finite[np.isfinite(finite)]
+    if not finite.size:
+        return "<f4"
+    lost = np.abs(finite.astype(np.float32).astype(np.float64) - finite).max()
+    return "<f4" if lost <= tolerance else "<f8"

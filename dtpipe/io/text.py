@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from dtpipe.errors import BadInput
-from dtpipe.io import RawScan
+from dtpipe.io.rawscan import RawScan
 
 # column count -> names, when no header names the columns
 _POSITIONAL = {
