@@ -23,9 +23,8 @@ from dtpipe.stages.registration.shared import Registration, Settings
 log = logging.getLogger(__name__)
 
 CANDIDATE_ICP_ITERATIONS = 10  # coarse ICP of each candidate before it is scored
-CANDIDATE_SAMPLE = (
-    5_000  # coarse points of the moving scan in a candidate's ICP and score (it only ranks them)
-)
+# Coarse points of the moving scan in a candidate's ICP and score (it only ranks them).
+CANDIDATE_SAMPLE = 5_000
 CONFLICT_WEIGHT = 5.0  # candidate score = fitness - CONFLICT_WEIGHT * conflict
 CONFLICT_RATIO = 3.0  # a pair is unused above CONFLICT_RATIO x the site's lowest conflict ...
 CONFLICT_FLOOR = 0.04  # ... unless that is below CONFLICT_FLOOR
