@@ -178,7 +178,9 @@ def _extent(k: int, planes: list, structure: list, inliers: np.ndarray, grid: np
     else:  # no scanner positions: every enclosed hole is filled
         beyond, sensors = np.zeros((0, 3)), np.zeros((0, 3))
     others = [q for j, q in enumerate(planes) if j != k]
-    touching = grid[np.any([near for j, (_, near, _) in enumerate(structure) if j != k], axis=0)] if others else None
+    touching = (
+        grid[np.any([near for j, (_, near, _) in enumerate(structure) if j != k], axis=0)] if others else None
+    )
     ext = _planes.extent(inliers, plane, others, beyond, sensors, config.structure_cell, touching)
     log.info("%s: observed %.1f m2, filled to %.1f m2 (%d opening(s) seen through kept)", structure[k][0],
              ext["observed_m2"], ext["filled_m2"], ext["openings"])  # fmt: skip
@@ -204,7 +206,11 @@ PER_POINT = 130  # bytes a point costs while segment runs (measured: 124 on 3M p
 def memory(inputs: tuple[PointCloud], config: Config) -> tuple[int, str, str]:
     """Bytes at the peak: the per-point voxel and owner indices and the segments' copies."""
     n = len(inputs[0])
-    return n * PER_POINT, f"{n:,} points", "thin the cloud first (ingest.voxel, downsample.ratio) or raise the budget"
+    return (
+        n * PER_POINT,
+        f"{n:,} points",
+        "thin the cloud first (ingest.voxel, downsample.ratio) or raise the budget",
+    )
 
 
 def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
@@ -219,7 +225,40 @@ def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
     first, inverse = voxel_index(pts, config.voxel)
     grid = pts[first]  # one real point per voxel: the working cloud
     weight = np.bincount(inverse, minlength=len(first))  # points per voxel
-    remaining = np.ones(len(first), bool)
+    structure, remaining = _structure(grid, weight, config)
+    progress.report(0.5, "clustering")
+    big, dropped = _voxel_clusters(grid, weight, remaining, config)
+    kept, small = _objects(pts, _point_clusters(big, first, inverse), config)
+    dropped += small
+    # the scene's intensity range, so that every object's mesh shows intensity on one grey scale
+    shared = {} if cloud.intensity is None or not len(cloud) else {
+        "intensity_range": [round(float(x), 6) for x in np.percentile(cloud.intensity, [1, 99])]}  # fmt: skip
+    items = _object_items(cloud, pts, kept, shared, config)
+    in_structure = 0
+    planes = _room_planes(structure, grid, pts, inverse)
+    for k, (name, near, _) in enumerate(structure):
+        members = np.flatnonzero(near[inverse])
+        in_structure += len(members)
+        if config.keep_structure:
+            role = name.split("_")[0]
+            meta = {"kind": "structure", "role": role, "class": role, "plane": planes[k].tolist(), **shared}
+            if config.fill_structure:
+                meta["extent"] = _extent(k, planes, structure, pts[members], grid, first, cloud, config)
+            items.append(cloud.select(members).replace(name=name, meta=meta))
+    noise = len(pts) - in_structure - sum(len(c) for c in kept) - sum(d["points"] for d in dropped)
+    dropped.sort(key=lambda d: -d["points"])
+    _log_summary(cloud.name, structure, kept, dropped, noise, config)
+    meta = {"dropped": dropped[:MAX_LISTED], "dropped_clusters": len(dropped), "noise_points": int(noise)}
+    return Collection.of(items, PointCloud, meta)
+
+
+def _structure(grid: np.ndarray, weight: np.ndarray, config: Config) -> tuple[list, np.ndarray]:
+    """The floor, ceiling and walls, biggest plane first, while the biggest plane left is structure.
+
+    grid : (v, 3) one point per voxel; weight : (v,) points per voxel
+    Returns [(name, (v,) bool inliers, (4,) plane)], and (v,) bool the voxels left for equipment.
+    """
+    remaining = np.ones(len(grid), bool)
     structure: list[tuple[str, np.ndarray, np.ndarray]] = []
     counts = {"floor": 0, "ceiling": 0, "wall": 0}
     for _ in range(config.max_planes):
@@ -243,7 +282,14 @@ def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
         structure.append((name, near, plane))
         remaining &= ~near
         progress.report(0.5 * len(structure) / max(config.max_planes, 1), f"plane {name}")
-    progress.report(0.5, "clustering")
+    return structure, remaining
+
+
+def _voxel_clusters(
+    grid: np.ndarray, weight: np.ndarray, remaining: np.ndarray, config: Config
+) -> tuple[list[np.ndarray], list[dict]]:
+    """DBSCAN clusters of the voxels left, near ones joined (`merge_gap`); those too small to be an
+    object even joined with others take no part in joining and are listed as dropped."""
     idx = np.flatnonzero(remaining)
     labels = (
         np.asarray(_o3d.cloud(grid[idx]).cluster_dbscan(config.cluster_eps, config.cluster_min_points))
@@ -251,14 +297,25 @@ def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
         else np.zeros(0, int)
     )
     voxel_clusters = [idx[labels == k] for k in range(labels.max() + 1)] if len(labels) else []
-    # Clusters too small to be an object even joined with others take no part in joining.
-    least = config.min_object_points / 10  # what a cluster needs however far it spans (min_object_size)
-    floor_points = least if config.min_object_size else config.min_object_points / 4
+    floor_points = _least(config) if config.min_object_size else config.min_object_points / 4
     big = [c for c in voxel_clusters if weight[c].sum() >= floor_points]
-    dropped = [_dropped(grid[c], int(weight[c].sum()), config) for c in voxel_clusters if weight[c].sum() < floor_points]
+    dropped = [
+        _dropped(grid[c], int(weight[c].sum()), config)
+        for c in voxel_clusters
+        if weight[c].sum() < floor_points
+    ]
     if config.merge_gap is not None and len(big) > 1:
         big = _join_near(big, grid, config.merge_gap)
-    # Back from voxels to every point: a point belongs where its voxel does.
+    return big, dropped
+
+
+def _least(config: Config) -> float:
+    """The points a cluster needs however far it spans (with `min_object_size`)."""
+    return config.min_object_points / 10
+
+
+def _point_clusters(big: list[np.ndarray], first: np.ndarray, inverse: np.ndarray) -> list[np.ndarray]:
+    """Back from voxels to every point: a point belongs where its voxel does."""
     owner = np.full(len(first), -1)
     for k, members in enumerate(big):
         owner[members] = k
@@ -266,23 +323,30 @@ def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
     # A stable sort of small integers is a radix sort in numpy: linear in the number of points.
     order = np.argsort(point_owner.astype(np.int16 if len(big) < 2**15 - 1 else np.int64), kind="stable")
     edges = np.searchsorted(point_owner[order], np.arange(len(big) + 1))
-    clusters = [order[edges[k] : edges[k + 1]] for k in range(len(big))]
+    return [order[edges[k] : edges[k + 1]] for k in range(len(big))]
+
+
+def _objects(
+    pts: np.ndarray, clusters: list[np.ndarray], config: Config
+) -> tuple[list[np.ndarray], list[dict]]:
+    """The clusters big enough to be objects, largest first, and the others as dropped."""
 
     def keeps(c: np.ndarray) -> bool:
         if len(c) >= config.min_object_points:
             return True
-        return bool(config.min_object_size and len(c) >= least
+        return bool(config.min_object_size and len(c) >= _least(config)
                     and np.ptp(pts[c], axis=0).max() >= config.min_object_size)  # fmt: skip
 
     kept = sorted((c for c in clusters if keeps(c)), key=lambda c: (-len(c), c[0]))
-    dropped += [_dropped(pts[c], len(c), config) for c in clusters if not keeps(c)]
+    return kept, [_dropped(pts[c], len(c), config) for c in clusters if not keeps(c)]
+
+
+def _object_items(
+    cloud: PointCloud, pts: np.ndarray, kept: list[np.ndarray], shared: dict, config: Config
+) -> list[PointCloud]:
+    """One cloud per object, object_01 the largest, with its upright box and, with a classifier, its class."""
+    model = Classifier.load(config.classifier) if config.classifier is not None and kept else None
     items = []
-    # the scene's intensity range, so that every object's mesh shows intensity on one grey scale
-    shared = {} if cloud.intensity is None or not len(cloud) else {
-        "intensity_range": [round(float(x), 6) for x in np.percentile(cloud.intensity, [1, 99])]}  # fmt: skip
-    model = None
-    if config.classifier is not None and kept:
-        model = Classifier.load(config.classifier)
     for i, members in enumerate(kept, 1):
         box = upright_box(pts[members], config.box_trim)
         meta = {"kind": "object", "bbox": box, **shared}
@@ -290,33 +354,21 @@ def run(inputs: tuple[PointCloud], config: Config) -> Collection[PointCloud]:
             label, score, _ = model.predict(pts[members])
             meta |= {"class": label, "class_score": round(score, 3)}
         items.append(cloud.select(members).replace(name=f"object_{i:02d}", meta=meta))
-    in_structure = 0
-    planes = _room_planes(structure, grid, pts, inverse)
-    for k, (name, near, _) in enumerate(structure):
-        members = np.flatnonzero(near[inverse])
-        in_structure += len(members)
-        if config.keep_structure:
-            role = name.split("_")[0]
-            meta = {"kind": "structure", "role": role, "class": role, "plane": planes[k].tolist(), **shared}
-            if config.fill_structure:
-                meta["extent"] = _extent(k, planes, structure, pts[members], grid, first, cloud, config)
-            items.append(cloud.select(members).replace(name=name, meta=meta))
-    noise = len(pts) - in_structure - sum(len(c) for c in kept) - sum(d["points"] for d in dropped)
-    dropped.sort(key=lambda d: -d["points"])
+    return items
+
+
+def _log_summary(
+    name: str, structure: list, kept: list, dropped: list[dict], noise: int, config: Config
+) -> None:
     log.info(
         "%s: %d structure plane(s) (%s), %d object(s); %d cluster(s) dropped (%d points), %d points of noise",
-        cloud.name, len(structure), ", ".join(n for n, _, _ in structure) or "none", len(kept), len(dropped),
+        name, len(structure), ", ".join(n for n, _, _ in structure) or "none", len(kept), len(dropped),
         sum(d["points"] for d in dropped), noise,
     )  # fmt: skip
     for d in dropped[:MAX_LISTED]:
         if d["points"] >= 2 * config.cluster_min_points:
-            log.info("%s: dropped a cluster of %d points, %.2f m across, at %s: %s", cloud.name, d["points"],
+            log.info("%s: dropped a cluster of %d points, %.2f m across, at %s: %s", name, d["points"],
                      d["size_m"], ", ".join(f"{v:.2f}" for v in d["centre"]), d["reason"])  # fmt: skip
     if not kept:
-        log.warning(
-            "%s: no equipment found; check cluster_eps (%.3f m) against the point spacing",
-            cloud.name,
-            config.cluster_eps,
-        )
-    meta = {"dropped": dropped[:MAX_LISTED], "dropped_clusters": len(dropped), "noise_points": int(noise)}
-    return Collection.of(items, PointCloud, meta)
+        log.warning("%s: no equipment found; check cluster_eps (%.3f m) against the point spacing", name,
+                    config.cluster_eps)  # fmt: skip
