@@ -169,38 +169,14 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
     if cloud.meta.get("kind") == "structure" and "extent" in cloud.meta and config.flat_structure:
         return _flat(cloud)
     pts = cloud.points.astype(np.float64)
-    spread = float(np.ptp(pts, axis=0).max()) if len(pts) else 0.0
-    if len(pts) < 4:
-        raise BadInput(cloud.name, f"{len(cloud)} points, too few to mesh", expected=">= 4",
-                       fix="check the upstream filters")  # fmt: skip
-    if not spread > 1e-6:  # open3d's Poisson divides by the bounding box and dies on a point-sized one
-        raise BadInput(
-            cloud.name,
-            f"all {len(cloud):,} points lie within {spread:.1e} m of each other, nothing to mesh",
-            fix="check the upstream filters and the scan",
-        )
+    _check_meshable(cloud, pts)
     if len(cloud) < config.min_points:
         log.warning("%s: %d points, fewer than min_points %d: meshed as its convex hull",
                     cloud.name, len(cloud), config.min_points)  # fmt: skip
         v, f = _hull(pts)
-        return Mesh(vertices=v, faces=f, vertex_normals=meshes.vertex_normals(v, f), vertex_colors=_looks(cloud, v),
-                    pose=cloud.pose, origin=cloud.origin, name=cloud.name, meta=cloud.meta)  # fmt: skip
+        return _mesh_of(cloud, v, f)
     pc = _o3d.cloud(pts, cloud.normals)
-    if cloud.normals is None:
-        pc.estimate_normals(
-            o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius, max_nn=config.normal_neighbors)
-        )
-    progress.report(0.1, "normals")
-    normals = np.asarray(pc.normals)
-    index = cloud.point_sensors()
-    if cloud.normals is not None:
-        how = "as the cloud carries them"
-    elif index is not None:
-        pc.normals = o3d.utility.Vector3dVector(orient_to_sensors(pts, normals, cloud.sensors, index))
-        how = "towards the scanners"
-    else:
-        pc.orient_normals_consistent_tangent_plane(config.orient_neighbors)
-        how = "by tangent-plane consistency (no scanner positions known)"
+    how = _orient(o3d, pc, cloud, pts, config)
     progress.report(0.2, f"Poisson depth {config.depth}")
     with _o3d.native_stderr() as said:
         mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
@@ -209,23 +185,10 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
     if said[0].strip():
         log.debug("%s: PoissonRecon said: %s", cloud.name, " ".join(said[0].split())[:500])
     progress.report(0.85, "trimming")
-    density = np.asarray(density)
     n_raw = len(mesh.triangles)
-    drop = (
-        density < np.quantile(density, config.density_trim)
-        if config.density_trim > 0
-        else np.zeros(len(density), bool)
-    )
     spacing = float(np.median(np.asarray(pc.compute_nearest_neighbor_distance())))
     cell = 1.1 * float(np.ptp(pts, axis=0).max()) / 2**config.depth  # Poisson's cube: scale 1.1
-    if config.max_distance is not None:
-        limit = config.max_distance
-    else:  # what sampling and the octree allow: 3 point spacings, but never under 1.5 Poisson cells
-        limit = max(3.0 * spacing, 1.5 * cell)
-    verts = o3d.geometry.PointCloud(mesh.vertices)
-    far = np.asarray(verts.compute_point_cloud_distance(pc)) > limit
-    mesh.remove_vertices_by_mask(drop | far)
-    mesh.remove_unreferenced_vertices()
+    limit = _trim(o3d, mesh, np.asarray(density), pc, spacing, cell, config)
     pivoted = 0
     if config.gap_fill is not None and spacing > 0:
         progress.report(0.9, "ball pivoting what Poisson left out")
@@ -247,6 +210,61 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
         limit,
         pivoted,
     )
+    return _mesh_of(cloud, v, f)
+
+
+def _check_meshable(cloud: PointCloud, pts: np.ndarray) -> None:
+    """Refuse a cloud Poisson cannot mesh: under 4 points, or all of them in one spot."""
+    spread = float(np.ptp(pts, axis=0).max()) if len(pts) else 0.0
+    if len(pts) < 4:
+        raise BadInput(cloud.name, f"{len(cloud)} points, too few to mesh", expected=">= 4",
+                       fix="check the upstream filters")  # fmt: skip
+    if not spread > 1e-6:  # open3d's Poisson divides by the bounding box and dies on a point-sized one
+        raise BadInput(
+            cloud.name,
+            f"all {len(cloud):,} points lie within {spread:.1e} m of each other, nothing to mesh",
+            fix="check the upstream filters and the scan",
+        )
+
+
+def _orient(o3d, pc, cloud: PointCloud, pts: np.ndarray, config: Config) -> str:
+    """Give `pc` (the open3d cloud of `pts`) oriented normals: the cloud's own, else estimated and
+    turned towards the scanners, else by tangent-plane consistency; says which."""
+    if cloud.normals is None:
+        pc.estimate_normals(
+            o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius, max_nn=config.normal_neighbors)
+        )
+    progress.report(0.1, "normals")
+    normals = np.asarray(pc.normals)
+    index = cloud.point_sensors()
+    if cloud.normals is not None:
+        return "as the cloud carries them"
+    if index is not None:
+        pc.normals = o3d.utility.Vector3dVector(orient_to_sensors(pts, normals, cloud.sensors, index))
+        return "towards the scanners"
+    pc.orient_normals_consistent_tangent_plane(config.orient_neighbors)
+    return "by tangent-plane consistency (no scanner positions known)"
+
+
+def _trim(o3d, mesh, density: np.ndarray, pc, spacing: float, cell: float, config: Config) -> float:
+    """Remove from the Poisson `mesh` the vertices of lowest `density` (density_trim) and those
+    farther from the points than the limit it returns (m): max_distance, or what sampling and the
+    octree allow, 3 point spacings but never under 1.5 Poisson cells."""
+    drop = (
+        density < np.quantile(density, config.density_trim)
+        if config.density_trim > 0
+        else np.zeros(len(density), bool)
+    )
+    limit = config.max_distance if config.max_distance is not None else max(3.0 * spacing, 1.5 * cell)
+    verts = o3d.geometry.PointCloud(mesh.vertices)
+    far = np.asarray(verts.compute_point_cloud_distance(pc)) > limit
+    mesh.remove_vertices_by_mask(drop | far)
+    mesh.remove_unreferenced_vertices()
+    return limit
+
+
+def _mesh_of(cloud: PointCloud, v: np.ndarray, f: np.ndarray) -> Mesh:
+    """The Mesh of `cloud` with vertices v (n, 3), faces f (m, 3): unit normals, the scan's colours."""
     return Mesh(
         vertices=v,
         faces=f,
