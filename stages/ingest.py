@@ -127,14 +127,29 @@ def _voxel_for(config: Config, f, points: int | None = None) -> float | None:
 
 
 def run(inputs: tuple[ScanFiles], config: Config) -> Collection[PointCloud]:
-    from dtpipe.io import is_recording, stream_scans
+    from dtpipe.io import is_recording
 
     (files,) = inputs
     scale = UNIT_METRES[files.units]
     if config.topic is not None and not any(is_recording(f.path) for f in files.files):
         raise BadInput("ingest.topic", f"set to {config.topic!r}, but no input is a recording (MCAP or ROS bag)",
                        fix="remove ingest.topic, or add the recording to the inputs")  # fmt: skip
-    raw = []  # (file name, _Kept)
+    raw = _read_all(files, scale, config)
+    origin = _site_origin(raw, scale, config)
+    clouds, names = [], set()
+    for fname, s in raw:
+        clouds.append(_cloud(fname, s, origin, scale, config, names))
+    if origin.any():
+        log.info("re-centred on local origin %s m", origin.tolist())
+    return Collection.of(clouds, PointCloud)
+
+
+def _read_all(files: ScanFiles, scale: float, config: Config) -> list[tuple[str, _Kept]]:
+    """(file name, what ingest keeps of the scan) for every scan of every file, a recording's frames
+    in the order they were taken."""
+    from dtpipe.io import stream_scans
+
+    raw: list[tuple[str, _Kept]] = []
     for f in progress.track(files.files, note="reading"):
         voxel = _voxel_for(config, f)
         if config.voxel == "auto" and voxel is not None:
@@ -149,7 +164,12 @@ def run(inputs: tuple[ScanFiles], config: Config) -> Collection[PointCloud]:
         if all(s.time is not None for s in scans):  # a recording's frames in the order they were taken
             scans.sort(key=lambda s: s.time)
         raw += [(f.name, s) for s in scans]
-    # One origin for the site, from the scanner positions or the data, rounded to whole metres.
+    return raw
+
+
+def _site_origin(raw: list[tuple[str, _Kept]], scale: float, config: Config) -> np.ndarray:
+    """One origin (3,) for the site, from the scanner positions or the data, rounded to whole
+    metres; zero unless `recenter` asks for it (auto: coordinates past RECENTRE_ABOVE)."""
     anchors = []
     for _, s in raw:
         if s.pose is not None:
@@ -169,52 +189,53 @@ def run(inputs: tuple[ScanFiles], config: Config) -> Collection[PointCloud]:
             np.abs(anchor).max(),
             np.abs(anchor).max() * 2**-23,
         )
+    return origin
 
-    clouds, names = [], set()
-    for fname, s in raw:
-        pts, dropped = s.points, s.dropped
-        if len(pts) < config.min_points:
-            raise BadInput(
-                fname,
-                f"scan '{s.name}' has {len(pts)} valid points ({dropped} NaN/Inf dropped)",
-                expected=f">= {config.min_points}",
-                fix="check the file, or lower ingest.min_points",
-            )
-        if s.pose is not None:
-            pose = s.pose.copy()
-            pose[:3, 3] = pose[:3, 3] * scale - origin
-            sensors, local = np.eye(4)[None], pts
-        else:
-            pose, local = np.eye(4), pts - origin
-            sensors = np.eye(4)[None].copy() if config.sensor_at_origin else np.zeros((0, 4, 4))
-            if config.sensor_at_origin:
-                sensors[0, :3, 3] = -origin
-        name = s.name
-        i = 2
-        while name in names:
-            name, i = f"{s.name}_{i}", i + 1
-        names.add(name)
-        clouds.append(
-            PointCloud(
-                points=local.astype(np.float32),
-                intensity=s.intensity,
-                colors=s.colors,
-                sensors=sensors,
-                sensor_names=(name,) * len(sensors),
-                pose=pose,
-                origin=origin,
-                name=name,
-                pose_source="file" if s.pose is not None else "unknown",
-                meta={} if s.time is None else {"time": s.time},
-            )
+
+def _cloud(
+    fname: str, s: _Kept, origin: np.ndarray, scale: float, config: Config, names: set[str]
+) -> PointCloud:
+    """The PointCloud of scan `s` of file `fname`, relative to the site's `origin`, named uniquely
+    among `names` (which it joins); its pose from the file, else identity with the scanner at the
+    origin (sensor_at_origin) or unknown."""
+    pts, dropped = s.points, s.dropped
+    if len(pts) < config.min_points:
+        raise BadInput(
+            fname,
+            f"scan '{s.name}' has {len(pts)} valid points ({dropped} NaN/Inf dropped)",
+            expected=f">= {config.min_points}",
+            fix="check the file, or lower ingest.min_points",
         )
-        thinned = f" of {s.read:,} read" if s.read - dropped != len(pts) else ""
-        thinned += f", {s.strays:,} lone returns dropped" if s.strays else ""
-        log.info("%s: scan '%s', %s points%s%s", fname, name, f"{len(pts):,}", thinned,
-                 f" ({dropped:,} NaN/Inf dropped)" if dropped else "")  # fmt: skip
-    if origin.any():
-        log.info("re-centred on local origin %s m", origin.tolist())
-    return Collection.of(clouds, PointCloud)
+    if s.pose is not None:
+        pose = s.pose.copy()
+        pose[:3, 3] = pose[:3, 3] * scale - origin
+        sensors, local = np.eye(4)[None], pts
+    else:
+        pose, local = np.eye(4), pts - origin
+        sensors = np.eye(4)[None].copy() if config.sensor_at_origin else np.zeros((0, 4, 4))
+        if config.sensor_at_origin:
+            sensors[0, :3, 3] = -origin
+    name = s.name
+    i = 2
+    while name in names:
+        name, i = f"{s.name}_{i}", i + 1
+    names.add(name)
+    thinned = f" of {s.read:,} read" if s.read - dropped != len(pts) else ""
+    thinned += f", {s.strays:,} lone returns dropped" if s.strays else ""
+    log.info("%s: scan '%s', %s points%s%s", fname, name, f"{len(pts):,}", thinned,
+             f" ({dropped:,} NaN/Inf dropped)" if dropped else "")  # fmt: skip
+    return PointCloud(
+        points=local.astype(np.float32),
+        intensity=s.intensity,
+        colors=s.colors,
+        sensors=sensors,
+        sensor_names=(name,) * len(sensors),
+        pose=pose,
+        origin=origin,
+        name=name,
+        pose_source="file" if s.pose is not None else "unknown",
+        meta={} if s.time is None else {"time": s.time},
+    )
 
 
 @dataclass(frozen=True)
