@@ -482,20 +482,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     limit = config.fill_distance or freespace.FILL * spacing
     views = FreeSpace(cloud, scene)
     complete = _Completer(config, spacing, limit, views, cloud.pose, _eye(cloud))
-    names = list(dict.fromkeys(config.candidates))
-    scores: dict[str, dict] = {}
-    fills = {}
-    if config.select == "auto":
-        fills = {n: _fill(n, world, cloud, views, complete, limit, config) for n in names}
-        scores = _self_check(world, cloud, views, complete, names, config, spacing, limit,
-                             {n: f["plausible"] for n, f in fills.items()})  # fmt: skip
-        # a candidate that adds nothing to the whole scan (a prior that finds no shape there) is no choice
-        fit = [n for n in names if scores[n]["precision"] * scores[n]["plausible"] >= config.min_precision
-               and scores[n]["plausible"] >= config.min_plausible and scores[n]["score"] >= config.min_score
-               and fills[n]["new"].any()]  # fmt: skip
-        chosen = max(fit, key=lambda n: scores[n]["score"]) if fit else "none"
-    else:
-        chosen = config.select
+    chosen, scores, fills = _choose(world, cloud, views, complete, config, spacing, limit)
     fill = fills.get(chosen) or _fill(chosen, world, cloud, views, complete, limit, config)
     # the levels close what no reflection restores (a top no side shows); a slab's underside no
     # scanner above it sees, whatever else completes the object (unless told to add nothing)
@@ -506,13 +493,6 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
         fill = _join(fill, _fill(name, world, cloud, views, complete, limit, config), limit)
         finishes[name] = fill["finish_added"]
     far, new = fill["far"], fill["new"]
-    nearest = fill["idx"][new]
-    inv = np.linalg.inv(cloud.pose)
-    local = fill["pred"][new] @ inv[:3, :3].T + inv[:3, 3]
-
-    def extend(arr):
-        return None if arr is None else np.concatenate([arr, arr[nearest]])
-
     meta = {**cloud.meta, "completion": {
         "method": chosen, "scores": scores, "added": int(new.sum()), "observed": len(cloud), "fill_distance": limit,
         "seen_dropped": int((far & ~new).sum()), "spacing": spacing,
@@ -524,6 +504,44 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
              int((far & ~new).sum()))  # fmt: skip
     if not new.any():  # nothing to add: the scan goes on as it came, so its mesh is the one without completion
         return cloud.replace(meta=meta)
+    return _completed(cloud, fill, limit, meta)
+
+
+def _choose(
+    world: np.ndarray,
+    cloud: PointCloud,
+    views: FreeSpace,
+    complete: _Completer,
+    config: Config,
+    spacing: float,
+    limit: float,
+) -> tuple[str, dict[str, dict], dict[str, dict]]:
+    """The candidate that completes the object (`select`, or with auto the best the self-check lets
+    through, else "none"), every candidate's self-check scores, and the fills computed on the way."""
+    if config.select != "auto":
+        return config.select, {}, {}
+    names = list(dict.fromkeys(config.candidates))
+    fills = {n: _fill(n, world, cloud, views, complete, limit, config) for n in names}
+    scores = _self_check(world, cloud, views, complete, names, config, spacing, limit,
+                         {n: f["plausible"] for n, f in fills.items()})  # fmt: skip
+    # a candidate that adds nothing to the whole scan (a prior that finds no shape there) is no choice
+    fit = [n for n in names if scores[n]["precision"] * scores[n]["plausible"] >= config.min_precision
+           and scores[n]["plausible"] >= config.min_plausible and scores[n]["score"] >= config.min_score
+           and fills[n]["new"].any()]  # fmt: skip
+    return (max(fit, key=lambda n: scores[n]["score"]) if fit else "none"), scores, fills
+
+
+def _completed(cloud: PointCloud, fill: dict, limit: float, meta: dict) -> PointCloud:
+    """`cloud` with the points `fill` adds (in the cloud's frame, each with the attributes of the
+    observed point nearest it), and normals for all (the added ones as their prior knows them)."""
+    new = fill["new"]
+    nearest = fill["idx"][new]
+    inv = np.linalg.inv(cloud.pose)
+    local = fill["pred"][new] @ inv[:3, :3].T + inv[:3, 3]
+
+    def extend(arr):
+        return None if arr is None else np.concatenate([arr, arr[nearest]])
+
     points = np.concatenate([cloud.points, local.astype(np.float32)])
     outward = np.where(fill["oriented"][new][:, None], fill["normals"][new] @ inv[:3, :3].T, np.nan)
     normals = _normals(points, cloud, len(cloud), limit, outward)
