@@ -21,7 +21,7 @@ from dtpipe.synth.scanner import TLS, scan
 from dtpipe.synth.scene import make_workshop, stations_for
 from dtpipe.synth.shapes import pose
 
-LOGGER = "dtpipe.stages"  # register and its algorithms (dtpipe.stages._registration)
+LOGGER = "dtpipe.stages"  # register and its algorithms (dtpipe.stages.registration)
 
 
 def register(scans, **params) -> PointCloud:
