@@ -185,7 +185,14 @@ def test_cli_writes_a_scene_and_refuses_to_overwrite_it(tmp_path):
 
 @pytest.mark.parametrize(
     ("flag", "value", "says"),
-    [("--room", "8by6", "XxY"), ("--format", "obj", "pcd, e57"), ("--kinds", "boat", "machine_tool")],
+    [
+        ("--room", "8by6", "XxY"),
+        ("--room", "8xnan", "XxY"),  # a NaN after a number once passed the check
+        ("--room", "infx6", "XxY"),
+        ("--room", "8x0", "XxY"),
+        ("--format", "obj", "pcd, e57"),
+        ("--kinds", "boat", "machine_tool"),
+    ],
 )
 def test_cli_rejects_bad_options_naming_the_option(tmp_path, flag, value, says):
     r = CliRunner().invoke(app, ["synth", "scene", str(tmp_path / "s"), flag, value])

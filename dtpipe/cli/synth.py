@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated
 
@@ -168,10 +169,11 @@ def _room_size(room: str) -> tuple[float, float] | None:
         return None
     try:
         size = tuple(float(v) for v in room.lower().split("x"))
-        assert len(size) == 2 and min(size) > 0
-    except (ValueError, AssertionError):
-        raise bad("--room", room, "'auto' or 'XxY' in metres, e.g. 12x8") from None
-    return size
+    except ValueError:
+        size = ()
+    if len(size) != 2 or not all(math.isfinite(v) and v > 0 for v in size):
+        raise bad("--room", room, "'auto' or 'XxY' in metres, e.g. 12x8")
+    return size  # type: ignore[return-value]
 
 
 def _print_scene(con, out: Path, truth: dict) -> None:
