@@ -52,7 +52,7 @@ def footprint(points: np.ndarray, spare: int = 3) -> tuple[np.ndarray, np.ndarra
     """The upright box of points (n, 3): centre xy (2,), rotation (2, 2) box -> world, half
     extents (2,), bottom z and top z. Its sides and top leave out the `spare` outermost points on
     each side (stray returns trailing behind an edge), however sparse the far side's points are."""
-    from dtpipe.stages.segment import upright_box
+    from dtpipe.stages._boxes import upright_box
 
     b = upright_box(points)
     yaw = np.radians(b["yaw_deg"])

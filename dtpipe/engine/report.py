@@ -4,10 +4,12 @@ process's peak memory, which each result carries."""
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dtpipe.artifacts import Artifact
 from dtpipe.engine.planning import Plan, Step
 
 
@@ -40,10 +42,21 @@ class StageResult:
     @classmethod
     def ran(cls, step: Step, seconds: float, counts: dict[str, int], warnings: list[str]) -> StageResult:
         """`step` computed for `seconds`; its peak memory is read now."""
+        return cls._timed(step, "run", seconds, warnings, counts)
+
+    @classmethod
+    def failed(cls, step: Step, seconds: float, warnings: list[str]) -> StageResult:
+        """`step` raised after `seconds`; the peak memory it reached is read now (an out-of-budget hint)."""
+        return cls._timed(step, "failed", seconds, warnings, {})
+
+    @classmethod
+    def _timed(
+        cls, step: Step, status: str, seconds: float, warnings: list[str], counts: dict[str, int]
+    ) -> StageResult:
         return cls(
             step.tag,
             step.node.stage.type,
-            "run",
+            status,
             step.key,
             step.reason,
             seconds,
@@ -53,23 +66,19 @@ class StageResult:
         )
 
     @classmethod
-    def failed(cls, step: Step, seconds: float, warnings: list[str]) -> StageResult:
-        """`step` raised after `seconds`; the peak memory it reached is read now (an out-of-budget hint)."""
+    def cached(cls, step: Step, status: Mapping[str, Any], output: Callable[[], Artifact]) -> StageResult:
+        """`step` taken from its cache entry, whose marker is `status`: the counts and seconds it
+        keeps (the counts of `output()`, loaded only when the marker has none)."""
+        counts = status.get("counts") or output().counts()
         return cls(
             step.tag,
             step.node.stage.type,
-            "failed",
+            "cached",
             step.key,
-            step.reason,
-            seconds,
-            warnings=warnings,
-            peak_rss=peak_rss(),
+            None,
+            counts=counts,
+            computed=float(status.get("seconds", 0.0)),
         )
-
-    @classmethod
-    def cached(cls, step: Step, counts: dict[str, int], computed: float) -> StageResult:
-        """`step` taken from its cache entry, which took `computed` seconds when it ran."""
-        return cls(step.tag, step.node.stage.type, "cached", step.key, None, counts=counts, computed=computed)
 
     @classmethod
     def skipped(cls, step: Step) -> StageResult:

@@ -156,8 +156,7 @@ class Runner:
         self.cache.touch(step.entry)  # type: ignore[arg-type]
         status = step.entry.status if step.entry else {}
         self.contents[step.tag] = status.get("content")
-        counts = status.get("counts") or self.artifact(step).counts()
-        self.results[step.tag] = StageResult.cached(step, counts, float(status.get("seconds", 0.0)))
+        self.results[step.tag] = StageResult.cached(step, status, lambda: self.artifact(step))
 
     def artifact(self, step: Step) -> Artifact:
         """The output of `step`: from memory, from its cache entry, or by running it."""
@@ -272,8 +271,7 @@ class Runner:
         step.entry, step.reason = entry, None
         self.memory[step.tag] = art
         self.contents[step.tag] = entry.status.get("content")
-        counts = entry.status.get("counts") or art.counts()
-        self.results[step.tag] = StageResult.cached(step, counts, float(entry.status.get("seconds", 0.0)))
+        self.results[step.tag] = StageResult.cached(step, entry.status, lambda: art)
         return art
 
     def invoke(
