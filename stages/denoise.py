@@ -10,6 +10,13 @@ A surface met at a grazing angle returns sparser points still, strung out along 
 that many times its radius lie on a plane through it (within 0.15 of its radius, `GRAZING_FIT`)
 that its scanner's ray meets at 60 degrees or more (`GRAZING_DEG`): it lies on a surface, not in
 front of one. A mixed pixel between an edge and the wall behind lies off both and still goes.
+With `see_through`, a point goes first when another scanner saw through it: that scanner's
+returns around the ray to it (the nearest in its cell and the 8 around, cells of twice the
+scanner's angular spacing, every one of them holding a return) lie more than `see_through`
+metres beyond it, so the space was empty (`_seen_through`). That removes stray returns in mid-air and the mixed pixels trailing off an
+edge wherever a second station looked, however many neighbours they have, and none of a
+surface's sparse returns, which no ray passes; a scanner with no return around the ray says
+nothing. It needs the scanners' positions and at most `SEE_THROUGH_SENSORS` of them.
 `statistical` drops points whose mean distance to their `neighbors` nearest points exceeds the
 cloud's mean by `std_ratio` standard deviations. A filter that removes more than `warn_above` of
 the cloud logs a warning; one that would remove every point fails.
@@ -42,6 +49,9 @@ log = logging.getLogger(__name__)
 GRAZING_DEG = 60.0  # grazing_reach: the least incidence (ray to surface normal) of a kept sparse point
 GRAZING_FIT = 0.15  # grazing_reach: how far off its neighbours' plane it may lie, in radii
 GRAZING_NEIGHBORS = 32  # grazing_reach: the plane is fitted to at most this many neighbours
+SEE_THROUGH_SENSORS = 64  # see_through: clouds of more scanners (mobile frames) are not checked
+SEE_THROUGH_DEG = 75.0  # see_through: a ray meeting a point's surface more steeply says nothing of it
+SEE_THROUGH_FLAT = 0.05  # see_through: on a surface: neighbours' least variance at most this share
 
 
 class Config(StageConfig):
@@ -62,6 +72,11 @@ class Config(StageConfig):
         None,
         gt=1,
         description="radius: keep a rejected point whose neighbours within this many radii lie on a surface through it that its scanner meets at a grazing angle (null: off).",
+    )
+    see_through: float | None = Field(
+        None,
+        gt=0,
+        description="First drop points another scanner saw through: its returns around the ray lie this many metres beyond them (null: off).",
     )
     neighbors: int = Field(20, ge=2, description="statistical: number of nearest neighbours to average over.")
     std_ratio: float = Field(
@@ -237,11 +252,93 @@ def _grazing(
     return (counts >= config.min_neighbors) & on_plane & grazing
 
 
+def _polar(xyz: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(azimuth x cos(elevation), elevation) (n, 2) and range (n,) of points (n, 3) from `origin` (3,)."""
+    v = xyz - origin
+    r = np.linalg.norm(v, axis=1)
+    el = np.arcsin(np.clip(v[:, 2] / np.maximum(r, 1e-9), -1, 1))
+    return np.stack([np.arctan2(v[:, 1], v[:, 0]) * np.cos(el), el], 1), r
+
+
+def _seen_through(pts: np.ndarray, index: np.ndarray, origins: np.ndarray, margin: float) -> np.ndarray:
+    """(n,) bool: which points (n, 3), each returned by scanner `index` (n,) of `origins` (k, 3),
+    lie more than `margin` in front of another scanner's nearest return around the ray to them
+    (in its cell and the 8 around, each with a return),
+    unless they lie on a surface (their 16 nearest points nearly in a plane, `SEE_THROUGH_FLAT`)
+    that the ray would meet above `SEE_THROUGH_DEG` of incidence: a ray that steep returns
+    nothing, and the returns beside it (from behind an edge) say nothing of the point."""
+    o3d = _o3d.o3d()
+    rng = np.random.default_rng(0)
+    votes = []
+    for j, origin in enumerate(origins):
+        mine = np.flatnonzero(index == j)
+        if len(mine) < 64 or len(mine) == len(pts):
+            continue
+        ang, r = _polar(pts, origin)
+        sub = rng.choice(mine, min(len(mine), 4096), replace=False)
+        nns = o3d.core.nns.NearestNeighborSearch(
+            o3d.core.Tensor(np.c_[ang[mine], np.zeros(len(mine))].astype(np.float32))
+        )
+        nns.knn_index()
+        _, d2 = nns.knn_search(o3d.core.Tensor(np.c_[ang[sub], np.zeros(len(sub))].astype(np.float32)), 2)
+        cell = 2 * max(float(np.median(np.sqrt(d2.numpy()[:, 1]))), 1e-5)  # twice the angular spacing
+        ij = np.floor(ang / cell).astype(np.int64)
+        ij -= ij.min(0)
+        shape = tuple(ij.max(0) + 1)
+        depth = np.full(shape, np.inf)
+        np.minimum.at(depth, (ij[mine, 0], ij[mine, 1]), r[mine])
+        pad = np.pad(depth, 1, constant_values=np.inf)
+        around = [
+            pad[1 + a : 1 + a + shape[0], 1 + b : 1 + b + shape[1]] for a in (-1, 0, 1) for b in (-1, 0, 1)
+        ]
+        near = np.min(around, axis=0)
+        full = np.all(
+            np.isfinite(around), axis=0
+        )  # a cell with no return (a steep surface's dropout) proves nothing
+        d = near[ij[:, 0], ij[:, 1]]
+        hit = np.flatnonzero((index != j) & full[ij[:, 0], ij[:, 1]] & (r < d - margin))
+        votes.append((origin, hit))
+    candidates = np.unique(np.concatenate([h for _, h in votes])) if votes else np.zeros(0, np.int64)
+    through = np.zeros(len(pts), bool)
+    if not len(candidates):
+        return through
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(pts.astype(np.float32)))
+    nns.knn_index()
+    idx, _ = nns.knn_search(o3d.core.Tensor(pts[candidates].astype(np.float32)), 16)
+    near = pts[idx.numpy()]
+    dev = near - near.mean(1, keepdims=True)
+    value, vector = np.linalg.eigh(np.einsum("nki,nkj->nij", dev, dev))
+    normal, flat = np.zeros((len(pts), 3)), np.zeros(len(pts), bool)
+    normal[candidates] = vector[:, :, 0]
+    flat[candidates] = value[:, 0] <= SEE_THROUGH_FLAT * value.sum(1)  # on a surface, not in a blob
+    cut = np.cos(np.radians(SEE_THROUGH_DEG))
+    for origin, hit in votes:
+        ray = pts[hit] - origin
+        ray /= np.maximum(np.linalg.norm(ray, axis=1), 1e-12)[:, None]
+        steep = flat[hit] & (np.abs(np.einsum("ij,ij->i", ray, normal[hit])) <= cut)
+        through[hit[~steep]] = True
+    return through
+
+
 def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     (cloud,) = inputs
+    if len(cloud) == 0:
+        raise BadInput(cloud.name, "the cloud has no points", fix="check the stages before denoise")
+    if config.see_through is not None:
+        index = cloud.point_sensors()
+        if index is None or not 1 < len(cloud.sensors) <= SEE_THROUGH_SENSORS:
+            log.warning("%s: see_through needs the positions of 2 to %d scanners, and the cloud has %s; not applied",
+                        cloud.name, SEE_THROUGH_SENSORS, "none known" if index is None else len(cloud.sensors))  # fmt: skip
+        else:
+            through = _seen_through(
+                cloud.points.astype(np.float64), index, cloud.sensors[:, :3, 3], config.see_through
+            )
+            log.info("%s: %d points another scanner saw through", cloud.name, int(through.sum()))
+            cloud = cloud.select(np.flatnonzero(~through))
     n = len(cloud)
     if n == 0:
-        raise BadInput(cloud.name, "the cloud has no points", fix="check the stages before denoise")
+        raise BadInput(cloud.name, "every point lies where another scanner saw through",
+                       fix="raise see_through or set it to null")  # fmt: skip
     wants = [k for k in ("radius_per_m", "grazing_reach") if getattr(config, k) is not None]
     ranged = bool(wants) and cloud.point_sensors() is not None
     if wants and not ranged:

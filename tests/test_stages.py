@@ -67,6 +67,55 @@ def test_downsample_voxel_keeps_one_real_point_per_voxel():
     np.testing.assert_allclose(np.sort(out.points, axis=0), np.sort((grid + 0.03).astype(np.float32), axis=0))
 
 
+def test_downsample_sparse_voxel_thins_dense_surface_and_keeps_every_sparse_return():
+    """A dense 1 m patch (10,000 points) and 60 returns 10 cm apart beside it (a far or grazing
+    surface): uniform sampling at half loses about half of the sparse returns, `sparse_voxel`
+    keeps all of them, with the same count, the same seed the same points."""
+    rng = np.random.default_rng(0)
+    dense = np.c_[rng.random((10000, 2)), np.zeros(10000)]
+    sparse = np.c_[np.arange(60) % 10 * 0.1 + 2.0, np.arange(60) // 10 * 0.1, np.zeros(60)]
+    cloud = PointCloud(points=np.concatenate([dense, sparse]))
+    uniform = call("downsample", cloud, ratio=0.5)
+    kept = call("downsample", cloud, ratio=0.5, sparse_voxel=0.05)
+    assert len(kept) == len(uniform) == 5030
+    assert (uniform.points[:, 0] >= 2.0).sum() < 45 and (kept.points[:, 0] >= 2.0).sum() == 60
+    np.testing.assert_array_equal(kept.points, call("downsample", cloud, ratio=0.5, sparse_voxel=0.05).points)
+    assert len(call("downsample", cloud, target=40, sparse_voxel=0.05)) == 40  # fewer than the cubes
+
+
+def two_scanners_and_a_wall(ghosts: np.ndarray) -> PointCloud:
+    """A 4 x 2 m wall at y = 3 seen by scanners at x = -1 and x = +1 (each its own returns, 2 cm
+    apart), and `ghosts` (k, 3) returned by the first."""
+    x, z = np.meshgrid(np.arange(-2, 2, 0.02), np.arange(0, 2, 0.02), indexing="ij")
+    wall = np.c_[x.ravel(), np.full(x.size, 3.0), z.ravel()]
+    sensors = np.stack([np.eye(4), np.eye(4)])
+    sensors[0, :3, 3], sensors[1, :3, 3] = (-1.0, 0.0, 1.0), (1.0, 0.0, 1.0)
+    index = np.r_[np.zeros(len(wall)), np.ones(len(wall)), np.zeros(len(ghosts))].astype(np.uint16)
+    pts = np.concatenate([wall, wall, ghosts])  # each scanner returns all of the wall
+    return PointCloud(points=pts, sensors=sensors, sensor_names=("a", "b"), sensor_index=index)
+
+
+def test_denoise_see_through_drops_what_another_scanner_saw_through_and_keeps_the_surface(caplog):
+    """A tight cluster of 30 ghosts 1 m in front of the wall has neighbours enough for the radius
+    count, but the second scanner saw the wall behind it: it goes, and no wall point does."""
+    rng = np.random.default_rng(1)
+    ghosts = np.array([0.5, 2.0, 1.0]) + rng.normal(0, 0.01, (30, 3))
+    cloud = two_scanners_and_a_wall(ghosts)
+    plain = call("denoise", cloud, radius=0.05, min_neighbors=3)
+    assert (plain.points[:, 1] < 2.5).sum() == 30
+    out = call("denoise", cloud, radius=0.05, min_neighbors=3, see_through=0.05)
+    assert (out.points[:, 1] < 2.5).sum() == 0 and len(out) == len(cloud) - 30
+    # behind the wall no scanner saw: a cluster there stays
+    hidden = call("denoise", two_scanners_and_a_wall(ghosts + [0, 2.0, 0]), radius=0.05, min_neighbors=3,
+                  see_through=0.05)  # fmt: skip
+    assert (hidden.points[:, 1] > 3.5).sum() == 30
+    index = np.zeros(len(cloud), np.uint16)
+    one = cloud.replace(sensors=cloud.sensors[:1], sensor_names=("a",), sensor_index=index)
+    with caplog.at_level(logging.WARNING, logger="dtpipe.stages.denoise"):
+        assert len(call("denoise", one, radius=0.05, min_neighbors=3, see_through=0.05)) == len(plain)
+    assert any("see_through needs" in r.getMessage() for r in caplog.records)
+
+
 def test_downsample_rejects_bad_params():
     with pytest.raises(ConfigError, match="'ratio' must be <= 1"):
         validated(stage("downsample").config, {"ratio": 1.5})
