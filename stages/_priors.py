@@ -20,11 +20,15 @@ normals (m, 3), or None where the prior does not know them:
   the slabs among them (the stage adds them to a mirrored object: what no side shows, no
   reflection restores);
 - `undersides`: the undersides of the slabs the scan shows from above, under what it shows of
-  them (the stage adds them to every object).
+  them, and `topsides` the tops of those it shows from below, above the scanners (the stage adds
+  both to every object);
+- `facets`: every flat face of the scan over the hull of what it shows of it, where a scanner
+  met it at a grazing angle or a neighbour's shadow crosses it (the stage adds them to every
+  object).
 
-`levels` and `undersides` take the scanners' lowest height too, and return, third, each point's
-level: the stage judges each level on its own and drops those that stand where a scanner saw
-through.
+`levels`, `undersides` and `topsides` take the scanners' lowest height too, `facets` each
+point's scanner; they return, third, each point's level or face: the stage judges each on its
+own and drops those that stand where a scanner saw through.
 """
 
 from __future__ import annotations
@@ -32,11 +36,20 @@ from __future__ import annotations
 import numpy as np
 
 MAX_POINTS = 400_000  # per face: a coarser grid beyond it
+SPARE = 0.002  # footprint: the share of an object's points that may trail off its edges (mixed pixels)
 SECTORS = 36  # cylinder: azimuth sectors a height band's points are counted in
 HEAD = 0.95  # cylinder: a profile that ends narrower than this share of its widest ends in a domed head
 LEVEL_AREA = 0.04  # levels: m^2 of horizontal surface at one height that make a level
 LEVEL_RISE = 0.3  # levels: a wall rising this far above a level bounds it (m)
 SLAB = 0.2  # levels: a level whose rim's walls stop within this below it tops a slab, with an underside
+FACETS = 16  # facets: planes looked for in an object's scan, at most
+FACET_POINTS = 30  # facets: returns that make a face
+FACET_TRIES = 256  # facets: plane hypotheses per face
+FACET_FIT = 0.012  # facets: m a face's returns may lie off its plane (at least 1.5 spacings)
+FACET_BRIDGE = 0.12  # facets: m between a face's returns that still join them (grazing rays, dropouts)
+FACET_AREA = 0.3  # facets: m^2 of hull a face must span to be filled
+FACET_COVER = 0.5  # facets: the share of its hull a face's bridged returns must cover
+FACET_THIN = 0.5  # facets: points just off a face (1-3 fits, inside its rim) per point on it, at most
 
 
 def _grid(extent_u: float, extent_v: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -48,12 +61,17 @@ def _grid(extent_u: float, extent_v: float, spacing: float) -> tuple[np.ndarray,
     return u.ravel(), v.ravel()
 
 
-def footprint(points: np.ndarray, spare: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+def footprint(
+    points: np.ndarray, spare: int | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
     """The upright box of points (n, 3): centre xy (2,), rotation (2, 2) box -> world, half
     extents (2,), bottom z and top z. Its sides and top leave out the `spare` outermost points on
-    each side (stray returns trailing behind an edge), however sparse the far side's points are."""
+    each side (stray returns trailing behind an edge, as many as a scan of that size holds:
+    `SPARE` of its points, 3 to 12), however sparse the far side's points are."""
     from dtpipe.stages._boxes import upright_box
 
+    if spare is None:
+        spare = int(np.clip(round(SPARE * len(points)), 3, 12))
     b = upright_box(points)
     yaw = np.radians(b["yaw_deg"])
     r = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
@@ -225,7 +243,7 @@ class _Levels:
         pc = _o3d.cloud(pts)
         pc.estimate_normals(_o3d.o3d().geometry.KDTreeSearchParamKNN(16))
         self.nz = np.abs(np.asarray(pc.normals)[:, 2])
-        self.c, self.r, self.h, self.z0, self.z1 = footprint(pts)
+        self.c, self.r, self.h, self.z0, self.z1 = footprint(pts, spare=3)  # a grid round nearly every point
         self.cell = max(2 * spacing, 0.02, float(np.sqrt(4 * self.h.prod() / MAX_POINTS)))
         self.band = max(3 * spacing, 0.03)
         self.gap = max(2 * spacing, 0.02)  # between an edge's points, at most
@@ -241,14 +259,15 @@ class _Levels:
         self.found = [z for z in found if z < eye]
         self.eye = eye
 
-    def underside(self, height: float, region: np.ndarray) -> float | None:
+    def underside(self, height: float, region: np.ndarray, grounded: bool = True) -> float | None:
         """The underside of a slab topped at `height` (below `eye`) over `region` (bool grid), from
         the walls round its rim (points with horizontal normals on the cells either side of the
         region's edge): in each rim cell, followed down from the top, they stop at a gap wider
-        than `gap`, within `SLAB` below the top and above the object's bottom, or run on (a leg at
-        a corner; a cabinet's sides everywhere). Where at least half the cells (and 3) stop, the
-        lower quartile of where they stop; None where fewer do or the slab shows no thickness
-        (half a `gap`)."""
+        than `gap` with nothing below it (down to `SLAB` and two gaps; a box's sparse sides have
+        gaps and go on), within `SLAB` below the top and, when the object is `grounded` (standing
+        on its lowest points), above its bottom; or they run on (a leg at a corner; a cabinet's
+        sides everywhere). Where at least half the cells (and 3) stop, the lower quartile of
+        where they stop; None where fewer do or the slab shows no thickness (half a `gap`)."""
         from dtpipe.stages._planes import dilate
 
         if height >= self.eye:
@@ -263,7 +282,9 @@ class _Levels:
         for k in seen:
             seq = np.r_[height, np.sort(z[below][key == k])[::-1], -np.inf]
             last = int(np.flatnonzero(np.diff(seq) < -gap)[0])  # the lowest height before the first gap
-            if last and seq[last] > max(height - SLAB, self.z0 + self.band):
+            clear = np.isinf(seq[last + 1])  # and nothing below it
+            floor = self.z0 + self.band if grounded else -np.inf
+            if last and clear and seq[last] > max(height - SLAB, floor):
                 stops.append(seq[last])
         if len(stops) < max(3, len(seen) / 2):  # too few cells show an edge that stops
             return None
@@ -337,7 +358,7 @@ def levels(
 
 
 def undersides(
-    points: np.ndarray, spacing: float, eye: float = np.inf
+    points: np.ndarray, spacing: float, eye: float = np.inf, grounded: bool = True
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points on the underside of every slab the scan shows from above (a table's or a
     workbench's top, a shelf board below the scanners): each level of `_Levels` whose own
@@ -352,10 +373,25 @@ def undersides(
         cells = g.ij[(np.abs(g.pts[:, 2] - height) <= g.band) & (g.nz > 0.9)]
         region = in_hull(g.centres, convex_hull(cells + 0.5)).reshape(g.shape)
         region[cells[:, 0], cells[:, 1]] = True
-        bottom = g.underside(height, region)
+        bottom = g.underside(height, region, grounded)
         if bottom is not None:
             surfaces.append((g.surface(region, bottom), -1.0, part))
     return _stack(surfaces)
+
+
+def topsides(
+    points: np.ndarray, spacing: float, eye: float = np.inf
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points on the top of every slab the scan shows from below (a shelf board above the
+    scanners): `undersides` of the scan turned upside down about the scanners' height `eye`, so
+    each level above `eye` whose own points' hull has a rim that shows a slab's edge gets its top
+    over that hull. Nothing where the scanners' height is unknown. Normals point up; the third
+    array numbers each slab."""
+    if not np.isfinite(eye):
+        return _stack([])
+    flip = np.array([1.0, 1.0, -1.0])
+    pts, normals, parts = undersides(points * flip, spacing, -eye, grounded=False)  # nothing stands on a top
+    return pts * flip, normals * flip, parts
 
 
 def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:
@@ -370,4 +406,98 @@ def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:
     return np.concatenate(out), None
 
 
-PRIORS = {"box": box, "cylinder": cylinder, "mirror": mirror, "levels": levels, "undersides": undersides}
+def _facet_planes(pts: np.ndarray, normals: np.ndarray, fit: float, rng: np.random.Generator):
+    """Planes (4,) and their inliers' indices (k,) of points (n, 3) with unit normals (n, 3), the
+    largest first: each the best of `FACET_TRIES` hypotheses (a point and its normal) by the
+    points within `fit` of it whose normals lie within 60 degrees of its own, refitted to them;
+    up to `FACETS` planes, while one holds `FACET_POINTS` points."""
+    from dtpipe.stages._planes import fit as fit_plane
+
+    left = np.arange(len(pts))
+    for _ in range(FACETS):
+        if len(left) < FACET_POINTS:
+            return
+        seeds = rng.choice(left, min(FACET_TRIES, len(left)), replace=False)
+        n, q = normals[seeds], pts[left]
+        off = np.abs((q[None] - pts[seeds][:, None]) @ n[..., None])[..., 0]  # (tries, left)
+        agree = np.abs(normals[left] @ n.T).T >= 0.5
+        best = int(((off <= fit) & agree).sum(1).argmax())
+        plane = fit_plane(q[(off[best] <= fit) & agree[best]], n[best])
+        on = (np.abs(q @ plane[:3] + plane[3]) <= fit) & (np.abs(normals[left] @ plane[:3]) >= 0.5)
+        if on.sum() < FACET_POINTS:
+            return
+        yield plane, left[on]
+        left = left[~on]
+
+
+def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Points on every flat face of the scan (a machine's side, a cabinet's top, a shelf board),
+    over the convex hull of what the scan shows of it: the stretches a scanner met at a grazing
+    angle and returned only a few points from, and a neighbour's shadow across it. A face is a
+    plane of at least `FACET_POINTS` points (`_facet_planes`) split into pieces whose returns lie
+    within `FACET_BRIDGE` of each other; a piece is filled when its hull spans `FACET_AREA` and
+    its bridged returns cover `FACET_COVER` of it, and inside its rim at most `FACET_THIN` points
+    per return lie just off it (a plane through clutter is not a face).
+    Normals face the scanners that saw the face (`origins` (n, 3): each point's scanner,
+    world), else away from the points' centre; the third array numbers each piece."""
+    from dtpipe.stages import _o3d
+    from dtpipe.stages._planes import components, convex_hull, dilate, frame, in_hull
+
+    pts = points.astype(np.float64)
+    if len(pts) < FACET_POINTS:
+        return _stack([])
+    pc = _o3d.cloud(pts)
+    pc.estimate_normals(_o3d.o3d().geometry.KDTreeSearchParamKNN(12))  # sparse faces: their own returns
+    normals = np.asarray(pc.normals)
+    toward = (origins - pts) if origins is not None else pts - pts.mean(0)
+    cell = max(2 * spacing, 0.02)
+    bridge = max(1, int(round(FACET_BRIDGE / cell / 2)))
+    sub = (np.indices((2, 2)).reshape(2, -1).T + 0.5) / 2  # points about a spacing apart in each cell
+    out, part = [], 0
+    fit = max(FACET_FIT, 1.5 * spacing)
+    for plane, idx in _facet_planes(pts, normals, fit, np.random.default_rng(0)):
+        o, u, v = frame(plane, pts[idx].mean(0))
+        uv = np.c_[(pts[idx] - o) @ u, (pts[idx] - o) @ v]
+        lo = uv.min(0)
+        ij = np.floor((uv - lo) / cell).astype(int)
+        shape = tuple(ij.max(0) + 1)
+        # the points just off the plane (within 3 fits), by cell: a face has few, clutter as many as on it
+        off = np.abs(pts @ plane[:3] + plane[3])
+        beside = (off > fit) & (off <= 3 * fit)
+        bij = np.floor((np.c_[(pts[beside] - o) @ u, (pts[beside] - o) @ v] - lo) / cell).astype(int)
+        bij = bij[np.all((bij >= 0) & (bij < shape), axis=1)]
+        crowd = np.zeros(shape, int)
+        np.add.at(crowd, (bij[:, 0], bij[:, 1]), 1)
+        seen = np.zeros(shape, bool)
+        seen[ij[:, 0], ij[:, 1]] = True
+        bridged = seen
+        for _ in range(bridge):
+            bridged = dilate(bridged)
+        labels, count = components(bridged)
+        centres = np.indices(shape).reshape(2, -1).T + 0.5
+        side = 1.0 if (toward[idx] @ plane[:3]).sum() >= 0 else -1.0
+        for k in range(count):
+            mine = labels[ij[:, 0], ij[:, 1]] == k
+            if mine.sum() < FACET_POINTS:
+                continue
+            region = in_hull(centres, convex_hull(ij[mine] + 0.5)).reshape(shape)
+            area = region.sum() * cell**2
+            if area < FACET_AREA or (bridged & region).sum() < FACET_COVER * region.sum():
+                continue
+            # less its rim, where the faces beside it meet it
+            inner = ~dilate(np.pad(~region, 1, constant_values=True))[1:-1, 1:-1]
+            if crowd[inner].sum() > FACET_THIN * mine.sum():
+                continue
+            at = ((np.argwhere(region)[:, None, :] + sub[None]).reshape(-1, 2)) * cell + lo
+            out.append((o + at[:, :1] * u + at[:, 1:] * v, side * plane[:3], part))
+            part += 1
+    if not out:
+        return _stack([])
+    return (np.concatenate([p for p, _, _ in out]),
+            np.concatenate([np.broadcast_to(n, p.shape) for p, n, _ in out]),
+            np.concatenate([np.full(len(p), k) for p, _, k in out]))  # fmt: skip
+
+
+PRIORS = {"box": box, "cylinder": cylinder, "mirror": mirror, "levels": levels, "undersides": undersides,
+          "topsides": topsides, "facets": facets}  # fmt: skip

@@ -16,8 +16,12 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   mirrored object also gets its levels (`_priors.levels`, `FINISHED`): the horizontal surfaces
   its scan shows below the scanners, and its top, carried across it, each dropped where a
   scanner saw through; no reflection restores a top that no side shows. Every object, whatever
-  was chosen, gets the undersides of the slabs its scan shows from above (`_priors.undersides`,
-  `FINISH_ALL`; not with `select: none`): no scanner above a table sees under its top.
+  was chosen, gets the undersides of the slabs its scan shows from above and the tops of those
+  it shows from below, above the scanners (`_priors.undersides`, `_priors.topsides`): no
+  scanner above a table sees under its top, none below a shelf board sees onto it; and, with
+  `facets`, each flat face filled over the hull of what the scan shows of it (`_priors.facets`:
+  a side met at a grazing angle returns a few points, a neighbour's shadow none); all these
+  `FINISH_ALL`, not with `select: none`.
 
 The **self-check** (`select: auto`) picks among them from the scan alone. It hides `trials`
 patches of the observed points (the top first, as scanners miss a machine's top; `_patches`), lets
@@ -58,7 +62,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 13
+VERSION = 21
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -68,7 +72,7 @@ GIVES = PointCloud
 log = logging.getLogger(__name__)
 PRIOR = 20  # self-check: points of precision 1 every candidate starts with
 FINISHED = {"mirror": "levels"}  # a chosen candidate -> the prior that completes it further
-FINISH_ALL = ("undersides",)  # priors that complete every object, whatever the self-check chose
+FINISH_ALL = ("undersides", "topsides", "facets")  # every object, whatever was chosen (facets if asked)
 Candidate = Literal["fmpnet", "fmpnet_adapted", "box", "cylinder", "mirror"]
 
 
@@ -138,6 +142,10 @@ class Config(StageConfig):
     free_space: bool = Field(
         True,
         description="Add only predicted points that every scanner which saw the object could not have seen: behind its observed surface, not in front of it or beside it.",
+    )
+    facets: bool = Field(
+        True,
+        description="Fill every flat face of each object over the hull of what its scan shows of it (grazing stretches, shadows); not with select: none.",
     )
     min_points: int = Field(
         64, ge=1, description="Objects with fewer observed points are passed through uncompleted."
@@ -265,9 +273,10 @@ class _Completer:
     that saw the object (world z; inf where unknown), below which `levels` looks for levels."""
 
     def __init__(self, config: Config, spacing: float, limit: float, views: FreeSpace | None = None,
-                 pose: np.ndarray | None = None, eye: float = np.inf) -> None:  # fmt: skip
+                 pose: np.ndarray | None = None, eye: float = np.inf,
+                 origins: np.ndarray | None = None) -> None:  # fmt: skip
         self.config, self.spacing, self.limit, self.views, self.pose = config, spacing, limit, views, pose
-        self.eye = eye
+        self.eye, self.origins = eye, origins
         self._models: dict[str, object] = {}
         self.doc: dict | None = None
 
@@ -326,7 +335,10 @@ class _Completer:
         if name.startswith("fmpnet"):
             points, normals, parts = self.fmpnet(world, name), None, []
         else:
-            extra = {"eye": self.eye} if name in ("levels", "undersides") else {}  # they need the scanners
+            needs_eye = name in ("levels", "undersides", "topsides")  # they need the scanners' height
+            extra = {"eye": self.eye} if needs_eye else {}
+            if name == "facets" and self.origins is not None and len(self.origins) == len(world):
+                extra = {"origins": self.origins}
             points, normals, *parts = _priors.PRIORS[name](world, self.spacing, **extra)
         oriented = normals is not None
         if normals is None and len(points):
@@ -361,9 +373,10 @@ class _Completer:
 def _hidden(
     views: FreeSpace, pose: np.ndarray, points: np.ndarray, normals: np.ndarray, margin: float
 ) -> np.ndarray:
-    """`views.hidden` of world points (m, 3) with normals (m, 3), for an object cloud at `pose`."""
+    """`views.hidden` of world points (m, 3) with normals (m, 3) or None, for an object cloud at `pose`."""
     inv = np.linalg.inv(pose)
-    return views.hidden(points @ inv[:3, :3].T + inv[:3, 3], margin, normals @ inv[:3, :3].T)
+    turned = None if normals is None else normals @ inv[:3, :3].T
+    return views.hidden(points @ inv[:3, :3].T + inv[:3, 3], margin, turned)
 
 
 def _eye(cloud: PointCloud) -> float:
@@ -373,6 +386,14 @@ def _eye(cloud: PointCloud) -> float:
         return float("inf")
     origins = cloud.sensors[np.unique(index), :3, 3] @ cloud.pose[:3, :3].T + cloud.pose[:3, 3]
     return float(origins[:, 2].min())
+
+
+def _origins(cloud: PointCloud) -> np.ndarray | None:
+    """(n, 3): the world position of the scanner that saw each point of `cloud`; None where unknown."""
+    index = cloud.point_sensors()
+    if index is None:
+        return None
+    return cloud.sensors[index, :3, 3] @ cloud.pose[:3, :3].T + cloud.pose[:3, 3]
 
 
 def _patches(world: np.ndarray, trials: int, rng: np.random.Generator) -> list[np.ndarray]:
@@ -481,14 +502,14 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     spacing = freespace.spacing(world)
     limit = config.fill_distance or freespace.FILL * spacing
     views = FreeSpace(cloud, scene)
-    complete = _Completer(config, spacing, limit, views, cloud.pose, _eye(cloud))
+    complete = _Completer(config, spacing, limit, views, cloud.pose, _eye(cloud), _origins(cloud))
     chosen, scores, fills = _choose(world, cloud, views, complete, config, spacing, limit)
     fill = fills.get(chosen) or _fill(chosen, world, cloud, views, complete, limit, config)
     # the levels close what no reflection restores (a top no side shows); a slab's underside no
     # scanner above it sees, whatever else completes the object (unless told to add nothing)
     finishes = {}
     finishers = [FINISHED[chosen]] if chosen in FINISHED else []
-    finishers += list(FINISH_ALL) if config.select != "none" else []
+    finishers += [n for n in FINISH_ALL if n != "facets" or config.facets] if config.select != "none" else []
     for name in finishers:
         fill = _join(fill, _fill(name, world, cloud, views, complete, limit, config), limit)
         finishes[name] = fill["finish_added"]

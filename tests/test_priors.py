@@ -150,3 +150,37 @@ def test_a_table_top_gets_its_underside_and_a_cabinet_none():
     assert len(normals) and (normals[:, 2] > 0).all()
     _, normals, _ = _priors.levels(np.concatenate([top, *edges, *legs]), 0.02, eye=0.5)  # seen from below
     assert (normals[:, 2] > 0).all()
+
+
+def test_facets_fill_a_face_returned_sparsely_and_face_its_scanner():
+    """A 1.5 x 1 x 1.2 m box: its front densely returned, its side (x = 1.5) met at a grazing
+    angle: rays 10 cm apart, half of them returning nothing. The side is filled over its hull about a spacing apart,
+    its normals facing the scanner; points scattered through a volume make no face."""
+    rng = np.random.default_rng(0)
+    front = grid((0.0, 1.5), (0.0,), (0.0, 1.2))
+    side = grid((1.5,), (0.0, 1.0), (0.0, 1.2), 0.1)
+    side = side[rng.random(len(side)) < 0.5]
+    pts = np.concatenate([front, side])
+    origins = np.broadcast_to([3.0, -1.0, 1.5], pts.shape)
+    out, normals, parts = _priors.facets(pts, 0.02, origins)
+    on_side = np.abs(out[:, 0] - 1.5) < 1e-6
+    assert on_side.sum() * 0.02**2 > 0.6  # most of the side's 1.2 m^2 hull
+    assert (out[on_side, 1] > -0.04).all() and (out[on_side, 1] < 1.04).all()  # within a cell of its returns
+    np.testing.assert_allclose(normals[on_side], np.tile([1.0, 0, 0], (on_side.sum(), 1)), atol=1e-6)
+    assert len(np.unique(parts[on_side])) == 1
+    clutter, _, _ = _priors.facets(rng.uniform(0, 1, (3000, 3)), 0.02)
+    assert len(clutter) == 0
+
+
+def test_a_board_above_the_scanners_gets_its_top():
+    """A 1.6 x 0.5 m board 4 cm thick at 2.0 m, seen from scanners at 1.5 m: its underside, its
+    front edge and the posts it rests on. Its top is added over the underside's hull, 4 cm up,
+    normals up; with the scanners above it, or unknown, nothing."""
+    bottom = grid((0.0, 1.6), (0.0, 0.5), (2.0,))
+    edge = grid((0.0, 1.6), (0.0,), (2.0, 2.04))
+    posts = [grid((x, x + 0.04), (0.0,), (0.0, 2.0)) for x in (0.0, 1.56)]
+    scan = np.concatenate([bottom, edge, *posts])
+    pts, normals, _ = _priors.topsides(scan, 0.02, eye=1.5)
+    assert len(pts) > 0.9 * len(bottom) and np.allclose(pts[:, 2], 2.04, atol=0.021)
+    assert (normals[:, 2] == 1).all() and pts[:, 1].max() > 0.45
+    assert len(_priors.topsides(scan, 0.02, eye=2.5)[0]) == 0 and len(_priors.topsides(scan, 0.02)[0]) == 0
