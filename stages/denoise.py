@@ -51,6 +51,7 @@ GRAZING_FIT = 0.15  # grazing_reach: how far off its neighbours' plane it may li
 GRAZING_NEIGHBORS = 32  # grazing_reach: the plane is fitted to at most this many neighbours
 SEE_THROUGH_SENSORS = 64  # see_through: clouds of more scanners (mobile frames) are not checked
 SEE_THROUGH_DEG = 75.0  # see_through: a ray meeting a point's surface more steeply says nothing of it
+SEE_THROUGH_PER_POINT = 300  # bytes: see_through's peak (measured: 270-290 a point on 1-2 M points)
 SEE_THROUGH_FLAT = 0.05  # see_through: on a surface: neighbours' least variance at most this share
 
 
@@ -175,7 +176,7 @@ def tile_size(cloud: PointCloud, config: Config, allowed: int | None, margin: fl
 
 
 def memory(inputs: tuple[PointCloud], config: Config) -> tuple[int, str, str]:
-    """Bytes at the peak: the whole cloud's search, or (radius) its fullest tile's."""
+    """Bytes at the peak: the whole cloud's search, or (radius) its fullest tile's, or `see_through`'s."""
     (cloud,) = inputs
     n = len(cloud)
     need = n * (PER_POINT + KEPT_PER_POINT)
@@ -184,6 +185,8 @@ def memory(inputs: tuple[PointCloud], config: Config) -> tuple[int, str, str]:
         xy = cloud.points[:, :2].astype(np.float64)
         sizes = [config.tile] if config.tile is not None else [t for t in TILES if t > 2 * margin][-1:]
         need = min([need] + [_largest_tile(xy, t, margin) * PER_POINT + n * KEPT_PER_POINT for t in sizes])
+    if config.see_through is not None:  # before the filter, on the whole cloud at once
+        need = max(need, n * SEE_THROUGH_PER_POINT)
     return need, f"{n:,} points", "thin the cloud first (ingest.voxel, downsample.ratio) or raise the budget"
 
 
@@ -304,13 +307,14 @@ def _seen_through(pts: np.ndarray, index: np.ndarray, origins: np.ndarray, margi
         return through
     nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(pts.astype(np.float32)))
     nns.knn_index()
-    idx, _ = nns.knn_search(o3d.core.Tensor(pts[candidates].astype(np.float32)), 16)
-    near = pts[idx.numpy()]
-    dev = near - near.mean(1, keepdims=True)
-    value, vector = np.linalg.eigh(np.einsum("nki,nkj->nij", dev, dev))
     normal, flat = np.zeros((len(pts), 3)), np.zeros(len(pts), bool)
-    normal[candidates] = vector[:, :, 0]
-    flat[candidates] = value[:, 0] <= SEE_THROUGH_FLAT * value.sum(1)  # on a surface, not in a blob
+    for chunk in np.array_split(candidates, max(1, len(candidates) // 100_000)):  # 100 MB at a time
+        idx, _ = nns.knn_search(o3d.core.Tensor(pts[chunk].astype(np.float32)), 16)
+        near = pts[idx.numpy()]
+        dev = near - near.mean(1, keepdims=True)
+        value, vector = np.linalg.eigh(np.einsum("nki,nkj->nij", dev, dev))
+        normal[chunk] = vector[:, :, 0]
+        flat[chunk] = value[:, 0] <= SEE_THROUGH_FLAT * value.sum(1)  # on a surface, not in a blob
     cut = np.cos(np.radians(SEE_THROUGH_DEG))
     for origin, hit in votes:
         ray = pts[hit] - origin
