@@ -14,13 +14,16 @@ stages:
   - type: register           # file poses when every scan has one, else FPFH + RANSAC + ICP + pose graph
   - type: downsample         # random sampling, as in the paper
     ratio: 0.5
+    sparse_voxel: 0.05       # but every 5 cm cube keeps a point: far and grazing surfaces' few returns stay
   - type: denoise            # radius outlier removal, as in the paper; the radius grows with range
+    see_through: 0.05        # first, what another station saw through: mid-air strays, mixed pixels
     radius: 0.05
     radius_per_m: 0.015      # about 3x the point spacing of a 0.3 degree scan thinned by half
     grazing_reach: 3         # and sparse returns of surfaces met at a grazing angle stay
     min_neighbors: 6
   - type: segment            # floor and walls by RANSAC (to their full extent), machines by DBSCAN
-  - type: complete           # each machine's unseen sides: FMPNet or a shape prior, as its own scan vouches
+  - type: complete           # each machine's unseen sides: FMPNet or a shape prior, as its own scan vouches;
+                             # flat faces filled, slabs closed
     inputs: [segment, denoise]   # each object, and the whole cloud: what occludes it
   - type: mesh               # once per machine (Poisson) and per floor or wall (flat)
     depth: 8
