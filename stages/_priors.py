@@ -20,14 +20,12 @@ normals (m, 3), or None where the prior does not know them:
   the slabs among them (the stage adds them to a mirrored object: what no side shows, no
   reflection restores);
 - `undersides`: the undersides of the slabs the scan shows from above, under what it shows of
-  them, and `topsides` the tops of those it shows from below, above the scanners (the stage adds
-  both to every object);
+  them (the stage adds them to every object);
 - `facets`: every flat face of the scan over the hull of what it shows of it, where a scanner
   met it at a grazing angle or a neighbour's shadow crosses it (the stage adds them to every
   object).
 
-`levels`, `undersides` and `topsides` take the scanners' lowest height too, `facets` each
-point's scanner; they return, third, each point's level or face: the stage judges each on its
+`levels` and `undersides` take the scanners' lowest height too, `facets` each point's scanner; they return, third, each point's level or face: the stage judges each on its
 own and drops those that stand where a scanner saw through.
 """
 
@@ -36,7 +34,8 @@ from __future__ import annotations
 import numpy as np
 
 MAX_POINTS = 400_000  # per face: a coarser grid beyond it
-SPARE = 0.002  # footprint: the share of an object's points that may trail off its edges (mixed pixels)
+JOIN_REACH = 4.0  # footprint: median spacings within which a surface's point has ...
+JOINED = 2  # ... at least this many others (a stray off an edge has fewer)
 SECTORS = 36  # cylinder: azimuth sectors a height band's points are counted in
 HEAD = 0.95  # cylinder: a profile that ends narrower than this share of its widest ends in a domed head
 LEVEL_AREA = 0.04  # levels: m^2 of horizontal surface at one height that make a level
@@ -61,17 +60,36 @@ def _grid(extent_u: float, extent_v: float, spacing: float) -> tuple[np.ndarray,
     return u.ravel(), v.ravel()
 
 
+def _joined(points: np.ndarray) -> np.ndarray:
+    """The points (n, 3) with at least `JOINED` others within `JOIN_REACH` median spacings: a
+    surface's, however sparse (a far edge's points run along it), not the strays trailing off an
+    edge (mixed pixels, each on its own ray); all of them where fewer than 16 would be left."""
+    from dtpipe.stages import _o3d
+
+    if len(points) < 64:
+        return points
+    o3d = _o3d.o3d()
+    q = o3d.core.Tensor(points.astype(np.float32))
+    nns = o3d.core.nns.NearestNeighborSearch(q)
+    nns.knn_index()
+    _, d2 = nns.knn_search(q, 2)
+    radius = JOIN_REACH * float(np.median(np.sqrt(d2.numpy()[:, 1])))
+    nns.hybrid_index(radius)
+    _, _, counts = nns.hybrid_search(q, radius, JOINED + 1)
+    keep = counts.numpy() > JOINED
+    return points[keep] if keep.sum() >= 16 else points
+
+
 def footprint(
-    points: np.ndarray, spare: int | None = None
+    points: np.ndarray, spare: int = 3, join: bool = False
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
     """The upright box of points (n, 3): centre xy (2,), rotation (2, 2) box -> world, half
-    extents (2,), bottom z and top z. Its sides and top leave out the `spare` outermost points on
-    each side (stray returns trailing behind an edge, as many as a scan of that size holds:
-    `SPARE` of its points, 3 to 12), however sparse the far side's points are."""
+    extents (2,), bottom z and top z, of the points joined to others (`_joined`, with `join`:
+    strays trailing off an edge left out). Its sides and top leave out the `spare` outermost of
+    those on each side too, however sparse the far side's points are."""
     from dtpipe.stages._boxes import upright_box
 
-    if spare is None:
-        spare = int(np.clip(round(SPARE * len(points)), 3, 12))
+    points = _joined(points) if join else points
     b = upright_box(points)
     yaw = np.radians(b["yaw_deg"])
     r = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
@@ -84,8 +102,9 @@ def footprint(
 
 
 def box(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    """Points on the sides and top of the upright box of `points`."""
-    c, r, h, z0, z1 = footprint(points)
+    """Points on the sides and top of the upright box of `points`, strays off its edges left out
+    (a hidden back placed by them stands centimetres out)."""
+    c, r, h, z0, z1 = footprint(points, join=True)
     out, normals = [], []
     corners = np.array([[-h[0], -h[1]], [h[0], -h[1]], [h[0], h[1]], [-h[0], h[1]]])
     for a, b in zip(corners, np.roll(corners, -1, axis=0), strict=True):
@@ -243,7 +262,7 @@ class _Levels:
         pc = _o3d.cloud(pts)
         pc.estimate_normals(_o3d.o3d().geometry.KDTreeSearchParamKNN(16))
         self.nz = np.abs(np.asarray(pc.normals)[:, 2])
-        self.c, self.r, self.h, self.z0, self.z1 = footprint(pts, spare=3)  # a grid round nearly every point
+        self.c, self.r, self.h, self.z0, self.z1 = footprint(pts)
         self.cell = max(2 * spacing, 0.02, float(np.sqrt(4 * self.h.prod() / MAX_POINTS)))
         self.band = max(3 * spacing, 0.03)
         self.gap = max(2 * spacing, 0.02)  # between an edge's points, at most
@@ -259,14 +278,13 @@ class _Levels:
         self.found = [z for z in found if z < eye]
         self.eye = eye
 
-    def underside(self, height: float, region: np.ndarray, grounded: bool = True) -> float | None:
+    def underside(self, height: float, region: np.ndarray) -> float | None:
         """The underside of a slab topped at `height` (below `eye`) over `region` (bool grid), from
         the walls round its rim (points with horizontal normals on the cells either side of the
         region's edge): in each rim cell, followed down from the top, they stop at a gap wider
         than `gap` with nothing below it (down to `SLAB` and two gaps; a box's sparse sides have
-        gaps and go on), within `SLAB` below the top and, when the object is `grounded` (standing
-        on its lowest points), above its bottom; or they run on (a leg at a corner; a cabinet's
-        sides everywhere). Where at least half the cells (and 3) stop, the lower quartile of
+        gaps and go on), within `SLAB` below the top and above the object's bottom; or they run
+        on (a leg at a corner; a cabinet's sides everywhere). Where at least half the cells (and 3) stop, the lower quartile of
         where they stop; None where fewer do or the slab shows no thickness (half a `gap`)."""
         from dtpipe.stages._planes import dilate
 
@@ -283,8 +301,7 @@ class _Levels:
             seq = np.r_[height, np.sort(z[below][key == k])[::-1], -np.inf]
             last = int(np.flatnonzero(np.diff(seq) < -gap)[0])  # the lowest height before the first gap
             clear = np.isinf(seq[last + 1])  # and nothing below it
-            floor = self.z0 + self.band if grounded else -np.inf
-            if last and clear and seq[last] > max(height - SLAB, floor):
+            if last and clear and seq[last] > max(height - SLAB, self.z0 + self.band):
                 stops.append(seq[last])
         if len(stops) < max(3, len(seen) / 2):  # too few cells show an edge that stops
             return None
@@ -358,7 +375,7 @@ def levels(
 
 
 def undersides(
-    points: np.ndarray, spacing: float, eye: float = np.inf, grounded: bool = True
+    points: np.ndarray, spacing: float, eye: float = np.inf
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points on the underside of every slab the scan shows from above (a table's or a
     workbench's top, a shelf board below the scanners): each level of `_Levels` whose own
@@ -373,25 +390,10 @@ def undersides(
         cells = g.ij[(np.abs(g.pts[:, 2] - height) <= g.band) & (g.nz > 0.9)]
         region = in_hull(g.centres, convex_hull(cells + 0.5)).reshape(g.shape)
         region[cells[:, 0], cells[:, 1]] = True
-        bottom = g.underside(height, region, grounded)
+        bottom = g.underside(height, region)
         if bottom is not None:
             surfaces.append((g.surface(region, bottom), -1.0, part))
     return _stack(surfaces)
-
-
-def topsides(
-    points: np.ndarray, spacing: float, eye: float = np.inf
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points on the top of every slab the scan shows from below (a shelf board above the
-    scanners): `undersides` of the scan turned upside down about the scanners' height `eye`, so
-    each level above `eye` whose own points' hull has a rim that shows a slab's edge gets its top
-    over that hull. Nothing where the scanners' height is unknown. Normals point up; the third
-    array numbers each slab."""
-    if not np.isfinite(eye):
-        return _stack([])
-    flip = np.array([1.0, 1.0, -1.0])
-    pts, normals, parts = undersides(points * flip, spacing, -eye, grounded=False)  # nothing stands on a top
-    return pts * flip, normals * flip, parts
 
 
 def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:
@@ -459,6 +461,10 @@ def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
     for plane, idx in _facet_planes(pts, normals, fit, np.random.default_rng(0)):
         o, u, v = frame(plane, pts[idx].mean(0))
         uv = np.c_[(pts[idx] - o) @ u, (pts[idx] - o) @ v]
+        # the raster along the face's own longest direction, so that it turns with the object
+        axis = np.linalg.eigh(np.cov(uv.T))[1][:, -1]
+        u, v = axis[0] * u + axis[1] * v, -axis[1] * u + axis[0] * v
+        uv = np.c_[(pts[idx] - o) @ u, (pts[idx] - o) @ v]
         lo = uv.min(0)
         ij = np.floor((uv - lo) / cell).astype(int)
         shape = tuple(ij.max(0) + 1)
@@ -489,7 +495,10 @@ def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
             inner = ~dilate(np.pad(~region, 1, constant_values=True))[1:-1, 1:-1]
             if crowd[inner].sum() > FACET_THIN * mine.sum():
                 continue
+            # points half a cell apart within the hull of the returns themselves, not of their cells
+            hull = convex_hull(uv[mine])
             at = ((np.argwhere(region)[:, None, :] + sub[None]).reshape(-1, 2)) * cell + lo
+            at = at[in_hull(at, hull)]
             out.append((o + at[:, :1] * u + at[:, 1:] * v, side * plane[:3], part))
             part += 1
     if not out:
@@ -500,4 +509,4 @@ def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
 
 
 PRIORS = {"box": box, "cylinder": cylinder, "mirror": mirror, "levels": levels, "undersides": undersides,
-          "topsides": topsides, "facets": facets}  # fmt: skip
+          "facets": facets}  # fmt: skip

@@ -16,12 +16,12 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   mirrored object also gets its levels (`_priors.levels`, `FINISHED`): the horizontal surfaces
   its scan shows below the scanners, and its top, carried across it, each dropped where a
   scanner saw through; no reflection restores a top that no side shows. Every object, whatever
-  was chosen, gets the undersides of the slabs its scan shows from above and the tops of those
-  it shows from below, above the scanners (`_priors.undersides`, `_priors.topsides`): no
-  scanner above a table sees under its top, none below a shelf board sees onto it; and, with
+  was chosen, gets the undersides of the slabs its scan shows from above (`_priors.undersides`):
+  no scanner above a table sees under its top; and, with
   `facets`, each flat face filled over the hull of what the scan shows of it (`_priors.facets`:
-  a side met at a grazing angle returns a few points, a neighbour's shadow none); all these
-  `FINISH_ALL`, not with `select: none`.
+  a side met at a grazing angle returns a few points, a neighbour's shadow none; unless that
+  adds under `SMALL_FILL` of the observed points); all these `FINISH_ALL`, not with
+  `select: none`.
 
 The **self-check** (`select: auto`) picks among them from the scan alone. It hides `trials`
 patches of the observed points (the top first, as scanners miss a machine's top; `_patches`), lets
@@ -62,7 +62,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 21
+VERSION = 24
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -71,8 +71,9 @@ GIVES = PointCloud
 
 log = logging.getLogger(__name__)
 PRIOR = 20  # self-check: points of precision 1 every candidate starts with
+SMALL_FILL = 0.02  # facets: faces that add fewer points than this share of the observed add none
 FINISHED = {"mirror": "levels"}  # a chosen candidate -> the prior that completes it further
-FINISH_ALL = ("undersides", "topsides", "facets")  # every object, whatever was chosen (facets if asked)
+FINISH_ALL = ("undersides", "facets")  # every object, whatever was chosen (facets if asked)
 Candidate = Literal["fmpnet", "fmpnet_adapted", "box", "cylinder", "mirror"]
 
 
@@ -335,7 +336,7 @@ class _Completer:
         if name.startswith("fmpnet"):
             points, normals, parts = self.fmpnet(world, name), None, []
         else:
-            needs_eye = name in ("levels", "undersides", "topsides")  # they need the scanners' height
+            needs_eye = name in ("levels", "undersides")  # they need the scanners' height
             extra = {"eye": self.eye} if needs_eye else {}
             if name == "facets" and self.origins is not None and len(self.origins) == len(world):
                 extra = {"origins": self.origins}
@@ -511,7 +512,11 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     finishers = [FINISHED[chosen]] if chosen in FINISHED else []
     finishers += [n for n in FINISH_ALL if n != "facets" or config.facets] if config.select != "none" else []
     for name in finishers:
-        fill = _join(fill, _fill(name, world, cloud, views, complete, limit, config), limit)
+        joined = _join(fill, _fill(name, world, cloud, views, complete, limit, config), limit)
+        if name == "facets" and joined["finish_added"] < SMALL_FILL * len(cloud):
+            finishes[name] = 0  # a few points across a face change the mesh more than they fill
+            continue
+        fill = joined
         finishes[name] = fill["finish_added"]
     far, new = fill["far"], fill["new"]
     meta = {**cloud.meta, "completion": {

@@ -170,17 +170,3 @@ def test_facets_fill_a_face_returned_sparsely_and_face_its_scanner():
     assert len(np.unique(parts[on_side])) == 1
     clutter, _, _ = _priors.facets(rng.uniform(0, 1, (3000, 3)), 0.02)
     assert len(clutter) == 0
-
-
-def test_a_board_above_the_scanners_gets_its_top():
-    """A 1.6 x 0.5 m board 4 cm thick at 2.0 m, seen from scanners at 1.5 m: its underside, its
-    front edge and the posts it rests on. Its top is added over the underside's hull, 4 cm up,
-    normals up; with the scanners above it, or unknown, nothing."""
-    bottom = grid((0.0, 1.6), (0.0, 0.5), (2.0,))
-    edge = grid((0.0, 1.6), (0.0,), (2.0, 2.04))
-    posts = [grid((x, x + 0.04), (0.0,), (0.0, 2.0)) for x in (0.0, 1.56)]
-    scan = np.concatenate([bottom, edge, *posts])
-    pts, normals, _ = _priors.topsides(scan, 0.02, eye=1.5)
-    assert len(pts) > 0.9 * len(bottom) and np.allclose(pts[:, 2], 2.04, atol=0.021)
-    assert (normals[:, 2] == 1).all() and pts[:, 1].max() > 0.45
-    assert len(_priors.topsides(scan, 0.02, eye=2.5)[0]) == 0 and len(_priors.topsides(scan, 0.02)[0]) == 0
