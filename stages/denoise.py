@@ -255,14 +255,6 @@ def _grazing(
     return (counts >= config.min_neighbors) & on_plane & grazing
 
 
-def _polar(xyz: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(azimuth x cos(elevation), elevation) (n, 2) and range (n,) of points (n, 3) from `origin` (3,)."""
-    v = xyz - origin
-    r = np.linalg.norm(v, axis=1)
-    el = np.arcsin(np.clip(v[:, 2] / np.maximum(r, 1e-9), -1, 1))
-    return np.stack([np.arctan2(v[:, 1], v[:, 0]) * np.cos(el), el], 1), r
-
-
 def _seen_through(pts: np.ndarray, index: np.ndarray, origins: np.ndarray, margin: float) -> np.ndarray:
     """(n,) bool: which points (n, 3), each returned by scanner `index` (n,) of `origins` (k, 3),
     lie more than `margin` in front of another scanner's nearest return around the ray to them
@@ -270,6 +262,8 @@ def _seen_through(pts: np.ndarray, index: np.ndarray, origins: np.ndarray, margi
     unless they lie on a surface (their 16 nearest points nearly in a plane, `SEE_THROUGH_FLAT`)
     that the ray would meet above `SEE_THROUGH_DEG` of incidence: a ray that steep returns
     nothing, and the returns beside it (from behind an edge) say nothing of the point."""
+    from dtpipe.completion.freespace import FreeSpace
+
     o3d = _o3d.o3d()
     rng = np.random.default_rng(0)
     votes = []
@@ -277,7 +271,7 @@ def _seen_through(pts: np.ndarray, index: np.ndarray, origins: np.ndarray, margi
         mine = np.flatnonzero(index == j)
         if len(mine) < 64 or len(mine) == len(pts):
             continue
-        ang, r = _polar(pts, origin)
+        ang, r = FreeSpace.polar(pts, origin, 0.0)  # azimuth x cos(elevation), elevation; range
         sub = rng.choice(mine, min(len(mine), 4096), replace=False)
         nns = o3d.core.nns.NearestNeighborSearch(
             o3d.core.Tensor(np.c_[ang[mine], np.zeros(len(mine))].astype(np.float32))
