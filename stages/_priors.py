@@ -16,17 +16,23 @@ normals (m, 3), or None where the prior does not know them:
 - `mirror`: the points reflected across the footprint's two vertical mid-planes and turned half
   a turn about its vertical axis; suits symmetric equipment seen from one side;
 - `levels`: every horizontal surface the scan shows below the scanners (table tops, shelf
-  boards) and the object's top, carried across the object at its height, with the undersides of
+  boards) and the object's top, if below them too, carried across the object at its height, with the undersides of
   the slabs among them (the stage adds them to a mirrored object: what no side shows, no
   reflection restores);
 - `undersides`: the undersides of the slabs the scan shows from above, under what it shows of
   them (the stage adds them to every object);
 - `facets`: every flat face of the scan over the hull of what it shows of it, where a scanner
   met it at a grazing angle or a neighbour's shadow crosses it (the stage adds them to every
-  object).
+  object);
+- `lids`: the top and the hidden sides of every solid block whose walls' upper edges the scan
+  shows (a machine's body and the head on it, a cabinet, seen from below their tops); the
+  stage adds them to objects no other prior closes.
 
-`levels` and `undersides` take the scanners' lowest height too, `facets` each point's scanner; they return, third, each point's level or face: the stage judges each on its
-own and drops those that stand where a scanner saw through.
+`levels` and `undersides` take the scanners' lowest height too, `facets` each point's scanner;
+they, and `lids`, return, third, each point's level, face or block: the stage judges each on its
+own and drops those that stand where a scanner saw through. Strays trailing off an edge
+(`_joined`: mixed pixels, each on its own ray) are left out of the box, the reflections and the
+levels, undersides and lids.
 """
 
 from __future__ import annotations
@@ -49,6 +55,14 @@ FACET_BRIDGE = 0.12  # facets: m between a face's returns that still join them (
 FACET_AREA = 0.3  # facets: m^2 of hull a face must span to be filled
 FACET_COVER = 0.5  # facets: the share of its hull a face's bridged returns must cover
 FACET_THIN = 0.5  # facets: points just off a face (1-3 fits, inside its rim) per point on it, at most
+LID_EDGE = 8  # lids: cells whose walls end at one height that make a rim
+LID_BRIDGE = 0.5  # lids: m between the cells of one rim, at most (corners return little)
+LID_AREA = 0.05  # lids: m^2 a rim must enclose
+LID_OPEN = 0.1  # lids: the share of a lid's inner cells that may show points below it (an open top)
+LID_DEPTH = 0.3  # lids: m a solid's sides run down from its rim (a board's or a deck's edge does not) ...
+LID_DEEP = 0.5  # ... in at least this share of the rim's cells, over half that height
+LID_SQUARE = 0.7  # lids: how square a rim's walls must be (`_square`; a block's, not a drum's)
+LID_CLOSED = 0.9  # lids: the share of an open block's edge its rim must run along to get its top
 
 
 def _grid(extent_u: float, extent_v: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -81,17 +95,25 @@ def _joined(points: np.ndarray) -> np.ndarray:
 
 
 def footprint(
-    points: np.ndarray, spare: int = 3, join: bool = False
+    points: np.ndarray,
+    spare: int = 3,
+    join: bool = False,
+    square: bool = False,
+    normals: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
     """The upright box of points (n, 3): centre xy (2,), rotation (2, 2) box -> world, half
     extents (2,), bottom z and top z, of the points joined to others (`_joined`, with `join`:
     strays trailing off an edge left out). Its sides and top leave out the `spare` outermost of
-    those on each side too, however sparse the far side's points are."""
+    those on each side too, however sparse the far side's points are. It is turned as the
+    minimum-area rectangle of the points is, or, with `square`, as their walls are where they
+    stand at right angles (`_walls_yaw`: a door proud of a cabinet's front, a stray at a corner
+    turn the rectangle by degrees; `normals` (n, 3): the points', where known)."""
     from dtpipe.stages._boxes import upright_box
 
-    points = _joined(points) if join else points
-    b = upright_box(points)
-    yaw = np.radians(b["yaw_deg"])
+    if join:
+        points, normals = _joined(points), None
+    yaw = _walls_yaw(_normals(points) if normals is None else normals) if square else None
+    yaw = np.radians(upright_box(points)["yaw_deg"]) if yaw is None else yaw
     r = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
     local = points[:, :2].astype(np.float64) @ r
     k = min(spare, (len(points) - 1) // 2)
@@ -104,7 +126,7 @@ def footprint(
 def box(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
     """Points on the sides and top of the upright box of `points`, strays off its edges left out
     (a hidden back placed by them stands centimetres out)."""
-    c, r, h, z0, z1 = footprint(points, join=True)
+    c, r, h, z0, z1 = footprint(points, join=True, square=True)
     out, normals = [], []
     corners = np.array([[-h[0], -h[1]], [h[0], -h[1]], [h[0], h[1]], [-h[0], h[1]]])
     for a, b in zip(corners, np.roll(corners, -1, axis=0), strict=True):
@@ -248,21 +270,48 @@ def _heights(z: np.ndarray, z0: float, step: float, need: float) -> list[float]:
     return [float(np.median(z[(b >= r[0]) & (b <= r[-1])])) for r in runs]
 
 
+def _normals(points: np.ndarray) -> np.ndarray:
+    """Unit normals (n, 3) of points (n, 3), each of its 16 nearest."""
+    from dtpipe.stages import _o3d
+
+    pc = _o3d.cloud(points.astype(np.float64))
+    pc.estimate_normals(_o3d.o3d().geometry.KDTreeSearchParamKNN(16))
+    return np.asarray(pc.normals)
+
+
+def _square(normals: np.ndarray) -> complex:
+    """The mean of exp(4i azimuth) of the walls among unit normals (n, 3): its angle / 4 turns a
+    grid square with them, its size says how square they are (1: a box's faces, all at right
+    angles; 0: a drum's, every way); 0 for fewer than 16 walls."""
+    wall = np.abs(normals[:, 2]) < 0.5
+    return (
+        complex(np.exp(4j * np.arctan2(normals[wall, 1], normals[wall, 0])).mean())
+        if wall.sum() >= 16
+        else 0j
+    )
+
+
+def _walls_yaw(normals: np.ndarray) -> float | None:
+    """The turn (radians) that squares the grid with the walls of unit normals (n, 3) (`_square`:
+    the front and a side of a box agree, where the minimum-area rectangle of an L of two sides
+    may lie along its diagonal); None where the walls agree on none."""
+    mean = _square(normals)
+    return float(np.angle(mean) / 4) if abs(mean) > 0.5 else None
+
+
 class _Levels:
-    """What `levels` and `undersides` share for points (n, 3): the footprint grid (cells
+    """What `levels`, `undersides` and `lids` share for points (n, 3) (`pts`: those joined to
+    others, `_joined`): the footprint grid (squared with the walls, `footprint`; cells
     `cell` wide, `shape`, each point's cell `ij` (n, 2)), the points' normals' vertical share `nz`
     (n,), and the heights `found` below `eye` where at least `LEVEL_AREA` of horizontal surface
     shows (normals within 25 degrees of vertical; above the scanners, the bottoms of pipes side by
     side would look like one)."""
 
     def __init__(self, points: np.ndarray, spacing: float, eye: float) -> None:
-        from dtpipe.stages import _o3d
-
-        self.pts = pts = points.astype(np.float64)
-        pc = _o3d.cloud(pts)
-        pc.estimate_normals(_o3d.o3d().geometry.KDTreeSearchParamKNN(16))
-        self.nz = np.abs(np.asarray(pc.normals)[:, 2])
-        self.c, self.r, self.h, self.z0, self.z1 = footprint(pts)
+        self.pts = pts = _joined(points.astype(np.float64))
+        self.normals = _normals(pts)
+        self.nz = np.abs(self.normals[:, 2])
+        self.c, self.r, self.h, self.z0, self.z1 = footprint(pts, square=True, normals=self.normals)
         self.cell = max(2 * spacing, 0.02, float(np.sqrt(4 * self.h.prod() / MAX_POINTS)))
         self.band = max(3 * spacing, 0.03)
         self.gap = max(2 * spacing, 0.02)  # between an edge's points, at most
@@ -329,7 +378,9 @@ def levels(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points on every level of `points`: the heights below `eye` (the lowest scanner's) where
     horizontal surface shows (`_Levels`), and the top (the highest height with 8 points within 3
-    spacings below it: stray returns above it do not count). A level covers the convex hull of
+    spacings below it: stray returns above it do not count) where it is below `eye` too (above the
+    scanners the highest returns of pipes side by side made a plane across them; `lids` closes a
+    solid's top there). A level covers the convex hull of
     the object's points within 3 spacings of its height, reflected across the footprint's
     mid-planes (a board seen at its front edge and posts spans the rack; a top seen on two sides
     spans the box), less what lies beyond a wall rising from it (points with horizontal normals up
@@ -345,7 +396,7 @@ def levels(
     down = np.sort(pts[:, 2])[::-1]
     dense = np.flatnonzero(down[:-7] - down[7:] <= g.band) if len(down) > 8 else []
     top = float(down[dense[0]]) if len(dense) else g.z1  # the highest with 8 points a band below it
-    if not found or top - max(found) > g.band:
+    if top < eye and (not found or top - max(found) > g.band):  # a top above the scanners: `lids`
         found.append(top)
     wall = g.nz < 0.5
     surfaces = []
@@ -397,9 +448,11 @@ def undersides(
 
 
 def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:
-    """`points` reflected across both vertical mid-planes of their footprint box and turned half a
-    turn about its vertical axis (three copies)."""
-    c, r, _, _, _ = footprint(points)
+    """`points` joined to others (`_joined`: a stray off an edge, reflected, stands where a
+    scanner saw empty) reflected across both vertical mid-planes of their footprint box and turned
+    half a turn about its vertical axis (three copies)."""
+    points = _joined(points)
+    c, r, _, _, _ = footprint(points, square=True)
     local = (points[:, :2] - c) @ r  # box frame
     out = []
     for flip in ((-1, 1), (1, -1), (-1, -1)):
@@ -508,5 +561,148 @@ def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
             np.concatenate([np.full(len(p), k) for p, _, k in out]))  # fmt: skip
 
 
+def _spread(grid: np.ndarray, reach: int) -> np.ndarray:
+    """The largest value of a 2-D raster within `reach` cells of each cell (a square window)."""
+    padded = np.pad(grid, reach, constant_values=-np.inf)
+    n, m = grid.shape
+    span = range(-reach, reach + 1)
+    return np.max([padded[reach + a : reach + a + n, reach + b : reach + b + m] for a in span for b in span], 0)  # fmt: skip
+
+
+def _deep(g: _Levels, wall: np.ndarray, height: float, at: np.ndarray) -> float:
+    """The share of the rim cells `at` (k, 2) of the grid of `g` whose walls (points `wall` (n,)
+    bool), counted with the 8 cells around, fill at least half the bands `g.band` high from
+    `height` down `LID_DEPTH` (or 0.8 of the way to the object's bottom, where that is less)."""
+    depth = min(LID_DEPTH, 0.8 * (height - g.z0))
+    bands = max(1, int(depth / g.band))
+    z = g.pts[wall, 2]
+    b = np.floor((height + g.band / 2 - z) / g.band).astype(int)
+    ok = (b >= 0) & (b < bands)
+    occupied = np.zeros((*g.shape, bands), bool)
+    occupied[g.ij[wall][ok, 0], g.ij[wall][ok, 1], b[ok]] = True
+    padded = np.pad(occupied, ((1, 1), (1, 1), (0, 0)))
+    n, m = g.shape
+    around = np.any([padded[1 + a : 1 + a + n, 1 + c : 1 + c + m] for a in (-1, 0, 1) for c in (-1, 0, 1)], 0)
+    return float((around[at[:, 0], at[:, 1]].mean(1) >= 0.5).mean())
+
+
+def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points on the hidden tops and sides of the solid blocks of `points` (a machine's body and
+    the head on it, a cabinet), on the footprint grid of `_Levels` squared with the walls.
+
+    A rim is a chain of at least `LID_EDGE` cells (gaps up to `LID_BRIDGE`) whose walls end at
+    one height with nothing above them there or next door. It makes a block where its walls run
+    down `LID_DEPTH` (`_deep`: a board's or a deck's edge does not) and stand at right angles
+    (`LID_SQUARE`: a drum's do not). The rim, reflected across the middle of its own extent (two
+    sides seen span the block), encloses the lid at that height, less the cells a higher lid holds
+    or something rises above, over at least `LID_AREA`. Where more than `LID_OPEN` of its inner
+    cells (two in from its edge) show points below it, it is no solid (a bin, a shelf): it gets
+    the lid alone where its rim runs round `LID_CLOSED` of its edge (a cabinet open in front),
+    else nothing. A solid's lid gets its sides, down to the lid beside it below, else to the
+    object's bottom, where the lid's returns end on that side. Normals point out of the block (up, or across at a side);
+    the third array numbers each lid, its sides with it (a solid's sides are as hidden as its
+    top), for the stage to judge as one."""
+    from dtpipe.stages._planes import components, convex_hull, dilate, in_hull
+
+    g = _Levels(points, spacing, np.inf)
+    pts, shape, n = g.pts, tuple(g.shape), int(g.shape.prod())
+    cell = g.ij[:, 0] * shape[1] + g.ij[:, 1]
+    z = pts[:, 2]
+    top, bottom, wall_top = np.full(n, -np.inf), np.full(n, np.inf), np.full(n, -np.inf)
+    np.maximum.at(top, cell, z)
+    np.minimum.at(bottom, cell, z)
+    wall = g.nz < 0.5
+    np.maximum.at(wall_top, cell[wall], z[wall])
+    # a wall ends where nothing stands above it, in its column or the 8 around (a wall that goes on
+    # up next door, its returns sparse here, does not end)
+    around = _spread(top.reshape(shape), 1)
+    edge = np.isfinite(wall_top) & (around.ravel() <= wall_top + g.band)
+    rims = _heights(wall_top[edge], g.z0, g.band, LID_EDGE)
+    top, bottom = top.reshape(shape), bottom.reshape(shape)
+    held = np.full(shape, -np.inf)  # the height of the lid over each cell
+    found = []
+    rings = []  # each rim: its height and its cells, a chain of edge cells (gaps up to LID_BRIDGE bridged)
+    for height in sorted(rims, reverse=True):
+        mask = (edge & (np.abs(wall_top - height) <= g.band)).reshape(shape)
+        grown = mask
+        for _ in range(max(1, round(LID_BRIDGE / g.cell / 2))):
+            grown = dilate(grown)
+        labels, count = components(grown)
+        for j in range(count):
+            at = np.argwhere(mask & (labels == j))
+            if len(at) >= LID_EDGE:  # at the height its walls reach (grazing rays miss an edge's last cm)
+                rings.append((float(np.quantile(wall_top.reshape(shape)[at[:, 0], at[:, 1]], 0.9)), at))
+    for height, at in rings:
+        if _deep(g, wall, height, at) < LID_DEEP:
+            continue  # a board's edge, a deck's: no solid's sides
+        ring = np.zeros(shape, bool)
+        ring[at[:, 0], at[:, 1]] = True
+        if abs(_square(g.normals[ring[g.ij[:, 0], g.ij[:, 1]] & wall])) < LID_SQUARE:
+            continue  # a drum's rim, a robot's base: no block
+        mid = at.min(0) + at.max(0)
+        spread = np.concatenate([at, [mid[0], 0] + [-1, 1] * at, [0, mid[1]] + [1, -1] * at, mid - at])
+        region = in_hull(g.centres, convex_hull(spread + 0.5)).reshape(shape)
+        region[at[:, 0], at[:, 1]] = True
+        region &= np.isinf(held) & (top <= height + g.band)
+        inner = region.copy()
+        for _ in range(2):
+            inner = ~dilate(np.pad(~inner, 1, constant_values=True))[1:-1, 1:-1]
+        if region.sum() * g.cell**2 < LID_AREA or not inner.any():
+            continue
+        solid = (inner & (bottom < height - g.band)).sum() <= LID_OPEN * inner.sum()
+        edge_cells = region & dilate(np.pad(~region, 1, constant_values=True))[1:-1, 1:-1]
+        closed = (edge_cells & dilate(dilate(ring))).sum() >= LID_CLOSED * edge_cells.sum()
+        if not (solid or closed):
+            continue  # it shows what is below its top, and its rim does not go round: no block
+        held[region] = height
+        found.append((height, region, solid))
+    out = []
+    k = max(1, round(g.cell / max(spacing, 1e-3)))
+    along = (np.arange(k) + 0.5) / k
+    local = ((pts[:, :2] - g.c) @ g.r + g.h) / g.cell  # the points in grid units
+    for lid, (height, region, solid) in enumerate(found):
+        out.append((g.surface(region, height), np.array([0.0, 0.0, 1.0]), lid))
+        if not solid:
+            continue  # a cabinet open in front, its top panel seen all round: the top alone
+        own = region[g.ij[:, 0], g.ij[:, 1]]
+        # a side goes down to the lower lid beside it (within 2 cells: the wall between them is
+        # no one's), else to the bottom
+        beside = _spread(np.where(held < height - g.band, held, -np.inf), 2)
+        for d in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            at = np.argwhere(region)
+            nb = at + d
+            inside = np.all((nb >= 0) & (nb < shape), axis=1)
+            below = np.full(len(at), g.z0)
+            below[inside] = np.maximum(beside[nb[inside, 0], nb[inside, 1]], g.z0)
+            nbc = np.clip(nb, 0, np.array(shape) - 1)
+            rises = np.maximum(held, top)[nbc[:, 0], nbc[:, 1]] > height + g.band  # a higher part next door
+            keep = ~(inside & (region[nbc[:, 0], nbc[:, 1]] | rises)) & (below < height - g.band)
+            at, below = at[keep], below[keep]
+            if not len(at):
+                continue
+            # k points across each cell, a spacing apart down to what is below, where the lid's
+            # returns end on that side in the cell's row (a hidden back where its sides end), else
+            # at the cell's middle
+            a = 1 - abs(d[0])  # the grid axis the side faces along, and the one it runs along
+            ends = np.full(shape[a], -np.inf * d[a])
+            (np.maximum if d[a] > 0 else np.minimum).at(ends, g.ij[own, a], local[own, a])
+            uv = np.repeat(at + 0.5, k, axis=0)
+            uv[:, 1 - a] = np.repeat(at[:, 1 - a], k) + np.tile(along, len(at))
+            end = ends[np.repeat(at[:, a], k)]
+            uv[:, a] = np.where(np.isfinite(end), np.clip(end, uv[:, a] - 0.5, uv[:, a] + 0.5), uv[:, a])
+            low = np.repeat(below, k)
+            steps = np.maximum(np.ceil((height - low) / max(spacing, 1e-3)).astype(int), 1)
+            rows = np.repeat(np.arange(len(uv)), steps)
+            frac = (np.arange(len(rows)) - np.repeat(np.cumsum(steps) - steps, steps) + 0.5) / steps[rows]
+            zz = low[rows] + frac * (height - low[rows])
+            xy = (uv[rows] * g.cell - g.h) @ g.r.T + g.c
+            normal = np.r_[g.r @ np.array(d, float), 0.0]
+            out.append((np.c_[xy, zz], normal, lid))
+    if not out:
+        return _stack([])
+    return (np.concatenate([p for p, _, _ in out]), np.concatenate([np.broadcast_to(q, p.shape) for p, q, _ in out]),
+            np.concatenate([np.full(len(p), j) for p, _, j in out]))  # fmt: skip
+
+
 PRIORS = {"box": box, "cylinder": cylinder, "mirror": mirror, "levels": levels, "undersides": undersides,
-          "facets": facets}  # fmt: skip
+          "facets": facets, "lids": lids}  # fmt: skip

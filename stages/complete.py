@@ -14,13 +14,16 @@ candidates (`candidates`) each infer the object's whole surface from its observe
 - `box`, `cylinder`, `mirror`: the shape priors of `_priors` (upright box, vertical surface of
   revolution with the scanned profile, reflections across the footprint's mid-planes). A
   mirrored object also gets its levels (`_priors.levels`, `FINISHED`): the horizontal surfaces
-  its scan shows below the scanners, and its top, carried across it, each dropped where a
-  scanner saw through; no reflection restores a top that no side shows. Every object, whatever
+  its scan shows below the scanners, its top too where it is below them, carried across it,
+  each dropped where a scanner saw through; no reflection restores a top that no side shows. Every object, whatever
   was chosen, gets the undersides of the slabs its scan shows from above (`_priors.undersides`):
-  no scanner above a table sees under its top; and, with
+  no scanner above a table sees under its top; with
   `facets`, each flat face filled over the hull of what the scan shows of it (`_priors.facets`:
-  a side met at a grazing angle returns a few points, a neighbour's shadow none; unless that
-  adds under `SMALL_FILL` of the observed points); all these `FINISH_ALL`, not with
+  a side met at a grazing angle returns a few points, a neighbour's shadow none); and, with
+  `lids`, unless a prior that closes the object itself was chosen (`CLOSED`), the hidden top and
+  sides of each solid block its walls' upper edges outline (`_priors.lids`: a machine's body and
+  the head on it, kept only where no scanner saw through `SOLID` of them); facets and lids only
+  where they add `SMALL_FILL` of the observed points; all these `FINISH_ALL`, not with
   `select: none`.
 
 The **self-check** (`select: auto`) picks among them from the scan alone. It hides `trials`
@@ -62,7 +65,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 24
+VERSION = 33
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -73,7 +76,9 @@ log = logging.getLogger(__name__)
 PRIOR = 20  # self-check: points of precision 1 every candidate starts with
 SMALL_FILL = 0.02  # facets: faces that add fewer points than this share of the observed add none
 FINISHED = {"mirror": "levels"}  # a chosen candidate -> the prior that completes it further
-FINISH_ALL = ("undersides", "facets")  # every object, whatever was chosen (facets if asked)
+FINISH_ALL = ("undersides", "facets", "lids")  # every object, whatever was chosen (facets, lids if asked) ...
+CLOSED = ("box", "cylinder")  # ... but lids: these close the object's top and sides themselves
+SOLID = 0.9  # lids: the share of a lid's and its sides' points off the scan no scanner saw through, at least
 Candidate = Literal["fmpnet", "fmpnet_adapted", "box", "cylinder", "mirror"]
 
 
@@ -147,6 +152,10 @@ class Config(StageConfig):
     facets: bool = Field(
         True,
         description="Fill every flat face of each object over the hull of what its scan shows of it (grazing stretches, shadows); not with select: none.",
+    )
+    lids: bool = Field(
+        True,
+        description="Close the hidden top and sides of each solid block of an object (a machine's body, its head, a cabinet) where its walls' upper edges outline it; not with select: none.",
     )
     min_points: int = Field(
         64, ge=1, description="Objects with fewer observed points are passed through uncompleted."
@@ -352,21 +361,22 @@ class _Completer:
             points, normals = np.zeros((0, 3)), np.zeros((0, 3))
         normals = np.asarray(normals, np.float64).reshape(-1, 3)
         if parts and self.views is not None and len(points):
-            keep = self._plausible_parts(world, points, normals, parts[0])
+            need = SOLID if name == "lids" else self.config.min_plausible
+            keep = self._plausible_parts(world, points, normals, parts[0], need)
             points, normals = points[keep], normals[keep]
         return points, normals, oriented
 
     def _plausible_parts(self, world: np.ndarray, points: np.ndarray, normals: np.ndarray,
-                         parts: np.ndarray) -> np.ndarray:  # fmt: skip
+                         parts: np.ndarray, need: float) -> np.ndarray:  # fmt: skip
         """(m,) bool: the points of the parts (numbers (m,)) whose points away from the scan `world`
         (n, 3) stand where no scanner saw through (`_fill`'s plausibility, part by part) in at least
-        `min_plausible` of cases."""
+        `need` of cases."""
         far = _nearest(points, world)[1] > self.limit
         deep = _hidden(self.views, self.pose, points, normals, max(self.limit, self.config.plausible_depth))
         keep = np.ones(len(points), bool)
         for part in np.unique(parts):
             at = (parts == part) & far
-            if at.any() and (deep & at).sum() < self.config.min_plausible * at.sum():
+            if at.any() and (deep & at).sum() < need * at.sum():
                 keep[parts == part] = False
         return keep
 
@@ -510,10 +520,12 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     # scanner above it sees, whatever else completes the object (unless told to add nothing)
     finishes = {}
     finishers = [FINISHED[chosen]] if chosen in FINISHED else []
-    finishers += [n for n in FINISH_ALL if n != "facets" or config.facets] if config.select != "none" else []
+    asked = {"facets": config.facets, "lids": config.lids}
+    finishers += [n for n in FINISH_ALL if asked.get(n, True) and not (n == "lids" and chosen in CLOSED)
+                  ] if config.select != "none" else []  # fmt: skip
     for name in finishers:
         joined = _join(fill, _fill(name, world, cloud, views, complete, limit, config), limit)
-        if name == "facets" and joined["finish_added"] < SMALL_FILL * len(cloud):
+        if name in asked and joined["finish_added"] < SMALL_FILL * len(cloud):
             finishes[name] = 0  # a few points across a face change the mesh more than they fill
             continue
         fill = joined

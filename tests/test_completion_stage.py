@@ -286,7 +286,7 @@ def test_a_level_that_stands_where_the_scanner_saw_through_is_dropped(model_file
     obj, scene, _ = scanned(parts, res=0.3)
     out = run(obj, scene, model=model_file, select="mirror")
     info = out.meta["completion"]
-    assert info["finishes"] == {"levels": 0, "undersides": 0, "facets": 0}  # its top was seen; no slab
+    assert info["finishes"] == {"levels": 0, "undersides": 0, "facets": 0, "lids": 0}  # its top was seen; no slab
     added = out.points[len(obj) :].astype(np.float64)
     high = added[added[:, 2] > 0.8]
     posts = np.array([[1.65, 0.15], [2.35, 0.15], [1.65, -0.15], [2.35, -0.15]])  # and its reflections
@@ -313,6 +313,31 @@ def test_a_mirrored_table_gets_its_underside_facing_down(model_file):
     assert (under & inside).sum() > 0.5 * 1.0 * 0.6 / out.meta["completion"]["spacing"] ** 2  # most of it
     normals = out.normals[len(obj) :]
     assert (normals[under & inside, 2] < -0.9).mean() > 0.95  # out of the slab: down
+
+
+def test_a_machine_seen_from_below_its_top_gets_its_lids_and_hidden_sides(model_file):
+    # a 1.2 x 2 x 1.3 m body with a 0.5 x 0.8 x 0.5 m head on its top, 3 m before a scanner 1.2 m
+    # up and off to one side: it sees the front and one side of each, no top and neither back
+    body, head = ((1.2, 2.0, 1.3), (3.5, 0.0, 0.65)), ((0.5, 0.8, 0.5), (3.5, 0.0, 1.55))
+    obj, scene, _ = scanned([body, head], station=(0.0, -2.5, 1.2), res=0.3)
+    out = run(obj, scene, model=model_file, candidates=["cylinder"])  # nothing else closes it
+    info = out.meta["completion"]
+    assert info["method"] == "none" and info["finishes"]["lids"] > 0
+    added = out.points[len(obj) :].astype(np.float64)
+
+    def off(p, size, centre):  # distance of points (m, 3) to a box's surface
+        q = np.abs(p - centre) - np.asarray(size) / 2
+        return np.abs(np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(1), 0))
+
+    miss = np.minimum(off(added, *body), off(added, *head))
+    assert np.median(miss) < 0.015 and np.quantile(miss, 0.95) < 0.04  # within a cell of the grid (4 cm)
+    spacing = info["spacing"]
+    top = added[np.abs(added[:, 2] - 1.3) < 0.02]
+    assert len(top) > 0.6 * (1.2 * 2.0 - 0.5 * 0.8) / spacing**2  # the body's top, but under the head
+    assert not ((np.abs(top[:, 0] - 3.5) < 0.2) & (np.abs(top[:, 1]) < 0.35)).any()
+    assert (np.abs(added[:, 2] - 1.8) < 0.02).sum() > 0.6 * 0.5 * 0.8 / spacing**2  # the head's top
+    back = added[np.abs(added[:, 0] - 4.1) < 0.03]  # the body's back, down to the floor
+    assert back[:, 2].min() < 0.1 and np.ptp(back[:, 1]) > 1.8
 
 
 def test_a_finishing_prior_adds_nothing_twice():

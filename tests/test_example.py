@@ -156,13 +156,14 @@ def test_example_twin_is_within_its_bounds_of_the_truth(runs):
     assert ev["meshes"]["max_p95_mesh_to_truth"] < 0.08, meshes
     # occluded sides stay missing where the self-check leaves an object as scanned: completeness is
     # worse than accuracy there; the objects it completes come within 2 cm of their truth on average
-    methods = _completions(runs[-2].parent)
+    completions = _completions(runs[-2].parent)
     for m in meshes:
-        if methods[m["segment"]] == "none":
+        method, added = completions[m["segment"]]
+        if method == "none" or added < 0.1:  # as scanned, or nearly: a reflection that lands on the scan
             assert m["mean_truth_to_mesh"] > m["mean_mesh_to_truth"], m
         else:
             assert m["mean_truth_to_mesh"] < 0.02, m
-    assert set(methods.values()) - {"none"}
+    assert {method for method, _ in completions.values()} - {"none"}
 
 
 def test_completion_covers_more_hidden_surface_and_never_less(runs, tmp_path):
@@ -200,14 +201,16 @@ def test_completion_covers_more_hidden_surface_and_never_less(runs, tmp_path):
     assert gain > 0.01  # at least one object completed, and it shows
     assert after["structure"]["all"]["all"]["5cm"] >= 0.98  # floor and walls to their full extent
     assert after["accuracy"]["equipment"]["p95_m"] < 0.05  # measured 4.2 cm
-    methods = set(_completions(root).values())
+    methods = {method for method, _ in _completions(root).values()}
     assert methods <= {"none", "fmpnet", "box", "cylinder", "mirror"} and methods - {"none"}
 
 
-def _completions(root: Path) -> dict[str, str]:
-    """Each object's segment -> the candidate the complete stage chose for it."""
+def _completions(root: Path) -> dict[str, tuple[str, float]]:
+    """Each object's segment -> the candidate the complete stage chose for it, and the points
+    it added per observed point."""
     from dtpipe.evaluate import _Run
 
     run = _Run(root / "out", root / "cache")
     items = run.load(run.stage("complete")).items
-    return {it.name: it.meta["completion"]["method"] for it in items if "completion" in it.meta}
+    return {it.name: (it.meta["completion"]["method"], it.meta["completion"]["added"] / it.meta["completion"]["observed"])
+            for it in items if "completion" in it.meta}  # fmt: skip

@@ -170,3 +170,62 @@ def test_facets_fill_a_face_returned_sparsely_and_face_its_scanner():
     assert len(np.unique(parts[on_side])) == 1
     clutter, _, _ = _priors.facets(rng.uniform(0, 1, (3000, 3)), 0.02)
     assert len(clutter) == 0
+
+
+def machine(rng: np.random.Generator) -> np.ndarray:
+    """A 2 x 1.2 x 1.3 m body with a 0.8 x 0.6 x 0.5 m head on the middle of its top, scanned from
+    the front and both ends at eye height 1.5 m: no top is seen, nor the body's back or the head's."""
+    body = [grid((0.0, 2.0), (0.0,), (0.0, 1.3)), grid((0.0,), (0.0, 1.2), (0.0, 1.3)),
+            grid((2.0,), (0.0, 1.2), (0.0, 1.3))]  # fmt: skip
+    head = [grid((0.6, 1.4), (0.3,), (1.3, 1.8)), grid((0.6,), (0.3, 0.9), (1.3, 1.8)),
+            grid((1.4,), (0.3, 0.9), (1.3, 1.8))]  # fmt: skip
+    pts = np.concatenate(body + head)
+    return pts + rng.normal(0, 0.002, pts.shape)
+
+
+def test_lids_close_a_machine_and_its_head_where_their_walls_end():
+    pts, normals, parts = _priors.lids(machine(np.random.default_rng(0)), 0.02)
+    up = normals[:, 2] > 0.99
+    body = pts[up & (np.abs(pts[:, 2] - 1.3) < 0.02)]
+    assert body[:, 0].min() < 0.05 and body[:, 0].max() > 1.95 and 1.15 < body[:, 1].max() < 1.23
+    over_head = (body[:, 0] > 0.7) & (body[:, 0] < 1.3) & (body[:, 1] > 0.4) & (body[:, 1] < 0.8)
+    assert not over_head.any()  # the head stands there
+    head = pts[up & (np.abs(pts[:, 2] - 1.8) < 0.02)]
+    assert len(head) and head[:, 0].min() > 0.55 and head[:, 0].max() < 1.45 and head[:, 1].max() < 0.93
+    assert up.sum() == len(body) + len(head)  # two lids, nothing else on top
+    back = normals[:, 1] > 0.99  # the sides no scanner saw: the body's back runs down to its bottom ...
+    body_back = pts[back & (pts[:, 1] > 1.1)]
+    assert np.abs(body_back[:, 1] - 1.2).max() < 0.03 and body_back[:, 2].min() < 0.05
+    head_back = pts[back & (pts[:, 1] < 1.0)]  # ... the head's to the body's top
+    assert np.abs(head_back[:, 1] - 0.9).max() < 0.03 and head_back[:, 2].min() > 1.25
+    assert len(np.unique(parts)) == 2  # each lid with its sides
+
+
+def test_lids_leave_open_and_thin_things_open():
+    """A bin whose floor shows inside it is no solid: its rim goes round it, so it gets a lid
+    but no sides (the stage drops the lid where a scanner saw into the bin); a table whose top's
+    edge is a 6 cm slab on four legs closes nothing."""
+    walls = [grid((0.0, 1.0), (y,), (0.0, 0.6)) for y in (0.0, 0.8)] + [grid((x,), (0.0, 0.8), (0.0, 0.6)) for x in (0.0, 1.0)]
+    floor = grid((0.05, 0.95), (0.05, 0.75), (0.03,))
+    pts, normals, _ = _priors.lids(np.concatenate(walls + [floor]), 0.02)
+    assert len(pts) and (normals[:, 2] == 1).all() and np.allclose(pts[:, 2], 0.6, atol=0.01)
+    pts, _, _ = _priors.lids(np.concatenate(walls[:3] + [floor]), 0.02)  # one side unseen: its rim does not go round
+    assert len(pts) == 0
+    edges = [grid((0.0, 1.6), (y,), (0.69, 0.75)) for y in (0.0, 0.8)] + [grid((x,), (0.0, 0.8), (0.69, 0.75)) for x in (0.0, 1.6)]
+    legs = [grid((x, x + 0.06), (y,), (0.0, 0.69)) for x in (0.05, 1.49) for y in (0.05, 0.75)]
+    assert len(_priors.lids(np.concatenate(edges + legs), 0.02)[0]) == 0
+
+
+def test_strays_off_an_edge_neither_widen_the_mirror_nor_raise_a_top():
+    """A 1.2 x 0.8 m table top at 0.75 m seen on its front half, with 8 mixed pixels trailing up
+    to 30 cm off its right end (5 spacings and more) and 2-4 cm above it, each on its own ray: the reflection stays on
+    the table and its level at its top."""
+    top = grid((0.0, 1.2), (0.0, 0.4), (0.75,))
+    front = grid((0.0, 1.2), (0.0,), (0.0, 0.75))
+    off = np.array([0.1, 0.2, 0.12, 0.25, 0.14, 0.18, 0.3, 0.16])
+    strays = np.c_[1.2 + off, np.linspace(0.0, 0.4, 8), 0.77 + 0.02 * (off > 0.15)]
+    pts = np.concatenate([top, front, strays])
+    reflected, _ = _priors.mirror(pts, 0.02)
+    assert reflected[:, 0].min() > -0.02 and reflected[:, 0].max() < 1.22
+    levels, normals, _ = _priors.levels(pts, 0.02, eye=1.5)
+    assert np.abs(levels[normals[:, 2] > 0, 2] - 0.75).max() < 0.01
