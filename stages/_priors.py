@@ -87,7 +87,7 @@ def _joined(points: np.ndarray) -> np.ndarray:
     nns = o3d.core.nns.NearestNeighborSearch(q)
     nns.knn_index()
     _, d2 = nns.knn_search(q, 2)
-    radius = JOIN_REACH * float(np.median(np.sqrt(d2.numpy()[:, 1])))
+    radius = JOIN_REACH * max(float(np.median(np.sqrt(d2.numpy()[:, 1]))), 1e-6)  # duplicates: 0 apart
     nns.hybrid_index(radius)
     _, _, counts = nns.hybrid_search(q, radius, JOINED + 1)
     keep = counts.numpy() > JOINED
@@ -283,7 +283,8 @@ def _square(normals: np.ndarray) -> complex:
     """The mean of exp(4i azimuth) of the walls among unit normals (n, 3): its angle / 4 turns a
     grid square with them, its size says how square they are (1: a box's faces, all at right
     angles; 0: a drum's, every way); 0 for fewer than 16 walls."""
-    wall = np.abs(normals[:, 2]) < 0.5
+    flat = np.hypot(normals[:, 0], normals[:, 1])
+    wall = (flat > np.sqrt(0.75)) & (flat < 1.01)  # unit normals within 30 degrees of level, not degenerate ones
     return (
         complex(np.exp(4j * np.arctan2(normals[wall, 1], normals[wall, 0])).mean())
         if wall.sum() >= 16

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from dtpipe.stages import _priors
 
@@ -205,13 +206,15 @@ def test_lids_leave_open_and_thin_things_open():
     """A bin whose floor shows inside it is no solid: its rim goes round it, so it gets a lid
     but no sides (the stage drops the lid where a scanner saw into the bin); a table whose top's
     edge is a 6 cm slab on four legs closes nothing."""
-    walls = [grid((0.0, 1.0), (y,), (0.0, 0.6)) for y in (0.0, 0.8)] + [grid((x,), (0.0, 0.8), (0.0, 0.6)) for x in (0.0, 1.0)]
+    walls = [grid((0.0, 1.0), (y,), (0.0, 0.6)) for y in (0.0, 0.8)]
+    walls += [grid((x,), (0.0, 0.8), (0.0, 0.6)) for x in (0.0, 1.0)]
     floor = grid((0.05, 0.95), (0.05, 0.75), (0.03,))
     pts, normals, _ = _priors.lids(np.concatenate(walls + [floor]), 0.02)
     assert len(pts) and (normals[:, 2] == 1).all() and np.allclose(pts[:, 2], 0.6, atol=0.01)
-    pts, _, _ = _priors.lids(np.concatenate(walls[:3] + [floor]), 0.02)  # one side unseen: its rim does not go round
-    assert len(pts) == 0
-    edges = [grid((0.0, 1.6), (y,), (0.69, 0.75)) for y in (0.0, 0.8)] + [grid((x,), (0.0, 0.8), (0.69, 0.75)) for x in (0.0, 1.6)]
+    pts, _, _ = _priors.lids(np.concatenate(walls[:3] + [floor]), 0.02)
+    assert len(pts) == 0  # one side unseen: its rim does not go round
+    edges = [grid((0.0, 1.6), (y,), (0.69, 0.75)) for y in (0.0, 0.8)]
+    edges += [grid((x,), (0.0, 0.8), (0.69, 0.75)) for x in (0.0, 1.6)]
     legs = [grid((x, x + 0.06), (y,), (0.0, 0.69)) for x in (0.05, 1.49) for y in (0.05, 0.75)]
     assert len(_priors.lids(np.concatenate(edges + legs), 0.02)[0]) == 0
 
@@ -229,3 +232,14 @@ def test_strays_off_an_edge_neither_widen_the_mirror_nor_raise_a_top():
     assert reflected[:, 0].min() > -0.02 and reflected[:, 0].max() < 1.22
     levels, normals, _ = _priors.levels(pts, 0.02, eye=1.5)
     assert np.abs(levels[normals[:, 2] > 0, 2] - 0.75).max() < 0.01
+
+
+@pytest.mark.parametrize("name", sorted(_priors.PRIORS))
+def test_every_prior_takes_a_degenerate_scan(name):
+    """Points repeated five times over (0 apart: a file that stores each return twice and more),
+    on one line, at one height, in one spot: each prior returns finite points or none, no error."""
+    rng = np.random.default_rng(0)
+    for pts in (np.repeat(rng.uniform(0, 1, (40, 3)), 5, axis=0), np.c_[np.linspace(0, 2, 500), np.zeros((500, 2))],
+                np.c_[rng.uniform(0, 1, (800, 2)), np.zeros(800)], np.zeros((100, 3))):  # fmt: skip
+        out, normals, *_ = _priors.PRIORS[name](pts, 0.02)
+        assert np.isfinite(out).all() and (normals is None or len(normals) == len(out))
