@@ -284,7 +284,9 @@ def _square(normals: np.ndarray) -> complex:
     grid square with them, its size says how square they are (1: a box's faces, all at right
     angles; 0: a drum's, every way); 0 for fewer than 16 walls."""
     flat = np.hypot(normals[:, 0], normals[:, 1])
-    wall = (flat > np.sqrt(0.75)) & (flat < 1.01)  # unit normals within 30 degrees of level, not degenerate ones
+    wall = (flat > np.sqrt(0.75)) & (
+        flat < 1.01
+    )  # unit normals within 30 degrees of level, not degenerate ones
     return (
         complex(np.exp(4j * np.arctan2(normals[wall, 1], normals[wall, 0])).mean())
         if wall.sum() >= 16
@@ -682,15 +684,21 @@ def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np
             if not len(at):
                 continue
             # k points across each cell, a spacing apart down to what is below, where the lid's
-            # returns end on that side in the cell's row (a hidden back where its sides end), else
-            # at the cell's middle
-            a = 1 - abs(d[0])  # the grid axis the side faces along, and the one it runs along
-            ends = np.full(shape[a], -np.inf * d[a])
-            (np.maximum if d[a] > 0 else np.minimum).at(ends, g.ij[own, a], local[own, a])
+            # returns end on that side in the cell's strip (a hidden back where its sides end; the
+            # outermost tenth left out, strays), within the cell or the one inside it, else at the
+            # cell's middle
+            a = 1 - abs(d[0])  # the grid axis the side faces along
+            ends = np.full(shape[a], np.nan)
+            for strip in np.unique(at[:, a]):
+                mine = local[own & (g.ij[:, a] == strip), a]
+                if len(mine):
+                    ends[strip] = np.quantile(mine, 0.9 if d[a] > 0 else 0.1)
             uv = np.repeat(at + 0.5, k, axis=0)
             uv[:, 1 - a] = np.repeat(at[:, 1 - a], k) + np.tile(along, len(at))
             end = ends[np.repeat(at[:, a], k)]
-            uv[:, a] = np.where(np.isfinite(end), np.clip(end, uv[:, a] - 0.5, uv[:, a] + 0.5), uv[:, a])
+            inside = uv[:, a] - d[a]  # the middle of the cell inside
+            lo, hi = np.minimum(inside, uv[:, a]) - 0.5, np.maximum(inside, uv[:, a]) + 0.5
+            uv[:, a] = np.where(np.isfinite(end), np.clip(end, lo, hi), uv[:, a])
             low = np.repeat(below, k)
             steps = np.maximum(np.ceil((height - low) / max(spacing, 1e-3)).astype(int), 1)
             rows = np.repeat(np.arange(len(uv)), steps)
