@@ -16,8 +16,8 @@ normals (m, 3), or None where the prior does not know them:
 - `mirror`: the points reflected across the footprint's two vertical mid-planes and turned half
   a turn about its vertical axis; suits symmetric equipment seen from one side;
 - `levels`: every horizontal surface the scan shows below the scanners (table tops, shelf
-  boards) and the object's top, if below them too, carried across the object at its height, with the undersides of
-  the slabs among them (the stage adds them to a mirrored object: what no side shows, no
+  boards) and the object's top, if below them too, carried across the object at its height,
+  with the undersides of the slabs among them (the stage adds them to a mirrored object: what no side shows, no
   reflection restores);
 - `undersides`: the undersides of the slabs the scan shows from above, under what it shows of
   them (the stage adds them to every object);
@@ -589,53 +589,111 @@ def _deep(g: _Levels, wall: np.ndarray, height: float, at: np.ndarray) -> float:
     return float((around[at[:, 0], at[:, 1]].mean(1) >= 0.5).mean())
 
 
-def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points on the hidden tops and sides of the solid blocks of `points` (a machine's body and
-    the head on it, a cabinet), on the footprint grid of `_Levels` squared with the walls.
+def _rims(g: _Levels, wall: np.ndarray, top: np.ndarray) -> list[tuple[float, np.ndarray]]:
+    """The rims of the points of `g` (walls `wall` (n,) bool; `top` (cells,): each cell's highest
+    point), highest first: chains of at least `LID_EDGE` cells (gaps up to `LID_BRIDGE` bridged)
+    whose walls end at one height with nothing above them, in the cell or the 8 around (a wall
+    that goes on up next door, its returns sparse here, does not end). Each is its height (where
+    its walls reach: grazing rays miss an edge's last centimetre) and its cells (k, 2)."""
+    from dtpipe.stages._planes import components, dilate
 
-    A rim is a chain of at least `LID_EDGE` cells (gaps up to `LID_BRIDGE`) whose walls end at
-    one height with nothing above them there or next door. It makes a block where its walls run
-    down `LID_DEPTH` (`_deep`: a board's or a deck's edge does not) and stand at right angles
-    (`LID_SQUARE`: a drum's do not). The rim, reflected across the middle of its own extent (two
-    sides seen span the block), encloses the lid at that height, less the cells a higher lid holds
-    or something rises above, over at least `LID_AREA`. Where more than `LID_OPEN` of its inner
-    cells (two in from its edge) show points below it, it is no solid (a bin, a shelf): it gets
-    the lid alone where its rim runs round `LID_CLOSED` of its edge (a cabinet open in front),
-    else nothing. A solid's lid gets its sides, down to the lid beside it below, else to the
-    object's bottom, where the lid's returns end on that side. Normals point out of the block (up, or across at a side);
-    the third array numbers each lid, its sides with it (a solid's sides are as hidden as its
-    top), for the stage to judge as one."""
-    from dtpipe.stages._planes import components, convex_hull, dilate, in_hull
-
-    g = _Levels(points, spacing, np.inf)
-    pts, shape, n = g.pts, tuple(g.shape), int(g.shape.prod())
+    shape = tuple(g.shape)
     cell = g.ij[:, 0] * shape[1] + g.ij[:, 1]
-    z = pts[:, 2]
-    top, bottom, wall_top = np.full(n, -np.inf), np.full(n, np.inf), np.full(n, -np.inf)
-    np.maximum.at(top, cell, z)
-    np.minimum.at(bottom, cell, z)
-    wall = g.nz < 0.5
-    np.maximum.at(wall_top, cell[wall], z[wall])
-    # a wall ends where nothing stands above it, in its column or the 8 around (a wall that goes on
-    # up next door, its returns sparse here, does not end)
-    around = _spread(top.reshape(shape), 1)
-    edge = np.isfinite(wall_top) & (around.ravel() <= wall_top + g.band)
-    rims = _heights(wall_top[edge], g.z0, g.band, LID_EDGE)
-    top, bottom = top.reshape(shape), bottom.reshape(shape)
-    held = np.full(shape, -np.inf)  # the height of the lid over each cell
-    found = []
-    rings = []  # each rim: its height and its cells, a chain of edge cells (gaps up to LID_BRIDGE bridged)
-    for height in sorted(rims, reverse=True):
-        mask = (edge & (np.abs(wall_top - height) <= g.band)).reshape(shape)
+    wall_top = np.full(int(g.shape.prod()), -np.inf)
+    np.maximum.at(wall_top, cell[wall], g.pts[wall, 2])
+    edge = np.isfinite(wall_top) & (_spread(top.reshape(shape), 1).ravel() <= wall_top + g.band)
+    wall_top = wall_top.reshape(shape)
+    rings = []
+    for height in sorted(_heights(wall_top.ravel()[edge], g.z0, g.band, LID_EDGE), reverse=True):
+        mask = edge.reshape(shape) & (np.abs(wall_top - height) <= g.band)
         grown = mask
         for _ in range(max(1, round(LID_BRIDGE / g.cell / 2))):
             grown = dilate(grown)
         labels, count = components(grown)
         for j in range(count):
             at = np.argwhere(mask & (labels == j))
-            if len(at) >= LID_EDGE:  # at the height its walls reach (grazing rays miss an edge's last cm)
-                rings.append((float(np.quantile(wall_top.reshape(shape)[at[:, 0], at[:, 1]], 0.9)), at))
-    for height, at in rings:
+            if len(at) >= LID_EDGE:
+                rings.append((float(np.quantile(wall_top[at[:, 0], at[:, 1]], 0.9)), at))
+    return rings
+
+
+def _sides(g: _Levels, region: np.ndarray, height: float, held: np.ndarray, top: np.ndarray,
+           spacing: float) -> list[tuple[np.ndarray, np.ndarray]]:  # fmt: skip
+    """The sides of the lid at `height` over `region` (grid bool) of the points of `g`, as
+    [(points (m, 3), outward normal (3,))], one per grid direction: down from its edge to the
+    lower lid beside it (within 2 cells: the wall between them is no one's; `held`: each cell's
+    lid height), else to the object's bottom, but not where the region or a higher part (a
+    higher lid, points above it: `top`) is next door. k points across each cell, a spacing apart
+    down, where the lid's returns end on that side in the cell's strip (a hidden back where its
+    sides end; the outermost tenth left out, strays), within the cell or the one inside it, else
+    at the cell's middle."""
+    shape = tuple(g.shape)
+    k = max(1, round(g.cell / max(spacing, 1e-3)))
+    along = (np.arange(k) + 0.5) / k
+    local = ((g.pts[:, :2] - g.c) @ g.r + g.h) / g.cell  # the points in grid units
+    own = region[g.ij[:, 0], g.ij[:, 1]]
+    beside = _spread(np.where(held < height - g.band, held, -np.inf), 2)
+    out = []
+    for d in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        at = np.argwhere(region)
+        nb = at + d
+        on_grid = np.all((nb >= 0) & (nb < shape), axis=1)
+        below = np.full(len(at), g.z0)
+        below[on_grid] = np.maximum(beside[nb[on_grid, 0], nb[on_grid, 1]], g.z0)
+        nbc = np.clip(nb, 0, np.array(shape) - 1)
+        rises = np.maximum(held, top)[nbc[:, 0], nbc[:, 1]] > height + g.band  # a higher part next door
+        keep = ~(on_grid & (region[nbc[:, 0], nbc[:, 1]] | rises)) & (below < height - g.band)
+        at, below = at[keep], below[keep]
+        if not len(at):
+            continue
+        a = 1 - abs(d[0])  # the grid axis the side faces along
+        ends = np.full(shape[a], np.nan)
+        for strip in np.unique(at[:, a]):
+            mine = local[own & (g.ij[:, a] == strip), a]
+            if len(mine):
+                ends[strip] = np.quantile(mine, 0.9 if d[a] > 0 else 0.1)
+        uv = np.repeat(at + 0.5, k, axis=0)
+        uv[:, 1 - a] = np.repeat(at[:, 1 - a], k) + np.tile(along, len(at))
+        end = ends[np.repeat(at[:, a], k)]
+        inward = uv[:, a] - d[a]  # the middle of the cell inside
+        lo, hi = np.minimum(inward, uv[:, a]) - 0.5, np.maximum(inward, uv[:, a]) + 0.5
+        uv[:, a] = np.where(np.isfinite(end), np.clip(end, lo, hi), uv[:, a])
+        low = np.repeat(below, k)
+        steps = np.maximum(np.ceil((height - low) / max(spacing, 1e-3)).astype(int), 1)
+        rows = np.repeat(np.arange(len(uv)), steps)
+        frac = (np.arange(len(rows)) - np.repeat(np.cumsum(steps) - steps, steps) + 0.5) / steps[rows]
+        zz = low[rows] + frac * (height - low[rows])
+        xy = (uv[rows] * g.cell - g.h) @ g.r.T + g.c
+        out.append((np.c_[xy, zz], np.r_[g.r @ np.array(d, float), 0.0]))
+    return out
+
+
+def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points on the hidden tops and sides of the solid blocks of `points` (a machine's body and
+    the head on it, a cabinet), on the footprint grid of `_Levels` squared with the walls.
+
+    A rim (`_rims`) makes a block where its walls run down `LID_DEPTH` (`_deep`: a board's or a
+    deck's edge does not) and stand at right angles (`LID_SQUARE`: a drum's do not). The rim,
+    reflected across the middle of its own extent (two sides seen span the block), encloses the
+    lid at its height, less the cells a higher lid holds or something rises above, over at least
+    `LID_AREA`. Where more than `LID_OPEN` of its inner cells (two in from its edge) show points
+    below it, it is no solid (a bin, a shelf): it gets the lid alone where its rim runs round
+    `LID_CLOSED` of its edge (a cabinet open in front), else nothing. A solid's lid gets its
+    sides (`_sides`). Normals point out of the block (up, or across at a side); the third array
+    numbers each lid, its sides with it (a solid's sides are as hidden as its top), for the stage
+    to judge as one."""
+    from dtpipe.stages._planes import convex_hull, dilate, in_hull
+
+    g = _Levels(points, spacing, np.inf)
+    shape, cell, z = tuple(g.shape), g.ij[:, 0] * g.shape[1] + g.ij[:, 1], g.pts[:, 2]
+    top, bottom = np.full(int(g.shape.prod()), -np.inf), np.full(int(g.shape.prod()), np.inf)
+    np.maximum.at(top, cell, z)
+    np.minimum.at(bottom, cell, z)
+    top, bottom = top.reshape(shape), bottom.reshape(shape)
+    wall = g.nz < 0.5
+    held = np.full(shape, -np.inf)  # the height of the lid over each cell
+    found = []
+    for height, at in _rims(g, wall, top):
         if _deep(g, wall, height, at) < LID_DEEP:
             continue  # a board's edge, a deck's: no solid's sides
         ring = np.zeros(shape, bool)
@@ -660,56 +718,14 @@ def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np
         held[region] = height
         found.append((height, region, solid))
     out = []
-    k = max(1, round(g.cell / max(spacing, 1e-3)))
-    along = (np.arange(k) + 0.5) / k
-    local = ((pts[:, :2] - g.c) @ g.r + g.h) / g.cell  # the points in grid units
     for lid, (height, region, solid) in enumerate(found):
         out.append((g.surface(region, height), np.array([0.0, 0.0, 1.0]), lid))
-        if not solid:
-            continue  # a cabinet open in front, its top panel seen all round: the top alone
-        own = region[g.ij[:, 0], g.ij[:, 1]]
-        # a side goes down to the lower lid beside it (within 2 cells: the wall between them is
-        # no one's), else to the bottom
-        beside = _spread(np.where(held < height - g.band, held, -np.inf), 2)
-        for d in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            at = np.argwhere(region)
-            nb = at + d
-            inside = np.all((nb >= 0) & (nb < shape), axis=1)
-            below = np.full(len(at), g.z0)
-            below[inside] = np.maximum(beside[nb[inside, 0], nb[inside, 1]], g.z0)
-            nbc = np.clip(nb, 0, np.array(shape) - 1)
-            rises = np.maximum(held, top)[nbc[:, 0], nbc[:, 1]] > height + g.band  # a higher part next door
-            keep = ~(inside & (region[nbc[:, 0], nbc[:, 1]] | rises)) & (below < height - g.band)
-            at, below = at[keep], below[keep]
-            if not len(at):
-                continue
-            # k points across each cell, a spacing apart down to what is below, where the lid's
-            # returns end on that side in the cell's strip (a hidden back where its sides end; the
-            # outermost tenth left out, strays), within the cell or the one inside it, else at the
-            # cell's middle
-            a = 1 - abs(d[0])  # the grid axis the side faces along
-            ends = np.full(shape[a], np.nan)
-            for strip in np.unique(at[:, a]):
-                mine = local[own & (g.ij[:, a] == strip), a]
-                if len(mine):
-                    ends[strip] = np.quantile(mine, 0.9 if d[a] > 0 else 0.1)
-            uv = np.repeat(at + 0.5, k, axis=0)
-            uv[:, 1 - a] = np.repeat(at[:, 1 - a], k) + np.tile(along, len(at))
-            end = ends[np.repeat(at[:, a], k)]
-            inside = uv[:, a] - d[a]  # the middle of the cell inside
-            lo, hi = np.minimum(inside, uv[:, a]) - 0.5, np.maximum(inside, uv[:, a]) + 0.5
-            uv[:, a] = np.where(np.isfinite(end), np.clip(end, lo, hi), uv[:, a])
-            low = np.repeat(below, k)
-            steps = np.maximum(np.ceil((height - low) / max(spacing, 1e-3)).astype(int), 1)
-            rows = np.repeat(np.arange(len(uv)), steps)
-            frac = (np.arange(len(rows)) - np.repeat(np.cumsum(steps) - steps, steps) + 0.5) / steps[rows]
-            zz = low[rows] + frac * (height - low[rows])
-            xy = (uv[rows] * g.cell - g.h) @ g.r.T + g.c
-            normal = np.r_[g.r @ np.array(d, float), 0.0]
-            out.append((np.c_[xy, zz], normal, lid))
+        if solid:  # an open block (a cabinet open in front, its rim seen all round) gets its top alone
+            out += [(p, q, lid) for p, q in _sides(g, region, height, held, top, spacing)]
     if not out:
         return _stack([])
-    return (np.concatenate([p for p, _, _ in out]), np.concatenate([np.broadcast_to(q, p.shape) for p, q, _ in out]),
+    return (np.concatenate([p for p, _, _ in out]),
+            np.concatenate([np.broadcast_to(q, p.shape) for p, q, _ in out]),
             np.concatenate([np.full(len(p), j) for p, _, j in out]))  # fmt: skip
 
 

@@ -15,9 +15,9 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   revolution with the scanned profile, reflections across the footprint's mid-planes). A
   mirrored object also gets its levels (`_priors.levels`, `FINISHED`): the horizontal surfaces
   its scan shows below the scanners, its top too where it is below them, carried across it,
-  each dropped where a scanner saw through; no reflection restores a top that no side shows. Every object, whatever
-  was chosen, gets the undersides of the slabs its scan shows from above (`_priors.undersides`):
-  no scanner above a table sees under its top; with
+  each dropped where a scanner saw through; no reflection restores a top that no side shows.
+  Every object, whatever was chosen, gets the undersides of the slabs its scan shows from above
+  (`_priors.undersides`): no scanner above a table sees under its top; with
   `facets`, each flat face filled over the hull of what the scan shows of it (`_priors.facets`:
   a side met at a grazing angle returns a few points, a neighbour's shadow none); and, with
   `lids`, unless a prior that closes the object itself was chosen (`CLOSED`), the hidden top and
@@ -74,11 +74,11 @@ GIVES = PointCloud
 
 log = logging.getLogger(__name__)
 PRIOR = 20  # self-check: points of precision 1 every candidate starts with
-SMALL_FILL = 0.02  # facets: faces that add fewer points than this share of the observed add none
+SMALL_FILL = 0.02  # facets, lids: what adds fewer points than this share of the observed adds none
 FINISHED = {"mirror": "levels"}  # a chosen candidate -> the prior that completes it further
-FINISH_ALL = ("undersides", "facets", "lids")  # every object, whatever was chosen (facets, lids if asked) ...
-CLOSED = ("box", "cylinder")  # ... but lids: these close the object's top and sides themselves
-SOLID = 0.9  # lids: the share of a lid's and its sides' points off the scan no scanner saw through, at least
+FINISH_ALL = ("undersides", "facets", "lids")  # every object, whatever was chosen (facets, lids if asked)
+CLOSED = ("box", "cylinder")  # chosen, these close the object's top and sides themselves: no lids
+SOLID = 0.9  # lids: the least share of a lid's and its sides' points off the scan no scanner saw through
 Candidate = Literal["fmpnet", "fmpnet_adapted", "box", "cylinder", "mirror"]
 
 
