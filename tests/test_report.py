@@ -5,6 +5,7 @@ The tests on a whole run are slow (one run of the example pipeline, about a minu
 from __future__ import annotations
 
 import base64
+import functools
 import json
 import os
 import re
@@ -311,8 +312,12 @@ def test_view_serves_the_report_and_the_twin_on_localhost(run):
 
     root, _, _ = run
     env = {**os.environ, "DTPIPE_CACHE": str(root / "cache")}
+    # Ctrl-C as a terminal sends it, even where the tests run in the background (a shell's `&`
+    # ignores SIGINT, and children inherit that)
+    default_int = functools.partial(signal.signal, signal.SIGINT, signal.SIG_DFL)
     proc = subprocess.Popen([sys.executable, "-m", "dtpipe", "view", "out", "--port", "0", "--no-browser"],
-                            cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+                            cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=default_int)  # fmt: skip
     try:
         line = proc.stdout.readline()
         url = re.search(r"http://127\.0\.0\.1:\d+/report\.html", line)[0]
