@@ -95,6 +95,11 @@ def in_hull(q: np.ndarray, hull: np.ndarray) -> np.ndarray:
     return np.all(cross >= -1e-9, axis=1)
 
 
+def erode(mask: np.ndarray) -> np.ndarray:
+    """A 2-D bool raster shrunk by one cell (4-connected), what lies beyond its edge outside."""
+    return ~dilate(np.pad(~mask, 1, constant_values=True))[1:-1, 1:-1]
+
+
 def dilate(mask: np.ndarray) -> np.ndarray:
     """A 2-D bool raster grown by one cell (4-connected)."""
     out = mask.copy()

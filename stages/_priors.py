@@ -338,12 +338,12 @@ class _Levels:
         gaps and go on), within `SLAB` below the top and above the object's bottom; or they run
         on (a leg at a corner; a cabinet's sides everywhere). Where at least half the cells (and 3) stop, the lower quartile of
         where they stop; None where fewer do or the slab shows no thickness (half a `gap`)."""
-        from dtpipe.stages._planes import dilate
+        from dtpipe.stages._planes import dilate, erode
 
         if height >= self.eye:
             return None
         z, cells, gap = self.pts[:, 2], self.ij, self.gap
-        outside = dilate(np.pad(~region, 1, constant_values=True))[1:-1, 1:-1]  # beyond the grid too
+        outside = ~erode(region)  # beyond the grid too
         rim = outside & dilate(region)
         below = (self.nz < 0.5) & rim[cells[:, 0], cells[:, 1]] & (z < height) & (z > height - SLAB - 2 * gap)
         key = cells[below, 0] * region.shape[1] + cells[below, 1]
@@ -500,7 +500,7 @@ def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
     Normals face the scanners that saw the face (`origins` (n, 3): each point's scanner,
     world), else away from the points' centre; the third array numbers each piece."""
     from dtpipe.stages import _o3d
-    from dtpipe.stages._planes import components, convex_hull, dilate, frame, in_hull
+    from dtpipe.stages._planes import components, convex_hull, dilate, erode, frame, in_hull
 
     pts = points.astype(np.float64)
     if len(pts) < FACET_POINTS:
@@ -548,7 +548,7 @@ def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
             if area < FACET_AREA or (bridged & region).sum() < FACET_COVER * region.sum():
                 continue
             # less its rim, where the faces beside it meet it
-            inner = ~dilate(np.pad(~region, 1, constant_values=True))[1:-1, 1:-1]
+            inner = erode(region)
             if crowd[inner].sum() > FACET_THIN * mine.sum():
                 continue
             # points half a cell apart within the hull of the returns themselves, not of their cells
@@ -564,10 +564,11 @@ def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
             np.concatenate([np.full(len(p), k) for p, _, k in out]))  # fmt: skip
 
 
-def _spread(grid: np.ndarray, reach: int) -> np.ndarray:
-    """The largest value of a 2-D raster within `reach` cells of each cell (a square window)."""
-    padded = np.pad(grid, reach, constant_values=-np.inf)
-    n, m = grid.shape
+def _spread(grid: np.ndarray, reach: int, fill=-np.inf) -> np.ndarray:
+    """The largest value of a raster within `reach` cells of each cell over its first two axes (a
+    square window; `fill` beyond its edge)."""
+    padded = np.pad(grid, [(reach, reach)] * 2 + [(0, 0)] * (grid.ndim - 2), constant_values=fill)
+    n, m = grid.shape[:2]
     span = range(-reach, reach + 1)
     return np.max([padded[reach + a : reach + a + n, reach + b : reach + b + m] for a in span for b in span], 0)  # fmt: skip
 
@@ -583,9 +584,7 @@ def _deep(g: _Levels, wall: np.ndarray, height: float, at: np.ndarray) -> float:
     ok = (b >= 0) & (b < bands)
     occupied = np.zeros((*g.shape, bands), bool)
     occupied[g.ij[wall][ok, 0], g.ij[wall][ok, 1], b[ok]] = True
-    padded = np.pad(occupied, ((1, 1), (1, 1), (0, 0)))
-    n, m = g.shape
-    around = np.any([padded[1 + a : 1 + a + n, 1 + c : 1 + c + m] for a in (-1, 0, 1) for c in (-1, 0, 1)], 0)
+    around = _spread(occupied, 1, fill=False)
     return float((around[at[:, 0], at[:, 1]].mean(1) >= 0.5).mean())
 
 
@@ -682,7 +681,7 @@ def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np
     sides (`_sides`). Normals point out of the block (up, or across at a side); the third array
     numbers each lid, its sides with it (a solid's sides are as hidden as its top), for the stage
     to judge as one."""
-    from dtpipe.stages._planes import convex_hull, dilate, in_hull
+    from dtpipe.stages._planes import convex_hull, dilate, erode, in_hull
 
     g = _Levels(points, spacing, np.inf)
     shape, cell, z = tuple(g.shape), g.ij[:, 0] * g.shape[1] + g.ij[:, 1], g.pts[:, 2]
@@ -707,11 +706,11 @@ def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np
         region &= np.isinf(held) & (top <= height + g.band)
         inner = region.copy()
         for _ in range(2):
-            inner = ~dilate(np.pad(~inner, 1, constant_values=True))[1:-1, 1:-1]
+            inner = erode(inner)
         if region.sum() * g.cell**2 < LID_AREA or not inner.any():
             continue
         solid = (inner & (bottom < height - g.band)).sum() <= LID_OPEN * inner.sum()
-        edge_cells = region & dilate(np.pad(~region, 1, constant_values=True))[1:-1, 1:-1]
+        edge_cells = region & ~erode(region)
         closed = (edge_cells & dilate(dilate(ring))).sum() >= LID_CLOSED * edge_cells.sum()
         if not (solid or closed):
             continue  # it shows what is below its top, and its rim does not go round: no block
