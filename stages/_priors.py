@@ -21,6 +21,9 @@ normals (m, 3), or None where the prior does not know them:
   reflection restores);
 - `undersides`: the undersides of the slabs the scan shows from above, under what it shows of
   them (the stage adds them to every object);
+- `boards`: both faces of every board the scan shows from above, from below or only at its
+  upright edge, carried across the object (shelf boards above the scanners or at their height;
+  the stage adds them to every object);
 - `facets`: every flat face of the scan over the hull of what it shows of it, where a scanner
   met it at a grazing angle or a neighbour's shadow crosses it (the stage adds them to every
   object);
@@ -28,11 +31,11 @@ normals (m, 3), or None where the prior does not know them:
   shows (a machine's body and the head on it, a cabinet, seen from below their tops); the
   stage adds them to objects no other prior closes.
 
-`levels` and `undersides` take the scanners' lowest height too, `facets` each point's scanner;
-they, and `lids`, return, third, each point's level, face or block: the stage judges each on its
-own and drops those that stand where a scanner saw through. Strays trailing off an edge
-(`_joined`: mixed pixels, each on its own ray) are left out of the box, the reflections and the
-levels, undersides and lids.
+`levels`, `undersides` and `boards` take the scanners' lowest height too, `facets` each point's
+scanner; they, and `lids`, return, third, each point's level, board, face or block: the stage
+judges each on its own and drops those that stand where a scanner saw through. Strays trailing
+off an edge (`_joined`: mixed pixels, each on its own ray) are left out of the box, the
+reflections and the levels, undersides, boards and lids.
 """
 
 from __future__ import annotations
@@ -47,6 +50,9 @@ HEAD = 0.95  # cylinder: a profile that ends narrower than this share of its wid
 LEVEL_AREA = 0.04  # levels: m^2 of horizontal surface at one height that make a level
 LEVEL_RISE = 0.3  # levels: a wall rising this far above a level bounds it (m)
 SLAB = 0.2  # levels: a level whose rim's walls stop within this below it tops a slab, with an underside
+EDGE_CLEAR = 0.1  # boards: m of nothing above and below a board's edge, seen alone
+EDGE_UPRIGHT = 0.1  # boards: the vertical share of an edge's normals, at most (within 6 degrees of level)
+BOARD_SPAN = 0.3  # boards: the share of the object's longer side a board's face or edge must show along
 FACETS = 16  # facets: planes looked for in an object's scan, at most
 FACET_POINTS = 30  # facets: returns that make a face
 FACET_TRIES = 256  # facets: plane hypotheses per face
@@ -360,6 +366,72 @@ class _Levels:
         bottom = float(np.quantile(stops, 0.25))  # a cell's lowest point lies a little above the edge's
         return bottom if height - bottom >= gap / 2 else None
 
+    def edges(self) -> list[tuple[float, float, np.ndarray]]:
+        """The slabs the scan shows only at their edge (a shelf board at the scanners' height, its
+        top met at grazing angles, its underside turned away): heights where at least `LID_EDGE`
+        cells each hold a run of points (each within `gap` of the next), most of them on an upright
+        face (`EDGE_UPRIGHT`: a console's sloping panel, a robot's link, a pipe's side is none), at
+        most `SLAB` tall, with at least `EDGE_CLEAR` of nothing above and below it in that cell.
+        Each is its (bottom, top): the medians over those cells, and those cells (k, 2)."""
+        z, cells = self.pts[:, 2], self.ij[:, 0] * self.shape[1] + self.ij[:, 1]
+        order = np.lexsort((z, cells))
+        zs, cs, upright = z[order], cells[order], (self.nz < EDGE_UPRIGHT)[order]
+        start = np.r_[True, (np.diff(zs) > self.gap) | (np.diff(cs) != 0)]
+        run = np.cumsum(start) - 1
+        first, last = np.flatnonzero(start), np.r_[np.flatnonzero(start)[1:], len(zs)] - 1
+        lo, hi = zs[first], zs[last]
+        same_below = np.r_[False, cs[first[1:]] == cs[last[:-1]]]
+        same_above = np.r_[cs[first[:-1]] == cs[last[1:]], False]
+        below = np.where(same_below, lo - np.r_[-np.inf, hi[:-1]], np.inf)
+        above = np.where(same_above, np.r_[lo[1:], np.inf] - hi, np.inf)
+        count = np.bincount(run, minlength=len(first))
+        ok = ((hi - lo <= SLAB) & (hi - lo >= self.gap / 2) & (below >= EDGE_CLEAR) & (above >= EDGE_CLEAR)
+              & (np.bincount(run, upright, len(first)) >= count / 2) & (count >= 3))  # fmt: skip
+        out = []
+        for top in _heights(hi[ok], self.z0, self.band, LID_EDGE):
+            near = ok & (np.abs(hi - top) <= self.band)
+            at = np.unique(cs[first[near]])
+            out.append((float(np.median(lo[near])), float(np.median(hi[near])),
+                        np.c_[at // self.shape[1], at % self.shape[1]]))  # fmt: skip
+        return out
+
+    def span(self, cells: np.ndarray) -> float:
+        """The share of the footprint's longer side along which the cells (k, 2) lie."""
+        a = int(np.argmax(self.shape))
+        return float(len(np.unique(cells[:, a])) / self.shape[a])
+
+    def carried(self, height: float, near: np.ndarray, seeds: np.ndarray, under: float | None = None,
+                own: bool = False) -> np.ndarray:  # fmt: skip
+        """The cells (bool grid) a level at `height` covers: the convex hull of the cells of the
+        points `near` it (n,) bool, reflected across the footprint's mid-planes (a top seen on two
+        sides spans the box) or, `own`, across those of their own extent (a board seen at its
+        front edge and posts spans the rack, not to a foot sticking out below), less what lies
+        beyond a wall rising from it (points with horizontal normals up to `LEVEL_RISE` above: a
+        desk does not run on into the cabinet behind it) or, for a slab's underside at `under`, a
+        wall that rises from it and runs on below that (a cabinet behind a desk, not a box on a
+        shelf), as far as it joins the cells `seeds` (k, 2) (the level's own surface)."""
+        from dtpipe.stages._planes import components, convex_hull, in_hull
+
+        shape, cells = self.shape, self.ij[near]
+        mid = cells.min(0) + cells.max(0) if own else shape - 1
+        turned = [[mid[0], 0] + [-1, 1] * cells, [0, mid[1]] + [1, -1] * cells, mid - cells]
+        mirrored = np.concatenate([cells, *turned])
+        free = in_hull(self.centres, convex_hull(mirrored + 0.5)).reshape(shape)
+        free[cells[:, 0], cells[:, 1]] = True
+        wall, z = self.nz < 0.5, self.pts[:, 2]
+        rising = np.zeros(shape, bool)
+        up = wall & (z > height + self.band) & (z < height + LEVEL_RISE)
+        rising[self.ij[up, 0], self.ij[up, 1]] = True
+        if under is not None:
+            on = np.zeros(shape, bool)
+            down = wall & (z < under - self.band) & (z > under - LEVEL_RISE)
+            on[self.ij[down, 0], self.ij[down, 1]] = True
+            rising &= on
+        free &= ~rising
+        labels, _ = components(free)
+        joined = np.unique(labels[seeds[:, 0], seeds[:, 1]])
+        return np.isin(labels, joined[joined >= 0])
+
     def surface(self, region: np.ndarray, height: float) -> np.ndarray:
         """Points (m, 3) about a spacing apart over the cells `region` (bool grid) at `height`."""
         at = np.argwhere(region)
@@ -391,34 +463,21 @@ def levels(
     whose rim shows a slab's edge (`_Levels.underside`: a table's top) gets the slab's underside too, the
     same cells at its bottom. Normals point out of the slab (up, down at an underside); the third
     array numbers each point's level (an underside is a level of its own)."""
-    from dtpipe.stages._planes import components, convex_hull, in_hull
-
     g = _Levels(points, spacing, eye)
-    pts, shape, ij = g.pts, g.shape, g.ij
+    pts, ij = g.pts, g.ij
     found = list(g.found)
     down = np.sort(pts[:, 2])[::-1]
     dense = np.flatnonzero(down[:-7] - down[7:] <= g.band) if len(down) > 8 else []
     top = float(down[dense[0]]) if len(dense) else g.z1  # the highest with 8 points a band below it
     if top < eye and (not found or top - max(found) > g.band):  # a top above the scanners: `lids`
         found.append(top)
-    wall = g.nz < 0.5
     surfaces = []
     for part, height in enumerate(found):
         near = np.abs(pts[:, 2] - height) <= g.band
         flat = near & (g.nz > 0.9)
         if near.sum() < 8:
             continue
-        cells = ij[near]
-        mirrored = np.concatenate([cells, [shape[0] - 1, 0] + [-1, 1] * cells,
-                                   [0, shape[1] - 1] + [1, -1] * cells, shape - 1 - cells])  # fmt: skip
-        free = in_hull(g.centres, convex_hull(mirrored + 0.5)).reshape(shape)
-        free[cells[:, 0], cells[:, 1]] = True
-        rising = wall & (pts[:, 2] > height + g.band) & (pts[:, 2] < height + LEVEL_RISE)
-        free[ij[rising, 0], ij[rising, 1]] = False
-        seeds = ij[flat] if flat.sum() >= 8 else cells  # the level's own surface, where it shows
-        labels, _ = components(free)
-        joined = np.unique(labels[seeds[:, 0], seeds[:, 1]])
-        region = np.isin(labels, joined[joined >= 0])
+        region = g.carried(height, near, ij[flat] if flat.sum() >= 8 else ij[near])
         if not region.any():
             continue
         surfaces.append((g.surface(region, height), 1.0, part))
@@ -447,6 +506,49 @@ def undersides(
         bottom = g.underside(height, region)
         if bottom is not None:
             surfaces.append((g.surface(region, bottom), -1.0, part))
+    return _stack(surfaces)
+
+
+def boards(
+    points: np.ndarray, spacing: float, eye: float = np.inf
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points on both faces of every board the scan shows (shelf boards, decks, table tops),
+    carried across the object (`_Levels.carried`, reflected across the middle of what lies at its
+    height): seen from above below the scanners (`eye`: the lowest one's height) with an upright
+    edge (`_Levels.edges`) down from it, its underside where that edge stops; seen from below
+    above them with an edge up from it, its top likewise; or seen only at its edge (a board at the
+    scanners' height). A board's face or lone edge runs along `BOARD_SPAN` of the object (a box
+    on a shelf is no board); a face with no such edge is none either (a cabinet's top, pipes'
+    bottoms seen from below: their sides curve).
+    Normals point out of the board (up at a top, down at an underside); the third array numbers
+    each board, both faces with it, for the stage to judge as one."""
+    g = _Levels(points, spacing, np.inf)
+    pts, ij, band = g.pts, g.ij, g.band
+    flat = g.nz > 0.9
+    faces: list = [(h, "top" if h < eye else "under") for h in _heights(pts[flat, 2], g.z0, g.gap,
+             LEVEL_AREA / max(spacing, 1e-3) ** 2 / 2)]  # fmt: skip
+    faces = [(h, seen) for h, seen in faces if g.span(ij[flat & (np.abs(pts[:, 2] - h) <= band)]) >= BOARD_SPAN]  # fmt: skip
+    edges = g.edges()  # a face's edge shows its thickness; an edge seen alone must span the object too
+    beside = [next(((lo, hi) for lo, hi, _ in edges if abs((hi if seen == "top" else lo) - h) <= band), None)
+              for h, seen in faces]  # fmt: skip
+    faces += [((lo, hi), "edge") for lo, hi, at in edges if g.span(at) >= BOARD_SPAN
+              and not any(lo - band <= h <= hi + band for h, _ in faces)]  # fmt: skip
+    surfaces = []
+    for part, (h, seen) in enumerate(faces):
+        lo, hi = h if seen == "edge" else (h, h)
+        near = (pts[:, 2] >= lo - band) & (pts[:, 2] <= hi + band)
+        own = near & flat if seen != "edge" else near
+        if near.sum() < 8:
+            continue
+        seeds = ij[own] if own.sum() >= 8 else ij[near]
+        edge = beside[part] if part < len(beside) else None  # the edge of a board seen from above or below
+        if seen != "edge":
+            if edge is None:
+                continue  # a face with no edge to show a slab: no board (a cabinet's top, pipes' bottoms)
+            lo, hi = (min(edge[0], h - g.gap / 2), h) if seen == "top" else (h, max(edge[1], h + g.gap / 2))
+        for z, up in ((hi, 1.0), (lo, -1.0)):
+            region = g.carried(hi, near, seeds, under=None if up > 0 else z, own=True)
+            surfaces.append((g.surface(region, z), up, part))
     return _stack(surfaces)
 
 
@@ -729,4 +831,4 @@ def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np
 
 
 PRIORS = {"box": box, "cylinder": cylinder, "mirror": mirror, "levels": levels, "undersides": undersides,
-          "facets": facets, "lids": lids}  # fmt: skip
+          "boards": boards, "facets": facets, "lids": lids}  # fmt: skip

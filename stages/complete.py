@@ -17,13 +17,16 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   its scan shows below the scanners, its top too where it is below them, carried across it,
   each dropped where a scanner saw through; no reflection restores a top that no side shows.
   Every object, whatever was chosen, gets the undersides of the slabs its scan shows from above
-  (`_priors.undersides`): no scanner above a table sees under its top; with
+  (`_priors.undersides`): no scanner above a table sees under its top; with `boards`, both faces
+  of each board its scan shows from above, from below or only at its edge, carried across it
+  (`_priors.boards`: a shelf board above the scanners, or at their height; kept only where no
+  scanner saw through `SOLID` of it); with
   `facets`, each flat face filled over the hull of what the scan shows of it (`_priors.facets`:
   a side met at a grazing angle returns a few points, a neighbour's shadow none); and, with
   `lids`, unless a prior that closes the object itself was chosen (`CLOSED`), the hidden top and
   sides of each solid block its walls' upper edges outline (`_priors.lids`: a machine's body and
-  the head on it, kept only where no scanner saw through `SOLID` of them); facets and lids only
-  where they add `SMALL_FILL` of the observed points; all these `FINISH_ALL`, not with
+  the head on it, kept only where no scanner saw through `SOLID` of them); boards, facets and
+  lids only where they add `SMALL_FILL` of the observed points; all these `FINISH_ALL`, not with
   `select: none`.
 
 The **self-check** (`select: auto`) picks among them from the scan alone. It hides `trials`
@@ -65,7 +68,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 34
+VERSION = 38
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -74,11 +77,11 @@ GIVES = PointCloud
 
 log = logging.getLogger(__name__)
 PRIOR = 20  # self-check: points of precision 1 every candidate starts with
-SMALL_FILL = 0.02  # facets, lids: what adds fewer points than this share of the observed adds none
+SMALL_FILL = 0.02  # boards, facets, lids: what adds fewer points than this share of the observed adds none
 FINISHED = {"mirror": "levels"}  # a chosen candidate -> the prior that completes it further
-FINISH_ALL = ("undersides", "facets", "lids")  # every object, whatever was chosen (facets, lids if asked)
+FINISH_ALL = ("undersides", "boards", "facets", "lids")  # every object, whatever was chosen (the last 3 if asked)
 CLOSED = ("box", "cylinder")  # chosen, these close the object's top and sides themselves: no lids
-SOLID = 0.9  # lids: the least share of a lid's and its sides' points off the scan no scanner saw through
+SOLID = 0.9  # lids, boards: the least share of a lid's and its sides' (a board's) points off the scan no scanner saw through
 Candidate = Literal["fmpnet", "fmpnet_adapted", "box", "cylinder", "mirror"]
 
 
@@ -148,6 +151,10 @@ class Config(StageConfig):
     free_space: bool = Field(
         True,
         description="Add only predicted points that every scanner which saw the object could not have seen: behind its observed surface, not in front of it or beside it.",
+    )
+    boards: bool = Field(
+        True,
+        description="Carry each board an object's scan shows (from above, from below or at its edge: shelf boards, decks, table tops) across it, both faces; not with select: none.",
     )
     facets: bool = Field(
         True,
@@ -345,7 +352,7 @@ class _Completer:
         if name.startswith("fmpnet"):
             points, normals, parts = self.fmpnet(world, name), None, []
         else:
-            needs_eye = name in ("levels", "undersides")  # they need the scanners' height
+            needs_eye = name in ("levels", "undersides", "boards")  # they need the scanners' height
             extra = {"eye": self.eye} if needs_eye else {}
             if name == "facets" and self.origins is not None and len(self.origins) == len(world):
                 extra = {"origins": self.origins}
@@ -361,7 +368,7 @@ class _Completer:
             points, normals = np.zeros((0, 3)), np.zeros((0, 3))
         normals = np.asarray(normals, np.float64).reshape(-1, 3)
         if parts and self.views is not None and len(points):
-            need = SOLID if name == "lids" else self.config.min_plausible
+            need = SOLID if name in ("lids", "boards") else self.config.min_plausible
             keep = self._plausible_parts(world, points, normals, parts[0], need)
             points, normals = points[keep], normals[keep]
         return points, normals, oriented
@@ -520,7 +527,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     # scanner above it sees, whatever else completes the object (unless told to add nothing)
     finishes = {}
     finishers = [FINISHED[chosen]] if chosen in FINISHED else []
-    asked = {"facets": config.facets, "lids": config.lids}
+    asked = {"boards": config.boards, "facets": config.facets, "lids": config.lids}
     finishers += [n for n in FINISH_ALL if asked.get(n, True) and not (n == "lids" and chosen in CLOSED)
                   ] if config.select != "none" else []  # fmt: skip
     for name in finishers:

@@ -286,7 +286,7 @@ def test_a_level_that_stands_where_the_scanner_saw_through_is_dropped(model_file
     obj, scene, _ = scanned(parts, res=0.3)
     out = run(obj, scene, model=model_file, select="mirror")
     info = out.meta["completion"]
-    assert info["finishes"] == {"levels": 0, "undersides": 0, "facets": 0, "lids": 0}  # its top was seen; no slab
+    assert info["finishes"] == {"levels": 0, "undersides": 0, "boards": 0, "facets": 0, "lids": 0}  # its top was seen; no slab
     added = out.points[len(obj) :].astype(np.float64)
     high = added[added[:, 2] > 0.8]
     posts = np.array([[1.65, 0.15], [2.35, 0.15], [1.65, -0.15], [2.35, -0.15]])  # and its reflections

@@ -153,6 +153,59 @@ def test_a_table_top_gets_its_underside_and_a_cabinet_none():
     assert (normals[:, 2] > 0).all()
 
 
+def shelf() -> np.ndarray:
+    """A 3 x 0.6 m shelf, 4 cm boards on four posts to 2.2 m, scanned from the front (y < 0) at
+    1.45 m: the board at 0.5 m seen from above on its front third, the one at 1.44 m only at its
+    front edge (its top met at grazing angles), the one at 2.0 m from below on its front third;
+    a box 0.4 m wide on the lowest board, seen in front and on top; and a foot sticking out 15
+    cm in front of a post at the floor."""
+    posts = [grid((x, x + 0.04), (y,), (0.0, 2.2)) for x in (0.0, 2.96) for y in (0.0, 0.6)]
+    boards = [grid((0.04, 2.96), (0.0, 0.2), (0.5,)), grid((0.04, 2.96), (0.0, 0.2), (1.96,))]
+    boards += [grid((0.04, 2.96), (0.0,), (z - 0.04, z), 0.01) for z in (0.5, 1.44, 2.0)]  # their front edges
+    box = [grid((1.0, 1.4), (0.1,), (0.5, 0.8)), grid((1.0, 1.4), (0.1, 0.5), (0.8,))]
+    foot = grid((0.0, 0.04), (-0.15, 0.0), (0.0, 0.04))
+    return np.concatenate(posts + boards + box + [foot])
+
+
+def test_boards_carry_each_board_across_the_shelf_both_faces():
+    pts, normals, parts = _priors.boards(shelf(), 0.02, eye=1.45)
+    np.testing.assert_allclose(np.abs(normals), np.broadcast_to([0, 0, 1.0], normals.shape))
+    for bottom, top in ((0.46, 0.5), (1.4, 1.44), (1.96, 2.0)):
+        for z, up in ((top, True), (bottom, False)):
+            face = pts[((normals[:, 2] > 0) == up) & (np.abs(pts[:, 2] - z) < 0.021)]
+            assert len(face) > 2000, (z, up)  # 3 x 0.6 m, 2 cm apart: 4,500
+            assert face[:, 1].max() > 0.55 and face[:, 0].min() < 0.1 and face[:, 0].max() > 2.9  # to the back  # fmt: skip
+            assert face[:, 1].min() > -0.03 and face[:, 1].max() < 0.65  # and no farther (not to the foot)
+        board = (pts[:, 2] > bottom - 0.03) & (pts[:, 2] < top + 0.03)
+        assert len(np.unique(parts[board])) == 1  # both faces judged as one
+    assert len(np.unique(parts)) == 3
+    assert not (np.abs(pts[:, 2] - 0.8) < 0.03).any()  # the box's top spans no shelf
+
+
+def test_boards_leave_a_cabinet_a_flange_and_a_sloping_panel_alone():
+    """A cabinet (sides running from its top to the floor) has no board; nor has the 5 cm flange
+    of a column (under a third of the object's length), nor a console whose panel slopes at 70
+    degrees across its width (each cell holds a short run of it, on no upright face)."""
+    cabinet = np.concatenate([grid((0.0, 1.0), (0.0, 0.6), (1.2,)), grid((0.0, 1.0), (0.0,), (0.0, 1.2)),
+                              grid((0.0,), (0.0, 0.6), (0.0, 1.2))])  # fmt: skip
+    assert len(_priors.boards(cabinet, 0.02, eye=1.5)[0]) == 0
+    column = np.concatenate([grid((0.0, 0.2), (0.0,), (0.0, 1.5)), grid((-0.1, 0.3), (-0.05,), (0.8, 0.85)),
+                             grid((1.0, 3.0), (0.0,), (0.0, 0.05))])  # fmt: skip
+    pts, _, _ = _priors.boards(column, 0.02, eye=1.5)
+    assert not (np.abs(pts[:, 2] - 0.8) < 0.06).any()
+    u, x = np.meshgrid(np.arange(0.0, 0.3, 0.005), np.arange(0.0, 2.0, 0.02), indexing="ij")
+    panel = np.c_[x.ravel(), u.ravel() * np.cos(np.radians(70)), 1.0 + u.ravel() * np.sin(np.radians(70))]
+    console = np.concatenate([panel, grid((0.0, 2.0), (0.0,), (0.0, 0.98)), grid((0.0, 2.0), (0.12, 0.6), (1.3,))])
+    assert len(_priors.boards(console, 0.02, eye=1.5)[0]) == 0
+    # pipes side by side above the scanners, seen from below: their bottoms make a level, their
+    # sides no upright edge, so no board
+    a, x = np.meshgrid(np.linspace(np.pi, 2 * np.pi, 40), np.arange(0.0, 3.0, 0.02), indexing="ij")
+    pipes = np.concatenate([np.c_[x.ravel(), y + 0.05 * np.cos(a.ravel()), 2.1 + 0.05 * np.sin(a.ravel())]
+                            for y in np.arange(0.0, 0.75, 0.15)])  # fmt: skip
+    posts = np.concatenate([grid((x, x + 0.06), (0.3,), (0.0, 2.2)) for x in (0.0, 2.94)])
+    assert len(_priors.boards(np.concatenate([pipes, posts]), 0.02, eye=1.5)[0]) == 0
+
+
 def test_facets_fill_a_face_returned_sparsely_and_face_its_scanner():
     """A 1.5 x 1 x 1.2 m box: its front densely returned, its side (x = 1.5) met at a grazing
     angle: rays 10 cm apart, half of them returning nothing. The side is filled over its hull about a spacing apart,
