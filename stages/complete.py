@@ -20,7 +20,7 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   (`_priors.undersides`): no scanner above a table sees under its top; with `boards`, both faces
   of each board its scan shows from above, from below or only at its edge, carried across it
   (`_priors.boards`: a shelf board above the scanners, or at their height; kept only where no
-  scanner saw through `SOLID` of it); with
+  scanner saw through `OPAQUE` of it); with
   `facets`, each flat face filled over the hull of what the scan shows of it (`_priors.facets`:
   a side met at a grazing angle returns a few points, a neighbour's shadow none); and, with
   `lids`, unless a prior that closes the object itself was chosen (`CLOSED`), the hidden top and
@@ -68,7 +68,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 38
+VERSION = 39
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -81,7 +81,8 @@ SMALL_FILL = 0.02  # boards, facets, lids: what adds fewer points than this shar
 FINISHED = {"mirror": "levels"}  # a chosen candidate -> the prior that completes it further
 FINISH_ALL = ("undersides", "boards", "facets", "lids")  # every object, whatever was chosen (the last 3 if asked)
 CLOSED = ("box", "cylinder")  # chosen, these close the object's top and sides themselves: no lids
-SOLID = 0.9  # lids, boards: the least share of a lid's and its sides' (a board's) points off the scan no scanner saw through
+SOLID = 0.9  # lids: the least share of a lid's and its sides' points off the scan no scanner saw through
+OPAQUE = 0.97  # boards: the same for a board's faces (a board stops every ray; a plane through pipes, a desk's drawers, does not)
 Candidate = Literal["fmpnet", "fmpnet_adapted", "box", "cylinder", "mirror"]
 
 
@@ -368,7 +369,7 @@ class _Completer:
             points, normals = np.zeros((0, 3)), np.zeros((0, 3))
         normals = np.asarray(normals, np.float64).reshape(-1, 3)
         if parts and self.views is not None and len(points):
-            need = SOLID if name in ("lids", "boards") else self.config.min_plausible
+            need = {"lids": SOLID, "boards": OPAQUE}.get(name, self.config.min_plausible)
             keep = self._plausible_parts(world, points, normals, parts[0], need)
             points, normals = points[keep], normals[keep]
         return points, normals, oriented
