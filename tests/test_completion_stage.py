@@ -340,6 +340,24 @@ def test_a_machine_seen_from_below_its_top_gets_its_lids_and_hidden_sides(model_
     assert back[:, 2].min() < 0.1 and np.ptp(back[:, 1]) > 1.8
 
 
+def test_a_shelf_gets_both_faces_of_its_boards_across_its_depth(model_file):
+    # a 2 m long, 0.5 m deep shelf 3 m before a scanner 1.3 m up: 5 cm boards at 0.5 m (its top
+    # seen), at 1.3 m (seen at its front edge) and at 2.0 m (its underside seen) on four posts
+    posts = [((0.04, 0.04, 2.1), (3.0 + sx * 0.23, sy * 0.98, 1.05)) for sx in (-1, 1) for sy in (-1, 1)]
+    boards = [((0.5, 1.92, 0.05), (3.0, 0.0, z - 0.025)) for z in (0.5, 1.3, 2.05)]
+    obj, scene, _ = scanned([*posts, *boards], station=(0.0, 0.0, 1.3), res=0.2)
+    out = run(obj, scene, model=model_file, candidates=["cylinder"])  # nothing else completes it
+    info = out.meta["completion"]
+    assert info["method"] == "none" and info["finishes"]["boards"] > 0
+    added = out.points[len(obj) :].astype(np.float64)
+    on = [np.abs(added[:, 2] - z) < 0.015 for z in (0.45, 1.25, 1.3, 2.05)]
+    back = added[:, 0] > 3.15  # the hidden back of the boards, beyond what the scanner saw of them
+    for face in on:
+        assert (face & back).sum() > 0.5 * 0.1 * 1.9 / info["spacing"] ** 2
+    assert np.any(on, axis=0).mean() > 0.9  # what it adds lies on the boards
+    assert added[:, 0].max() < 3.27 and added[:, 0].min() > 2.73  # and not beyond the shelf's depth
+
+
 def test_a_finishing_prior_adds_nothing_twice():
     from dtpipe.stages.complete import _join
 
