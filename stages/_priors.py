@@ -290,14 +290,10 @@ def _square(normals: np.ndarray) -> complex:
     grid square with them, its size says how square they are (1: a box's faces, all at right
     angles; 0: a drum's, every way); 0 for fewer than 16 walls."""
     flat = np.hypot(normals[:, 0], normals[:, 1])
-    wall = (flat > np.sqrt(0.75)) & (
-        flat < 1.01
-    )  # unit normals within 30 degrees of level, not degenerate ones
-    return (
-        complex(np.exp(4j * np.arctan2(normals[wall, 1], normals[wall, 0])).mean())
-        if wall.sum() >= 16
-        else 0j
-    )
+    wall = (flat > np.sqrt(0.75)) & (flat < 1.01)  # unit normals within 30 degrees of level, not degenerate ones
+    if wall.sum() < 16:
+        return 0j
+    return complex(np.exp(4j * np.arctan2(normals[wall, 1], normals[wall, 0])).mean())
 
 
 def _walls_yaw(normals: np.ndarray) -> float | None:
@@ -400,6 +396,16 @@ class _Levels:
         a = int(np.argmax(self.shape))
         return float(len(np.unique(cells[:, a])) / self.shape[a])
 
+    def hull(self, cells: np.ndarray, mid: np.ndarray) -> np.ndarray:
+        """The cells (bool grid) of the convex hull of the cells (k, 2) and their reflections
+        across the grid lines at `mid` / 2 (2,) (the footprint's mid-planes: `shape - 1`)."""
+        from dtpipe.stages._planes import convex_hull, in_hull
+
+        turned = [[mid[0], 0] + [-1, 1] * cells, [0, mid[1]] + [1, -1] * cells, mid - cells]
+        region = in_hull(self.centres, convex_hull(np.concatenate([cells, *turned]) + 0.5)).reshape(self.shape)
+        region[cells[:, 0], cells[:, 1]] = True
+        return region
+
     def carried(self, height: float, near: np.ndarray, seeds: np.ndarray, under: float | None = None,
                 own: bool = False) -> np.ndarray:  # fmt: skip
         """The cells (bool grid) a level at `height` covers: the convex hull of the cells of the
@@ -410,14 +416,10 @@ class _Levels:
         desk does not run on into the cabinet behind it) or, for a slab's underside at `under`, a
         wall that rises from it and runs on below that (a cabinet behind a desk, not a box on a
         shelf), as far as it joins the cells `seeds` (k, 2) (the level's own surface)."""
-        from dtpipe.stages._planes import components, convex_hull, in_hull
+        from dtpipe.stages._planes import components
 
         shape, cells = self.shape, self.ij[near]
-        mid = cells.min(0) + cells.max(0) if own else shape - 1
-        turned = [[mid[0], 0] + [-1, 1] * cells, [0, mid[1]] + [1, -1] * cells, mid - cells]
-        mirrored = np.concatenate([cells, *turned])
-        free = in_hull(self.centres, convex_hull(mirrored + 0.5)).reshape(shape)
-        free[cells[:, 0], cells[:, 1]] = True
+        free = self.hull(cells, cells.min(0) + cells.max(0) if own else shape - 1)
         wall, z = self.nz < 0.5, self.pts[:, 2]
         rising = np.zeros(shape, bool)
         up = wall & (z > height + self.band) & (z < height + LEVEL_RISE)
@@ -783,7 +785,7 @@ def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np
     sides (`_sides`). Normals point out of the block (up, or across at a side); the third array
     numbers each lid, its sides with it (a solid's sides are as hidden as its top), for the stage
     to judge as one."""
-    from dtpipe.stages._planes import convex_hull, dilate, erode, in_hull
+    from dtpipe.stages._planes import dilate, erode
 
     g = _Levels(points, spacing, np.inf)
     shape, cell, z = tuple(g.shape), g.ij[:, 0] * g.shape[1] + g.ij[:, 1], g.pts[:, 2]
@@ -801,11 +803,7 @@ def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np
         ring[at[:, 0], at[:, 1]] = True
         if abs(_square(g.normals[ring[g.ij[:, 0], g.ij[:, 1]] & wall])) < LID_SQUARE:
             continue  # a drum's rim, a robot's base: no block
-        mid = at.min(0) + at.max(0)
-        spread = np.concatenate([at, [mid[0], 0] + [-1, 1] * at, [0, mid[1]] + [1, -1] * at, mid - at])
-        region = in_hull(g.centres, convex_hull(spread + 0.5)).reshape(shape)
-        region[at[:, 0], at[:, 1]] = True
-        region &= np.isinf(held) & (top <= height + g.band)
+        region = g.hull(at, at.min(0) + at.max(0)) & np.isinf(held) & (top <= height + g.band)
         inner = region.copy()
         for _ in range(2):
             inner = erode(inner)

@@ -360,11 +360,7 @@ class _Completer:
             points, normals, *parts = _priors.PRIORS[name](world, self.spacing, **extra)
         oriented = normals is not None
         if normals is None and len(points):
-            from dtpipe.stages import _o3d
-
-            pc = _o3d.cloud(points)
-            pc.estimate_normals(_o3d.o3d().geometry.KDTreeSearchParamKNN(16))
-            normals = np.asarray(pc.normals)
+            normals = _priors._normals(points)
         elif normals is None:  # a candidate with nothing to add
             points, normals = np.zeros((0, 3)), np.zeros((0, 3))
         normals = np.asarray(normals, np.float64).reshape(-1, 3)
