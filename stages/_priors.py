@@ -50,9 +50,10 @@ HEAD = 0.95  # cylinder: a profile that ends narrower than this share of its wid
 LEVEL_AREA = 0.04  # levels: m^2 of horizontal surface at one height that make a level
 LEVEL_RISE = 0.3  # levels: a wall rising this far above a level bounds it (m)
 SLAB = 0.2  # levels: a level whose rim's walls stop within this below it tops a slab, with an underside
-EDGE_CLEAR = 0.1  # boards: m of nothing above and below a board's edge, seen alone
+EDGE_CLEAR = 0.1  # boards: m of nothing above and below a board's edge, seen alone (and below it, beside it)
 EDGE_UPRIGHT = 0.1  # boards: the vertical share of an edge's normals, at most (within 6 degrees of level)
 BOARD_SPAN = 0.3  # boards: the share of the object's longer side a board's face or edge must show along
+BOARD_SOLID = 0.02  # boards: the share of a board's inner cells with returns between its faces, at most
 FACETS = 16  # facets: planes looked for in an object's scan, at most
 FACET_POINTS = 30  # facets: returns that make a face
 FACET_TRIES = 256  # facets: plane hypotheses per face
@@ -365,10 +366,13 @@ class _Levels:
     def edges(self) -> list[tuple[float, float, np.ndarray]]:
         """The slabs the scan shows only at their edge (a shelf board at the scanners' height, its
         top met at grazing angles, its underside turned away): heights where at least `LID_EDGE`
-        cells each hold a run of points (each within `gap` of the next), most of them on an upright
-        face (`EDGE_UPRIGHT`: a console's sloping panel, a robot's link, a pipe's side is none), at
-        most `SLAB` tall, with at least `EDGE_CLEAR` of nothing above and below it in that cell.
-        Each is its (bottom, top): the medians over those cells, and those cells (k, 2)."""
+        cells each hold a run of points (each within `gap` of the next), at most `SLAB` tall, with
+        at least `EDGE_CLEAR` of nothing above and below it in that cell, and either most of them
+        on an upright face (`EDGE_UPRIGHT`) or nothing below it in the cells round it either
+        (`_open_below`: a thin board's edge, whose normals turn every way between its face and the
+        grazing returns off its top). A console's sloping panel, a robot's link or a pipe's side is
+        none: its normals tilt and it goes on down beside the cell. Each is its (bottom, top): the
+        medians over those cells, and those cells (k, 2)."""
         z, cells = self.pts[:, 2], self.ij[:, 0] * self.shape[1] + self.ij[:, 1]
         order = np.lexsort((z, cells))
         zs, cs, upright = z[order], cells[order], (self.nz < EDGE_UPRIGHT)[order]
@@ -382,7 +386,9 @@ class _Levels:
         above = np.where(same_above, np.r_[lo[1:], np.inf] - hi, np.inf)
         count = np.bincount(run, minlength=len(first))
         ok = ((hi - lo <= SLAB) & (hi - lo >= self.gap / 2) & (below >= EDGE_CLEAR) & (above >= EDGE_CLEAR)
-              & (np.bincount(run, upright, len(first)) >= count / 2) & (count >= 3))  # fmt: skip
+              & (count >= 3))  # fmt: skip
+        upright = np.bincount(run, upright, len(first)) >= count / 2
+        ok &= upright | self._open_below(zs, cs, lo, cs[first], ok & ~upright)
         out = []
         for top in _heights(hi[ok], self.z0, self.band, LID_EDGE):
             near = ok & (np.abs(hi - top) <= self.band)
@@ -390,6 +396,50 @@ class _Levels:
             out.append((float(np.median(lo[near])), float(np.median(hi[near])),
                         np.c_[at // self.shape[1], at % self.shape[1]]))  # fmt: skip
         return out
+
+    def _open_below(
+        self, zs: np.ndarray, cs: np.ndarray, lo: np.ndarray, at: np.ndarray, ask: np.ndarray
+    ) -> np.ndarray:
+        """Whether the cells within `EDGE_CLEAR` of each run's cell `at` (k,) hold no point from
+        `EDGE_CLEAR` to half a `gap` below its bottom `lo` (k,), for the runs `ask` (k,) bool that
+        end at least `EDGE_CLEAR` above the object's bottom (False for the rest): a board's edge
+        has open space below it and beside it (its underside lies at its bottom), a sloping
+        panel or a pipe's side goes on down beside it. `zs`, `cs`: the points' heights and flat
+        cell numbers, sorted by cell, then height."""
+        n, base = self.shape[1], float(zs.min()) if len(zs) else 0.0
+        span = float(zs.max()) - base + 1.0 if len(zs) else 1.0
+        key = cs * span + (zs - base)  # one sorted key: cell, then height
+        ask = ask & (lo >= self.z0 + EDGE_CLEAR)
+        i, j = at[ask] // n, at[ask] % n
+        low, high = lo[ask] - EDGE_CLEAR - base, lo[ask] - self.gap / 2 - base
+        clear = np.ones(len(i), bool)
+        reach = int(np.ceil(EDGE_CLEAR / self.cell))
+        for di in range(-reach, reach + 1):
+            for dj in range(-reach, reach + 1):
+                ii, jj = i + di, j + dj
+                inside = (ii >= 0) & (ii < self.shape[0]) & (jj >= 0) & (jj < n)
+                cell = (ii * n + jj)[inside]
+                hit = (np.searchsorted(key, cell * span + high[inside])
+                       - np.searchsorted(key, cell * span + low[inside]))  # fmt: skip
+                clear[np.flatnonzero(inside)[hit > 0]] = False
+        out = np.zeros(len(at), bool)
+        out[np.flatnonzero(ask)] = clear
+        return out
+
+    def hollow(self, region: np.ndarray, bottom: float, top: float) -> float:
+        """The share of `region`'s cells (bool grid) farther than `EDGE_CLEAR` inside its rim that
+        hold points between `bottom` and `top`, more than half a `gap` from both (0 for a solid
+        slab: its faces and its edge hold all its returns)."""
+        from dtpipe.stages._planes import erode
+
+        inner = region
+        for _ in range(int(np.ceil(EDGE_CLEAR / self.cell))):
+            inner = erode(inner)
+        z = self.pts[:, 2]
+        inside = (z > bottom + self.gap / 2) & (z < top - self.gap / 2)
+        held = np.zeros(self.shape, bool)
+        held[self.ij[inside, 0], self.ij[inside, 1]] = True
+        return float((held & inner).sum() / max(inner.sum(), 1))
 
     def span(self, cells: np.ndarray) -> float:
         """The share of the footprint's longer side along which the cells (k, 2) lie."""
@@ -521,8 +571,9 @@ def boards(
     above them with an edge up from it, its top likewise; or seen only at its edge (a board at the
     scanners' height). A board's face or lone edge runs along `BOARD_SPAN` of the object (a box
     on a shelf is no board); a face with no such edge is none either (a cabinet's top, pipes'
-    bottoms seen from below: their sides curve).
-    Normals point out of the board (up at a top, down at an underside); the third array numbers
+    bottoms seen from below: their sides curve); nor is a slab whose inside holds returns away
+    from its rim (`_Levels.hollow` over `BOARD_SOLID`: a row of pipes seen from below and in
+    front, a frame). Normals point out of the board (up at a top, down at an underside); the third array numbers
     each board, both faces with it, for the stage to judge as one."""
     g = _Levels(points, spacing, np.inf)
     pts, ij, band = g.pts, g.ij, g.band
@@ -548,9 +599,11 @@ def boards(
             if edge is None:
                 continue  # a face with no edge to show a slab: no board (a cabinet's top, pipes' bottoms)
             lo, hi = (min(edge[0], h - g.gap / 2), h) if seen == "top" else (h, max(edge[1], h + g.gap / 2))
-        for z, up in ((hi, 1.0), (lo, -1.0)):
-            region = g.carried(hi, near, seeds, under=None if up > 0 else z, own=True)
-            surfaces.append((g.surface(region, z), up, part))
+        both = ((hi, 1.0), (lo, -1.0))
+        regions = [g.carried(hi, near, seeds, under=None if up > 0 else z, own=True) for z, up in both]
+        if g.hollow(regions[0], lo, hi) > BOARD_SOLID:
+            continue  # returns between its faces, away from its rim: pipes side by side, a frame; no board
+        surfaces += [(g.surface(r, z), up, part) for r, (z, up) in zip(regions, both, strict=True)]
     return _stack(surfaces)
 
 

@@ -182,10 +182,29 @@ def test_boards_carry_each_board_across_the_shelf_both_faces():
     assert not (np.abs(pts[:, 2] - 0.8) < 0.03).any()  # the box's top spans no shelf
 
 
+def test_boards_find_a_board_at_the_scanners_height_under_boxes_standing_flush_on_it():
+    """A 3 x 0.6 m shelf: a 4 cm board at 1.36 m seen only at its front edge from the scanners'
+    height, with grazing returns off the front 3 cm of its top (its edge's normals turn every way
+    between), and boxes standing on half of it 1 cm behind its edge (no gap above the edge there).
+    Both faces are carried to the back, as one board; the boxes make none."""
+    posts = [grid((x, x + 0.04), (y,), (0.0, 2.0)) for x in (0.0, 2.96) for y in (0.0, 0.6)]
+    edge = grid((0.04, 2.96), (0.0,), (1.32, 1.36), 0.01)
+    top = grid((0.04, 2.96), (0.005, 0.03), (1.36,), 0.01)
+    boxes = [grid((x, x + 0.7), (0.01,), (1.36, 1.7), 0.01) for x in (0.2, 1.6)]
+    pts, normals, parts = _priors.boards(np.concatenate(posts + [edge, top] + boxes), 0.01, eye=1.45)
+    assert len(np.unique(parts)) == 1
+    for z, up in ((1.36, True), (1.32, False)):
+        face = pts[((normals[:, 2] > 0) == up) & (np.abs(pts[:, 2] - z) < 0.011)]
+        assert len(face) > 0.8 * 2.9 * 0.6 / 0.01**2  # 17,400 a spacing apart
+        assert face[:, 1].max() > 0.55 and face[:, 1].min() > -0.03 and face[:, 1].max() < 0.65
+    assert np.isin(np.round(pts[:, 2], 3), [1.32, 1.36]).all()
+
+
 def test_boards_leave_a_cabinet_a_flange_and_a_sloping_panel_alone():
     """A cabinet (sides running from its top to the floor) has no board; nor has the 5 cm flange
     of a column (under a third of the object's length), nor a console whose panel slopes at 70
-    degrees across its width (each cell holds a short run of it, on no upright face)."""
+    degrees across its width (each cell holds a short run of it, on no upright face, and the
+    panel goes on down beside it), nor pipes or beams side by side."""
     cabinet = np.concatenate([grid((0.0, 1.0), (0.0, 0.6), (1.2,)), grid((0.0, 1.0), (0.0,), (0.0, 1.2)),
                               grid((0.0,), (0.0, 0.6), (0.0, 1.2))])  # fmt: skip
     assert len(_priors.boards(cabinet, 0.02, eye=1.5)[0]) == 0
@@ -204,6 +223,10 @@ def test_boards_leave_a_cabinet_a_flange_and_a_sloping_panel_alone():
                             for y in np.arange(0.0, 0.75, 0.15)])  # fmt: skip
     posts = np.concatenate([grid((x, x + 0.06), (0.3,), (0.0, 2.2)) for x in (0.0, 2.94)])
     assert len(_priors.boards(np.concatenate([pipes, posts]), 0.02, eye=1.5)[0]) == 0
+    # a row of beams above the scanners, each one's face seen through the gaps: every face an
+    # edge with open space below, but a board's inside holds no returns (`hollow`)
+    beams = [grid((0.0, 3.0), (y,), (2.0, 2.1)) for y in (0.0, 0.15, 0.3, 0.45, 0.6)]
+    assert len(_priors.boards(np.concatenate([*beams, posts]), 0.02, eye=1.5)[0]) == 0
 
 
 def test_facets_fill_a_face_returned_sparsely_and_face_its_scanner():
