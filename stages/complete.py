@@ -20,7 +20,8 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   (`_priors.undersides`): no scanner above a table sees under its top; with `boards`, both faces
   of each board its scan shows from above, from below or only at its edge, carried across it
   (`_priors.boards`: a shelf board above the scanners, or at their height; kept only where no
-  scanner saw through `OPAQUE` of it); with
+  scanner saw through `OPAQUE` of it, or, where the scan shows one face of it, cut back from
+  what a scanner saw through, `TRIM`: a table's top running on into a notch); with
   `facets`, each flat face filled over the hull of what the scan shows of it (`_priors.facets`:
   a side met at a grazing angle returns a few points, a neighbour's shadow none); and, with
   `lids`, unless a prior that closes the object itself was chosen (`CLOSED`), the hidden top and
@@ -68,7 +69,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 42
+VERSION = 43
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -83,6 +84,8 @@ FINISH_ALL = ("undersides", "boards", "facets", "lids")  # every object, whateve
 CLOSED = ("box", "cylinder")  # chosen, these close the object's top and sides themselves: no lids
 SOLID = 0.9  # lids: the least share of a lid's and its sides' points off the scan no scanner saw through
 OPAQUE = 0.97  # boards: the same for a board's faces (a board stops every ray; a plane through pipes, a desk's drawers, does not)
+TRIM = 4  # boards: spacings (in plan) a board seen on one face is cut back by from what was seen through
+TRIM_SHARE = 0.25  # boards: ... where that cuts at most this share of its points off the scan (else it goes)
 Candidate = Literal["fmpnet", "fmpnet_adapted", "box", "cylinder", "mirror"]
 
 
@@ -366,22 +369,37 @@ class _Completer:
         normals = np.asarray(normals, np.float64).reshape(-1, 3)
         if parts and self.views is not None and len(points):
             need = {"lids": SOLID, "boards": OPAQUE}.get(name, self.config.min_plausible)
-            keep = self._plausible_parts(world, points, normals, parts[0], need)
+            keep = self._plausible_parts(world, points, normals, parts[0], need, trim=name == "boards")
             points, normals = points[keep], normals[keep]
         return points, normals, oriented
 
     def _plausible_parts(self, world: np.ndarray, points: np.ndarray, normals: np.ndarray,
-                         parts: np.ndarray, need: float) -> np.ndarray:  # fmt: skip
+                         parts: np.ndarray, need: float, trim: bool = False) -> np.ndarray:  # fmt: skip
         """(m,) bool: the points of the parts (numbers (m,)) whose points away from the scan `world`
         (n, 3) stand where no scanner saw through (`_fill`'s plausibility, part by part) in at least
-        `need` of cases."""
+        `need` of cases. With `trim` (boards), a part one of whose faces (the points of one normal
+        direction) lies on the scan for at least half its points (a table's top seen from above:
+        its extent is known but for its hull's overshoot) is instead cut back in plan to `TRIM`
+        spacings from what was seen through (a notch its hull ran into), where that cuts off at
+        most `TRIM_SHARE` of its points away from the scan."""
         far = _nearest(points, world)[1] > self.limit
         deep = _hidden(self.views, self.pose, points, normals, max(self.limit, self.config.plausible_depth))
         keep = np.ones(len(points), bool)
         for part in np.unique(parts):
-            at = (parts == part) & far
-            if at.any() and (deep & at).sum() < need * at.sum():
-                keep[parts == part] = False
+            mine = parts == part
+            at = mine & far
+            if not at.any() or (deep & at).sum() >= need * at.sum():
+                continue
+            keep[mine] = False
+            faces = [mine & (np.sign(normals[:, 2]) == up) for up in (1.0, -1.0)]
+            if not trim or not any(f.any() and (f & ~far).sum() >= f.sum() / 2 for f in faces):
+                continue
+            through = np.flatnonzero(at & ~deep)
+            cut = np.zeros(len(points), bool)
+            flat = points * [1.0, 1.0, 0.0]  # in plan: both faces together
+            cut[mine] = _nearest(flat[mine], flat[through])[1] <= TRIM * self.spacing
+            if (cut & at).sum() <= TRIM_SHARE * at.sum():
+                keep[mine & ~cut] = True
         return keep
 
 

@@ -187,9 +187,11 @@ def test_completion_turns_with_the_object(model_file):
     assert float(ops.chamfer(a_, b_, "l1")) < 3e-3
 
 
-def scanned(parts: list[tuple], station=(0.0, 0.0, 1.6), res: float = 0.4, only: int | None = None):
-    """A scan from `station` of boxes [(size, centre)] on a floor before a wall: the object cloud
-    (every box's points, or box `only`'s), the scene cloud (all of it) and the scan."""
+def scanned(parts: list[tuple], station=(0.0, 0.0, 1.6), res: float = 0.4, only: int | None = None,
+            ceiling: float | None = None):  # fmt: skip
+    """A scan from `station` of boxes [(size, centre)] on a floor before a wall (and under a
+    `ceiling` that high): the object cloud (every box's points, or box `only`'s), the scene cloud
+    (all of it) and the scan."""
     from dtpipe.synth.scanner import TLS, Noise, scan
     from dtpipe.synth.scene import Scene, SceneObject
     from dtpipe.synth.shapes import box
@@ -200,9 +202,12 @@ def scanned(parts: list[tuple], station=(0.0, 0.0, 1.6), res: float = 0.4, only:
     )
     floor = SceneObject("floor", "floor", *box((40, 40, 0.2), (0, 0, -0.1)), np.eye(4))
     wall = SceneObject("wall", "wall", *box((0.2, 40, 6), (12, 0, 3)), np.eye(4))
+    structure = (floor, wall)
+    if ceiling is not None:
+        structure += (SceneObject("ceiling", "ceiling", *box((40, 40, 0.2), (0, 0, ceiling + 0.1)), np.eye(4)),)
     pose = np.eye(4)
     pose[:3, 3] = station
-    s = scan(Scene(objs, (floor, wall), np.array([[-20, -20, 0], [20, 20, 6]])), pose,
+    s = scan(Scene(objs, structure, np.array([[-20, -20, 0], [20, 20, 6]])), pose,
              tls=TLS(h_res_deg=res, v_res_deg=res), noise=Noise.ideal(), seed=0)  # fmt: skip
     world = s.points @ pose[:3, :3].T + pose[:3, 3]
 
@@ -356,6 +361,26 @@ def test_a_shelf_gets_both_faces_of_its_boards_across_its_depth(model_file):
         assert (face & back).sum() > 0.5 * 0.1 * 1.9 / info["spacing"] ** 2
     assert np.any(on, axis=0).mean() > 0.9  # what it adds lies on the boards
     assert added[:, 0].max() < 3.27 and added[:, 0].min() > 2.73  # and not beyond the shelf's depth
+
+
+def test_a_deck_seen_from_below_gets_its_top_cut_back_from_where_a_scanner_saw_through(model_file):
+    # a 1.2 x 0.8 m deck 6 cm thick at 2.5 m on four posts, 1.4 m before a scanner 1.3 m up, with
+    # a 0.5 x 0.2 m lip on the near half of its right side: its underside is seen, its top is not.
+    # The top, carried across the deck's hull reflected across its middle, runs on into the
+    # notch beside the lip, where the scanner sees the ceiling: that is cut off, the rest is kept.
+    posts = [((0.04, 0.04, 2.47), (2.0 + sx * 0.55, sy * 0.2, 1.235)) for sx in (-1, 1) for sy in (-1, 1)]
+    deck, lip = ((1.2, 0.8, 0.06), (2.0, 0.0, 2.5)), ((0.5, 0.2, 0.06), (1.65, -0.5, 2.5))
+    obj, scene, _ = scanned([deck, lip, *posts], station=(0.0, 0.0, 1.3), res=0.2, ceiling=3.0)
+    out = run(obj, scene, model=model_file, candidates=["cylinder"])  # nothing else completes it
+    info = out.meta["completion"]
+    assert info["method"] == "none" and info["finishes"]["boards"] > 0
+    added = out.points[len(obj) :].astype(np.float64)
+    top = added[np.abs(added[:, 2] - 2.53) < 0.015]
+    on_deck = (np.abs(top[:, 0] - 2.0) < 0.6) & (np.abs(top[:, 1]) < 0.4)
+    assert on_deck.sum() > 0.6 * 1.2 * 0.8 / info["spacing"] ** 2  # most of the deck's top, to its back
+    assert top[on_deck, 0].max() > 2.5
+    notch = (top[:, 0] > 2.05) & (top[:, 1] < -0.45)
+    assert not notch.any()
 
 
 def test_a_finishing_prior_adds_nothing_twice():
