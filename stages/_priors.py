@@ -387,8 +387,8 @@ class _Levels:
         count = np.bincount(run, minlength=len(first))
         ok = ((hi - lo <= SLAB) & (hi - lo >= self.gap / 2) & (below >= EDGE_CLEAR) & (above >= EDGE_CLEAR)
               & (count >= 3))  # fmt: skip
-        upright = np.bincount(run, upright, len(first)) >= count / 2
-        ok &= upright | self._open_below(zs, cs, lo, cs[first], ok & ~upright)
+        standing = np.bincount(run, upright, len(first)) >= count / 2  # most of a run's normals level
+        ok &= standing | self._open_below(zs, cs, lo, cs[first], ok & ~standing)
         out = []
         for top in _heights(hi[ok], self.z0, self.band, LID_EDGE):
             near = ok & (np.abs(hi - top) <= self.band)
@@ -573,8 +573,8 @@ def boards(
     on a shelf is no board); a face with no such edge is none either (a cabinet's top, pipes'
     bottoms seen from below: their sides curve); nor is a slab whose inside holds returns away
     from its rim (`_Levels.hollow` over `BOARD_SOLID`: a row of pipes seen from below and in
-    front, a frame). Normals point out of the board (up at a top, down at an underside); the third array numbers
-    each board, both faces with it, for the stage to judge as one."""
+    front, a frame). Normals point out of the board (up at a top, down at an underside); the
+    third array numbers each board, both faces with it, for the stage to judge as one."""
     g = _Levels(points, spacing, np.inf)
     pts, ij, band = g.pts, g.ij, g.band
     flat = g.nz > 0.9
