@@ -385,6 +385,7 @@ class _Completer:
         far = _nearest(points, world)[1] > self.limit
         deep = _hidden(self.views, self.pose, points, normals, max(self.limit, self.config.plausible_depth))
         keep = np.ones(len(points), bool)
+        flat = points * [1.0, 1.0, 0.0]  # in plan (`trim`): a board's two faces together
         for part in np.unique(parts):
             mine = parts == part
             at = mine & far
@@ -396,7 +397,6 @@ class _Completer:
                 continue
             through = np.flatnonzero(at & ~deep)
             cut = np.zeros(len(points), bool)
-            flat = points * [1.0, 1.0, 0.0]  # in plan: both faces together
             cut[mine] = _nearest(flat[mine], flat[through])[1] <= TRIM * self.spacing
             if (cut & at).sum() <= TRIM_SHARE * at.sum():
                 keep[mine & ~cut] = True
