@@ -28,8 +28,9 @@ normals (m, 3), or None where the prior does not know them:
   met it at a grazing angle or a neighbour's shadow crosses it (the stage adds them to every
   object);
 - `lids`: the top and the hidden sides of every solid block whose walls' upper edges the scan
-  shows (a machine's body and the head on it, a cabinet, seen from below their tops); the
-  stage adds them to objects no other prior closes.
+  shows (a machine's body and the head on it, a cabinet, seen from below their tops; a box on
+  a shelf board, seen in front and behind, its top under the next board); the stage adds them
+  to objects no other prior closes.
 
 `levels`, `undersides` and `boards` take the scanners' lowest height too, `facets` each point's
 scanner; they, and `lids`, return, third, each point's level, board, face or block: the stage
@@ -70,6 +71,9 @@ LID_DEPTH = 0.3  # lids: m a solid's sides run down from its rim (a board's or a
 LID_DEEP = 0.5  # ... in at least this share of the rim's cells, over half that height
 LID_SQUARE = 0.7  # lids: how square a rim's walls must be (`_square`; a block's, not a drum's)
 LID_CLOSED = 0.9  # lids: the share of an open block's edge its rim must run along to get its top
+LID_CLEAR = 0.1  # lids: m of nothing above the rim of a block under something higher (a box on a shelf)
+LID_HIDDEN = 0.02  # lids: ... the share of its inner cells that may show points inside it
+LAYER_CELLS = 50_000_000  # lids: an object's cells times height bands, at most, for blocks under others
 
 
 def _grid(extent_u: float, extent_v: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -406,25 +410,42 @@ class _Levels:
         has open space below it and beside it (its underside lies at its bottom), a sloping
         panel or a pipe's side goes on down beside it. `zs`, `cs`: the points' heights and flat
         cell numbers, sorted by cell, then height."""
-        n, base = self.shape[1], float(zs.min()) if len(zs) else 0.0
-        span = float(zs.max()) - base + 1.0 if len(zs) else 1.0
-        key = cs * span + (zs - base)  # one sorted key: cell, then height
         ask = ask & (lo >= self.z0 + EDGE_CLEAR)
-        i, j = at[ask] // n, at[ask] % n
-        low, high = lo[ask] - EDGE_CLEAR - base, lo[ask] - self.gap / 2 - base
-        clear = np.ones(len(i), bool)
+        out = np.zeros(len(at), bool)
         reach = int(np.ceil(EDGE_CLEAR / self.cell))
+        out[ask] = ~self.any_within(at[ask], lo[ask] - EDGE_CLEAR, lo[ask] - self.gap / 2, reach, (zs, cs))
+        return out
+
+    def any_within(self, at: np.ndarray, low: np.ndarray, high: np.ndarray, reach: int,
+                   keyed: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:  # fmt: skip
+        """Whether any point lies from `low` to `high` (k,) high in the cells within `reach` (a
+        square window) of each flat cell number `at` (k,) (`keyed`: the points' heights and flat
+        cells, sorted by cell, then height, where the caller has them)."""
+        n = self.shape[1]
+        if keyed is None:
+            z, c = self.pts[:, 2], self.ij[:, 0] * n + self.ij[:, 1]
+            order = np.lexsort((z, c))
+            keyed = z[order], c[order]
+        zs, cs = keyed
+        if not len(zs):
+            return np.zeros(len(at), bool)
+        base = float(zs.min())
+        span = float(zs.max()) - base + 1.0
+        key = cs * span + (zs - base)  # one sorted key: cell, then height
+        top = span - 0.5  # above every point, below the next cell's
+        low = np.clip(np.asarray(low, float) - base, 0.0, top)
+        high = np.clip(np.asarray(high, float) - base, 0.0, top)
+        i, j = at // n, at % n
+        hit = np.zeros(len(at), bool)
         for di in range(-reach, reach + 1):
             for dj in range(-reach, reach + 1):
                 ii, jj = i + di, j + dj
                 inside = (ii >= 0) & (ii < self.shape[0]) & (jj >= 0) & (jj < n)
                 cell = (ii * n + jj)[inside]
-                hit = (np.searchsorted(key, cell * span + high[inside])
-                       - np.searchsorted(key, cell * span + low[inside]))  # fmt: skip
-                clear[np.flatnonzero(inside)[hit > 0]] = False
-        out = np.zeros(len(at), bool)
-        out[np.flatnonzero(ask)] = clear
-        return out
+                count = (np.searchsorted(key, cell * span + high[inside])
+                         - np.searchsorted(key, cell * span + low[inside]))  # fmt: skip
+                hit[np.flatnonzero(inside)[count > 0]] = True
+        return hit
 
     def hollow(self, region: np.ndarray, bottom: float, top: float) -> float:
         """The share of `region`'s cells (bool grid) farther than `EDGE_CLEAR` inside its rim that
@@ -730,11 +751,12 @@ def _spread(grid: np.ndarray, reach: int, fill=-np.inf) -> np.ndarray:
     return np.max([padded[reach + a : reach + a + n, reach + b : reach + b + m] for a in span for b in span], 0)  # fmt: skip
 
 
-def _deep(g: _Levels, wall: np.ndarray, height: float, at: np.ndarray) -> float:
+def _deep(g: _Levels, wall: np.ndarray, height: float, at: np.ndarray, floor: float | None = None) -> float:
     """The share of the rim cells `at` (k, 2) of the grid of `g` whose walls (points `wall` (n,)
     bool), counted with the 8 cells around, fill at least half the bands `g.band` high from
-    `height` down `LID_DEPTH` (or 0.8 of the way to the object's bottom, where that is less)."""
-    depth = min(LID_DEPTH, 0.8 * (height - g.z0))
+    `height` down `LID_DEPTH` (or 0.8 of the way down to `floor`, else to the object's bottom,
+    where that is less)."""
+    depth = min(LID_DEPTH, 0.8 * (height - (g.z0 if floor is None else floor)))
     bands = max(1, int(depth / g.band))
     z = g.pts[wall, 2]
     b = np.floor((height + g.band / 2 - z) / g.band).astype(int)
@@ -824,6 +846,163 @@ def _sides(g: _Levels, region: np.ndarray, height: float, held: np.ndarray, top:
     return out
 
 
+def _runs(g: _Levels, wall: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """The walls `wall` (n,) bool of the points of `g` in bands `g.band` high from the object's
+    bottom: each point's band (n,), and per cell and band (rows, cols, bands) whether the cell
+    holds walls there, whether it or one of the 8 around does (a face's sparse returns fall in
+    one cell or the next), and how many bands those run down unbroken from there (0 where none);
+    None for an object of more than `LAYER_CELLS` cells and bands."""
+    shape, bands = tuple(g.shape), int((g.z1 - g.z0) / g.band) + 2
+    if int(np.prod(shape)) * bands > LAYER_CELLS:
+        return None
+    level = np.clip(((g.pts[:, 2] - g.z0) / g.band).astype(int), 0, bands - 1)
+    own = np.zeros((*shape, bands), bool)
+    own[g.ij[wall, 0], g.ij[wall, 1], level[wall]] = True
+    walls = _spread(own, 1, fill=False)
+    band = np.arange(bands, dtype=np.int32)
+    last_gap = np.maximum.accumulate(np.where(walls, -1, band), axis=2)  # the last band with no walls, so far
+    run = np.where(walls, band - last_gap, 0)
+    return level, own, walls, run
+
+
+def _stand(g: _Levels, run: np.ndarray, height: float, at: np.ndarray) -> float:
+    """Where the walls of the rim cells `at` (k, 2) at `height` begin, running down unbroken
+    (`_runs`' `run`): the median over the cells."""
+    b = int(np.clip((height - g.z0) / g.band, 0, run.shape[2] - 1))
+    length = np.maximum(run[at[:, 0], at[:, 1], b], run[at[:, 0], at[:, 1], max(b - 1, 0)])
+    return float(np.median(g.z0 + (b - length + 1) * g.band))
+
+
+def _shelved(g: _Levels, wall: np.ndarray, runs: tuple) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """The rims of the blocks of the points of `g` (walls `wall` (n,) bool, `runs`: `_runs`')
+    that stand under something higher (a box on a shelf board, below the board over it), highest
+    first: cells (at least `LID_EDGE`, touching, or facing each other across the block:
+    `_facing`) whose walls end at one height, having run down unbroken at least `LID_DEPTH` / 2,
+    with nothing from a band above there up `LID_CLEAR` in the cell or the 8 around, and
+    something above that (with nothing above at all, the rim is `_rims`'). Each is its height
+    (as `_rims`'), its cells (k, 2) and the cells (bool grid) its lid may cover (`_facing`)."""
+    from dtpipe.stages._planes import components, dilate
+
+    shape, band = tuple(g.shape), g.band
+    level, own, walls, run = runs
+    ends = own & (run * band >= LID_DEPTH / 2)  # a cell's walls, run down far enough, ...
+    ends[..., :-1] &= ~walls[..., 1:]  # ... that end there
+    i, j, b = np.nonzero(ends)
+    if not len(i):
+        return []
+    hi = np.full(len(i), -np.inf)  # their highest return in the band
+    flat = (i * shape[1] + j) * walls.shape[2] + b  # sorted, as np.nonzero gives them
+    mine = (g.ij[wall, 0] * shape[1] + g.ij[wall, 1]) * walls.shape[2] + level[wall]
+    k = np.clip(np.searchsorted(flat, mine), 0, len(flat) - 1)
+    hit = flat[k] == mine
+    np.maximum.at(hi, k[hit], g.pts[wall, 2][hit])
+    at = i * shape[1] + j
+    ok = ~g.any_within(at, hi + band, hi + LID_CLEAR, 1)  # nothing just above, ...
+    higher = np.full(int(ok.sum()), np.inf)
+    ok[ok] = g.any_within(at[ok], hi[ok] + LID_CLEAR, higher, 1)  # ... something higher
+    i, j, hi = i[ok], j[ok], hi[ok]
+    rims = []
+    for height in sorted(_heights(hi, g.z0, band, LID_EDGE), reverse=True):
+        near = np.abs(hi - height) <= band
+        mask = np.zeros(shape, bool)
+        mask[i[near], j[near]] = True
+        labels, count = components(dilate(mask))
+        parts = [np.argwhere(mask & (labels == c)) for c in range(count)]
+        for cells, cover in _facing(g, wall, height, [cells for cells in parts if len(cells) >= LID_EDGE]):
+            ends = near & np.isin(i * shape[1] + j, cells[:, 0] * shape[1] + cells[:, 1])
+            rims.append((float(np.quantile(hi[ends], 0.9)), cells, cover))
+    return rims
+
+
+def _facing(g: _Levels, wall: np.ndarray, height: float,
+            parts: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:  # fmt: skip
+    """The rims `parts` at `height` (each its cells (k, 2)) of the points of `g`, joined where two
+    face each other across one grid axis (their cells apart along it) over at least half the
+    shorter one's span along the other, with no walls (`wall` (n,) bool) between them down
+    `LID_DEPTH` / 2 from their height (a box's front and back, its sides hidden by its
+    neighbours; not two cabinets side by side). Each is its cells and the cells (bool grid) its
+    lid may cover: each part's hull reflected across the middle of its own extent (two sides
+    seen span the block: `_Levels.hull`), and between two facing parts, the cells between them
+    along the stretch both span."""
+    z = g.pts[:, 2]
+    near = wall & (z > height - LID_DEPTH / 2) & (z < height + g.band)
+    walls = np.zeros(tuple(g.shape), bool)
+    walls[g.ij[near, 0], g.ij[near, 1]] = True
+    group = list(range(len(parts)))
+    cover = [g.hull(p, p.min(0) + p.max(0)) for p in parts]
+
+    def root(k: int) -> int:
+        while group[k] != k:
+            k = group[k]
+        return k
+
+    for a in range(len(parts)):
+        for b in range(a + 1, len(parts)):
+            for ax in (0, 1):
+                (pa, qa), (pb, qb) = ((p[:, ax], p[:, 1 - ax]) for p in (parts[a], parts[b]))
+                lo, hi = max(qa.min(), qb.min()), min(qa.max(), qb.max())
+                first, second = sorted(((pa.min(), pa.max()), (pb.min(), pb.max())))
+                if first[1] >= second[0] or hi - lo + 1 < 0.5 * min(np.ptp(qa) + 1, np.ptp(qb) + 1):
+                    continue  # not apart along this axis, or not facing each other along the other
+                span = np.zeros(tuple(g.shape), bool)
+                if ax == 0:
+                    span[first[0] : second[1] + 1, lo : hi + 1] = True
+                    between = walls[first[1] + 1 : second[0], lo : hi + 1]
+                else:
+                    span[lo : hi + 1, first[0] : second[1] + 1] = True
+                    between = walls[lo : hi + 1, first[1] + 1 : second[0]]
+                if not between.any():
+                    ra, rb = root(a), root(b)
+                    group[rb] = ra
+                    cover[ra] = cover[ra] | cover[rb] | span
+    out: dict[int, list[np.ndarray]] = {}
+    for k in range(len(parts)):
+        out.setdefault(root(k), []).append(parts[k])
+    return [(np.concatenate(cells), cover[k]) for k, cells in out.items()]
+
+
+def _occupied(g: _Levels, low: float, high: float) -> np.ndarray:
+    """The cells (bool grid) of `g` that hold a point between `low` and `high`."""
+    z = g.pts[:, 2]
+    inside = (z > low) & (z < high)
+    cells = np.zeros(tuple(g.shape), bool)
+    cells[g.ij[inside, 0], g.ij[inside, 1]] = True
+    return cells
+
+
+def _block(g: _Levels, wall: np.ndarray, height: float, at: np.ndarray, region: np.ndarray,
+           stand: float | None, bottom: np.ndarray) -> tuple[np.ndarray, bool] | None:  # fmt: skip
+    """The lid at `height` that the rim cells `at` (k, 2) of the walls `wall` (n,) bool of `g`
+    make over the cells `region` (bool grid): those cells and whether it is solid; None
+    where it makes none (see `lids`). It stands on `stand`, where its walls begin (a shelf
+    board), if that lies `LID_DEPTH` / 2 above the object's bottom and below its rim, and is
+    solid where at most `LID_HIDDEN` of its inner cells show points down to there (a box on a
+    shelf hides what is behind it), else none; otherwise (or with `stand` None) it stands on the
+    object's bottom and is solid where at most `LID_OPEN` of its inner cells show points below
+    it (`bottom`: each cell's lowest point)."""
+    from dtpipe.stages._planes import dilate, erode
+
+    ring = np.zeros(tuple(g.shape), bool)
+    ring[at[:, 0], at[:, 1]] = True
+    if abs(_square(g.normals[ring[g.ij[:, 0], g.ij[:, 1]] & wall])) < LID_SQUARE:
+        return None  # a drum's rim, a robot's base: no block
+    floor = stand if stand is not None and min(stand - g.z0, height - stand) >= LID_DEPTH / 2 else None
+    if _deep(g, wall, height, at, floor) < LID_DEEP:
+        return None  # a board's edge, a deck's: no solid's sides
+    below = bottom < height - g.band if floor is None else _occupied(g, floor + g.band, height - g.band)
+    inner = region.copy()
+    for _ in range(2):
+        inner = erode(inner)
+    if region.sum() * g.cell**2 < LID_AREA or not inner.any():
+        return None
+    solid = (inner & below).sum() <= (LID_OPEN if floor is None else LID_HIDDEN) * inner.sum()
+    edge_cells = region & ~erode(region)
+    closed = (edge_cells & dilate(dilate(ring))).sum() >= LID_CLOSED * edge_cells.sum()
+    if not (solid or (closed and floor is None)):
+        return None  # it shows what is below its top, and its rim does not go round: no block
+    return region, solid
+
+
 def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points on the hidden tops and sides of the solid blocks of `points` (a machine's body and
     the head on it, a cabinet), on the footprint grid of `_Levels` squared with the walls.
@@ -837,9 +1016,14 @@ def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np
     `LID_CLOSED` of its edge (a cabinet open in front), else nothing. A solid's lid gets its
     sides (`_sides`). Normals point out of the block (up, or across at a side); the third array
     numbers each lid, its sides with it (a solid's sides are as hidden as its top), for the stage
-    to judge as one."""
-    from dtpipe.stages._planes import dilate, erode
+    to judge as one.
 
+    A block under something higher (`_shelved`: a box on a shelf board, the board over it) is a
+    layer of its own: its rim also joins the rim it faces (`_facing`: the box's back), its lid
+    leaves out the cells a lid of its layer holds or something rises into within `LID_CLEAR`,
+    it is solid where its inside shows nothing down to what it stands on (`LID_HIDDEN`), and it
+    gets its top alone: between its neighbours its sides' places are guesses (on the benchmark,
+    with them the p95 went from 2.5 to 2.8 cm on a workshop)."""
     g = _Levels(points, spacing, np.inf)
     shape, cell, z = tuple(g.shape), g.ij[:, 0] * g.shape[1] + g.ij[:, 1], g.pts[:, 2]
     top, bottom = np.full(int(g.shape.prod()), -np.inf), np.full(int(g.shape.prod()), np.inf)
@@ -847,32 +1031,28 @@ def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np
     np.minimum.at(bottom, cell, z)
     top, bottom = top.reshape(shape), bottom.reshape(shape)
     wall = g.nz < 0.5
+    runs = _runs(g, wall)
     held = np.full(shape, -np.inf)  # the height of the lid over each cell
     found = []
     for height, at in _rims(g, wall, top):
-        if _deep(g, wall, height, at) < LID_DEEP:
-            continue  # a board's edge, a deck's: no solid's sides
-        ring = np.zeros(shape, bool)
-        ring[at[:, 0], at[:, 1]] = True
-        if abs(_square(g.normals[ring[g.ij[:, 0], g.ij[:, 1]] & wall])) < LID_SQUARE:
-            continue  # a drum's rim, a robot's base: no block
-        region = g.hull(at, at.min(0) + at.max(0)) & np.isinf(held) & (top <= height + g.band)
-        inner = region.copy()
-        for _ in range(2):
-            inner = erode(inner)
-        if region.sum() * g.cell**2 < LID_AREA or not inner.any():
-            continue
-        solid = (inner & (bottom < height - g.band)).sum() <= LID_OPEN * inner.sum()
-        edge_cells = region & ~erode(region)
-        closed = (edge_cells & dilate(dilate(ring))).sum() >= LID_CLOSED * edge_cells.sum()
-        if not (solid or closed):
-            continue  # it shows what is below its top, and its rim does not go round: no block
-        held[region] = height
-        found.append((height, region, solid))
+        free = g.hull(at, at.min(0) + at.max(0)) & np.isinf(held) & (top <= height + g.band)
+        block = _block(g, wall, height, at, free, None, bottom)  # it stands on the object's bottom
+        if block is not None:
+            held[block[0]] = height
+            found.append((height, *block, False))
+    for height, at, cover in _shelved(g, wall, runs) if runs else []:  # ... as does a block under another
+        taken = np.zeros(shape, bool)
+        for h, region, _, _ in found:
+            if height - g.band <= h <= height + LID_CLEAR:
+                taken |= region
+        free = cover & ~taken & ~_occupied(g, height + g.band, height + LID_CLEAR)
+        block = _block(g, wall, height, at, free, _stand(g, runs[3], height, at), bottom)
+        if block is not None:
+            found.append((height, *block, True))
     out = []
-    for lid, (height, region, solid) in enumerate(found):
+    for lid, (height, region, solid, shelved) in enumerate(found):
         out.append((g.surface(region, height), np.array([0.0, 0.0, 1.0]), lid))
-        if solid:  # an open block (a cabinet open in front, its rim seen all round) gets its top alone
+        if solid and not shelved:  # an open block (a cabinet open in front) gets its top alone, ...
             out += [(p, q, lid) for p, q in _sides(g, region, height, held, top, spacing)]
     if not out:
         return _stack([])

@@ -26,7 +26,7 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   a side met at a grazing angle returns a few points, a neighbour's shadow none); and, with
   `lids`, unless a prior that closes the object itself was chosen (`CLOSED`), the hidden top and
   sides of each solid block its walls' upper edges outline (`_priors.lids`: a machine's body and
-  the head on it, kept only where no scanner saw through `SOLID` of them); boards, facets and
+  the head on it, a box on a shelf board, kept only where no scanner saw through `SOLID` of them); boards, facets and
   lids only where they add `SMALL_FILL` of the observed points; all these `FINISH_ALL`, not with
   `select: none`.
 
@@ -69,7 +69,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 44
+VERSION = 51
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -166,7 +166,7 @@ class Config(StageConfig):
     )
     lids: bool = Field(
         True,
-        description="Close the hidden top and sides of each solid block of an object (a machine's body, its head, a cabinet) where its walls' upper edges outline it; not with select: none.",
+        description="Close the hidden top and sides of each solid block of an object (a machine's body, its head, a cabinet, a box on a shelf) where its walls' upper edges outline it; not with select: none.",
     )
     min_points: int = Field(
         64, ge=1, description="Objects with fewer observed points are passed through uncompleted."

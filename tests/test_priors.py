@@ -278,6 +278,45 @@ def test_lids_close_a_machine_and_its_head_where_their_walls_end():
     assert len(np.unique(parts)) == 2  # each lid with its sides
 
 
+BOXES = [(0.1, 0.7, 1.0), (1.0, 1.8, 1.1)]  # on a shelf: x from, x to, top; 0.1 to 0.7 deep
+
+
+def loaded_shelf(inside: bool = False) -> np.ndarray:
+    """Points on a 2 x 0.8 m shelf board at 0.7 m between four posts, the next board at 1.3 m
+    (seen at its edges and from below), and the `BOXES` on it seen in front and behind; the
+    board's top seen in front of them and between them; and, if `inside`, a tray halfway up
+    inside the first box (no box: a crate)."""
+    posts = [grid((x, x + 0.04), (y,), (0.0, 1.6)) for x in (0.0, 1.96) for y in (0.0, 0.8)]
+    boards = [grid((0.0, 2.0), (y,), (z - 0.03, z)) for y in (0.0, 0.8) for z in (0.7, 1.3)]  # edges
+    boards += [grid((0.0, 2.0), (0.0, 0.08), (0.7,)), grid((0.72, 0.98), (0.1, 0.7), (0.7,))]  # its top, seen
+    boards += [grid((0.0, 2.0), (0.0, 0.8), (1.27,))]
+    faces = [grid((x0, x1), (y,), (0.7, top)) for x0, x1, top in BOXES for y in (0.1, 0.7)]
+    tray = [grid((0.15, 0.65), (0.15, 0.65), (0.85,))] if inside else []
+    return np.concatenate(posts + boards + faces + tray)
+
+
+def test_lids_close_boxes_on_a_shelf_below_the_board_over_them():
+    """Two boxes on a shelf board at 0.7 m, the next board 20-30 cm over them, seen from in front
+    and behind (their tops and sides hidden): each gets its own top, over its own footprint, and
+    no sides (between neighbours, where they stand is a guess); the gap between them stays open."""
+    pts, normals, parts = _priors.lids(loaded_shelf(), 0.02)
+    assert (normals[:, 2] == 1).all()
+    for x0, x1, top in BOXES:
+        lid = pts[np.abs(pts[:, 2] - top) < 0.03]
+        assert len(lid) and lid[:, 0].min() > x0 - 0.05 and lid[:, 0].max() < x1 + 0.05
+        assert lid[:, 1].min() < 0.15 and lid[:, 1].max() > 0.65  # front to back
+    gap = (pts[:, 0] > 0.75) & (pts[:, 0] < 0.95)
+    assert not gap.any()
+    assert not (pts[:, 2] > 1.15).any()  # the board over them is no block
+    assert len(np.unique(parts)) == 2
+
+
+def test_lids_leave_a_crate_on_a_shelf_open_where_its_inside_shows():
+    """A crate on a shelf board (a tray inside it seen) gets no lid; the box beside it does."""
+    pts, normals, _ = _priors.lids(loaded_shelf(inside=True), 0.02)
+    assert len(pts) and not (pts[:, 0] < 0.75).any() and np.abs(pts[:, 2] - 1.1).max() < 0.03
+
+
 def test_lids_leave_open_and_thin_things_open():
     """A bin whose floor shows inside it is no solid: its rim goes round it, so it gets a lid
     but no sides (the stage drops the lid where a scanner saw into the bin); a table whose top's
