@@ -456,11 +456,16 @@ class _Levels:
         inner = region
         for _ in range(int(np.ceil(EDGE_CLEAR / self.cell))):
             inner = erode(inner)
-        z = self.pts[:, 2]
-        inside = (z > bottom + self.gap / 2) & (z < top - self.gap / 2)
-        held = np.zeros(self.shape, bool)
-        held[self.ij[inside, 0], self.ij[inside, 1]] = True
+        held = self.occupied(bottom + self.gap / 2, top - self.gap / 2)
         return float((held & inner).sum() / max(inner.sum(), 1))
+
+    def occupied(self, low: float, high: float) -> np.ndarray:
+        """The cells (bool grid) that hold a point between `low` and `high` high."""
+        z = self.pts[:, 2]
+        inside = (z > low) & (z < high)
+        cells = np.zeros(tuple(self.shape), bool)
+        cells[self.ij[inside, 0], self.ij[inside, 1]] = True
+        return cells
 
     def span(self, cells: np.ndarray) -> float:
         """The share of the footprint's longer side along which the cells (k, 2) lie."""
@@ -865,9 +870,10 @@ def _runs(g: _Levels, wall: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
     return level, own, walls, run
 
 
-def _stand(g: _Levels, run: np.ndarray, height: float, at: np.ndarray) -> float:
+def _stand(g: _Levels, runs: tuple, height: float, at: np.ndarray) -> float:
     """Where the walls of the rim cells `at` (k, 2) at `height` begin, running down unbroken
-    (`_runs`' `run`): the median over the cells."""
+    (`runs`: `_runs`'): the median over the cells."""
+    *_, run = runs
     b = int(np.clip((height - g.z0) / g.band, 0, run.shape[2] - 1))
     length = np.maximum(run[at[:, 0], at[:, 1], b], run[at[:, 0], at[:, 1], max(b - 1, 0)])
     return float(np.median(g.z0 + (b - length + 1) * g.band))
@@ -961,15 +967,6 @@ def _facing(g: _Levels, wall: np.ndarray, height: float,
     return [(np.concatenate(cells), cover[k]) for k, cells in out.items()]
 
 
-def _occupied(g: _Levels, low: float, high: float) -> np.ndarray:
-    """The cells (bool grid) of `g` that hold a point between `low` and `high`."""
-    z = g.pts[:, 2]
-    inside = (z > low) & (z < high)
-    cells = np.zeros(tuple(g.shape), bool)
-    cells[g.ij[inside, 0], g.ij[inside, 1]] = True
-    return cells
-
-
 def _block(g: _Levels, wall: np.ndarray, height: float, at: np.ndarray, region: np.ndarray,
            stand: float | None, bottom: np.ndarray) -> tuple[np.ndarray, bool] | None:  # fmt: skip
     """The lid at `height` that the rim cells `at` (k, 2) of the walls `wall` (n,) bool of `g`
@@ -989,7 +986,7 @@ def _block(g: _Levels, wall: np.ndarray, height: float, at: np.ndarray, region: 
     floor = stand if stand is not None and min(stand - g.z0, height - stand) >= LID_DEPTH / 2 else None
     if _deep(g, wall, height, at, floor) < LID_DEEP:
         return None  # a board's edge, a deck's: no solid's sides
-    below = bottom < height - g.band if floor is None else _occupied(g, floor + g.band, height - g.band)
+    below = bottom < height - g.band if floor is None else g.occupied(floor + g.band, height - g.band)
     inner = region.copy()
     for _ in range(2):
         inner = erode(inner)
@@ -1045,8 +1042,8 @@ def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np
         for h, region, _, _ in found:
             if height - g.band <= h <= height + LID_CLEAR:
                 taken |= region
-        free = cover & ~taken & ~_occupied(g, height + g.band, height + LID_CLEAR)
-        block = _block(g, wall, height, at, free, _stand(g, runs[3], height, at), bottom)
+        free = cover & ~taken & ~g.occupied(height + g.band, height + LID_CLEAR)
+        block = _block(g, wall, height, at, free, _stand(g, runs, height, at), bottom)
         if block is not None:
             found.append((height, *block, True))
     out = []

@@ -26,9 +26,9 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   a side met at a grazing angle returns a few points, a neighbour's shadow none); and, with
   `lids`, unless a prior that closes the object itself was chosen (`CLOSED`), the hidden top and
   sides of each solid block its walls' upper edges outline (`_priors.lids`: a machine's body and
-  the head on it, a box on a shelf board, kept only where no scanner saw through `SOLID` of them); boards, facets and
-  lids only where they add `SMALL_FILL` of the observed points; all these `FINISH_ALL`, not with
-  `select: none`.
+  the head on it; a box on a shelf board, its top alone; kept only where no scanner saw through
+  `SOLID` of them); boards, facets and lids only where they add `SMALL_FILL` of the observed
+  points; all these `FINISH_ALL`, not with `select: none`.
 
 The **self-check** (`select: auto`) picks among them from the scan alone. It hides `trials`
 patches of the observed points (the top first, as scanners miss a machine's top; `_patches`), lets
@@ -166,7 +166,7 @@ class Config(StageConfig):
     )
     lids: bool = Field(
         True,
-        description="Close the hidden top and sides of each solid block of an object (a machine's body, its head, a cabinet, a box on a shelf) where its walls' upper edges outline it; not with select: none.",
+        description="Close the hidden top and sides of each solid block of an object (a machine's body, its head, a cabinet; a box on a shelf, its top) where its walls' upper edges outline it; not with select: none.",
     )
     min_points: int = Field(
         64, ge=1, description="Objects with fewer observed points are passed through uncompleted."
@@ -392,8 +392,10 @@ class _Completer:
             if not at.any() or (deep & at).sum() >= need * at.sum():
                 continue
             keep[mine] = False
+            if not trim:
+                continue
             faces = [mine & (np.sign(normals[:, 2]) == up) for up in (1.0, -1.0)]
-            if not trim or not any(f.any() and (f & ~far).sum() >= f.sum() / 2 for f in faces):
+            if not any(f.any() and (f & ~far).sum() >= f.sum() / 2 for f in faces):
                 continue
             through = np.flatnonzero(at & ~deep)
             cut = np.zeros(len(points), bool)
