@@ -48,6 +48,7 @@ JOIN_REACH = 4.0  # footprint: median spacings within which a surface's point ha
 JOINED = 2  # ... at least this many others (a stray off an edge has fewer)
 SECTORS = 36  # cylinder: azimuth sectors a height band's points are counted in
 HEAD = 0.95  # cylinder: a profile that ends narrower than this share of its widest ends in a domed head
+SHELL = 0.995  # cylinder: a band this near its widest radius is still shell, not head
 LEVEL_AREA = 0.04  # levels: m^2 of horizontal surface at one height that make a level
 LEVEL_RISE = 0.3  # levels: a wall rising this far above a level bounds it (m)
 SLAB = 0.2  # levels: a level whose rim's walls stop within this below it tops a slab, with an underside
@@ -200,6 +201,7 @@ def cylinder(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray
     apex. The bottom is a disc of the lowest band's radius (a vessel on legs is closed
     underneath). Nothing when those bands span less than half the radius in height (a table's
     top, a ring: no vessel)."""
+    points = _joined(points)  # a stray over the top would lift the lid
     found = axis(points, spacing)
     if found is None:
         return np.zeros((0, 3)), np.zeros((0, 3))
@@ -225,7 +227,7 @@ def cylinder(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray
         return middles, [min(float(np.median(rho[k == b])), 1.1 * radius) for b in of]
 
     at, r_at = profile(shell)
-    heights = np.arange(z0 + shell[0] * band, z1 + 1e-9, spacing)
+    heights = np.r_[np.arange(z0 + shell[0] * band, z1 - spacing / 2, spacing), z1]  # the lid at the top
     r = np.interp(heights, at, r_at)
     # the head is fitted to every band above the shell's too: a scanner below a dome sees it at few azimuths
     head = _head(*map(np.array, profile(shell + [b for b in bands if b > shell[-1]])))
@@ -255,19 +257,25 @@ def cylinder(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray
 
 def _head(at: np.ndarray, r_at: np.ndarray) -> tuple[float, float, float] | None:
     """Where the profile (radii r_at at heights at, (k,) each) narrows at its top below `HEAD` of
-    its widest, the domed head it begins: the height of its base (the highest band at full radius),
-    the full radius, and the depth of the quarter-ellipse r = full * sqrt(1 - ((z - base) / depth)^2)
-    through the narrowing bands (their median, at least to the last band, at most the full
-    radius); None for a flat top."""
+    its widest, the domed head it begins: the height of its base, the full radius, and the depth of
+    the quarter-ellipse r = full * sqrt(1 - ((z - base) / depth)^2) whose radii fit the bands'
+    best in least squares (the bands below the base at the full radius), over bases from the last
+    band at `SHELL` of the full radius to the last at 98 % of it, and depths from the last band up
+    to the full radius. A dome leaves its base tangentially: a base at the last band at 98 %, with
+    the depth measured from there, left the apex 0.7-9.5 cm low on the benchmark's domes. None for a
+    flat top."""
     full = float(r_at.max())
     if r_at[-1] >= HEAD * full:
         return None
-    base = float(at[np.flatnonzero(r_at >= 0.98 * full)[-1]])
-    cap = (at > base) & (r_at < 0.98 * full)
-    if not cap.any():
-        return None
-    depth = float(np.median((at[cap] - base) / np.sqrt(1 - (r_at[cap] / full) ** 2)))
-    return base, full, float(np.clip(depth, at[-1] - base, full))
+    shell, last = (at[np.flatnonzero(r_at >= share * full)[-1]] for share in (SHELL, 0.98))
+    best = (np.inf, 0.0, 0.0)
+    for base in at[(at >= shell) & (at <= last)]:  # the last band lies above the base
+        depths = (at[-1] - base) + np.linspace(0, 1, 201)[:, None] * max(full - (at[-1] - base), 0)
+        fit = np.where(at <= base, full, full * np.sqrt(np.clip(1 - ((at - base) / depths) ** 2, 0, 1)))
+        miss = ((fit - r_at) ** 2).sum(1)  # (201,)
+        if miss.min() < best[0]:
+            best = (float(miss.min()), float(base), float(depths[np.argmin(miss), 0]))
+    return best[1], full, best[2]
 
 
 def _heights(z: np.ndarray, z0: float, step: float, need: float) -> list[float]:

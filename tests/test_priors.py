@@ -8,32 +8,32 @@ import pytest
 from dtpipe.stages import _priors
 
 
-def tank_surface(n: int, seed: int = 0) -> np.ndarray:
-    """n points (n, 3) on a tank at (2, 1): a shell of radius 0.6 m from 0.3 to 1.8 m, a dome 0.25 m
-    high on it, and four 8 cm legs just inside the shell down to the floor."""
+def tank_surface(n: int, seed: int = 0, r: float = 0.6, dome: float = 0.25) -> np.ndarray:
+    """n points (n, 3) on a tank at (2, 1): a shell of radius r (0.6 m) from 0.3 to 1.8 m, a dome
+    (0.25 m) high on it, and four 8 cm legs just inside the shell down to the floor."""
     rng = np.random.default_rng(seed)
     part = rng.choice(3, n, p=[0.7, 0.2, 0.1])
     a = rng.uniform(0, 2 * np.pi, n)
-    shell = np.c_[0.6 * np.cos(a), 0.6 * np.sin(a), rng.uniform(0.3, 1.8, n)]
-    u = np.sqrt(rng.uniform(0, 1, n))  # radius / 0.6 on the dome, uniform by area in plan
-    dome = np.c_[0.6 * u * np.cos(a), 0.6 * u * np.sin(a), 1.8 + 0.25 * np.sqrt(1 - u**2)]
+    shell = np.c_[r * np.cos(a), r * np.sin(a), rng.uniform(0.3, 1.8, n)]
+    u = np.sqrt(rng.uniform(0, 1, n))  # radius / r on the dome, uniform by area in plan
+    cap = np.c_[r * u * np.cos(a), r * u * np.sin(a), 1.8 + dome * np.sqrt(1 - u**2)]
     leg = rng.integers(0, 4, n) * (np.pi / 2) + np.pi / 4
-    legs = np.c_[0.5 * np.cos(leg) + rng.uniform(-0.04, 0.04, n), 0.5 * np.sin(leg) + rng.uniform(-0.04, 0.04, n),
-                 rng.uniform(0.0, 0.3, n)]  # fmt: skip
-    p = np.where((part == 0)[:, None], shell, np.where((part == 1)[:, None], dome, legs))
+    legs = np.c_[(r - 0.1) * np.cos(leg) + rng.uniform(-0.04, 0.04, n),
+                 (r - 0.1) * np.sin(leg) + rng.uniform(-0.04, 0.04, n), rng.uniform(0.0, 0.3, n)]  # fmt: skip
+    p = np.where((part == 0)[:, None], shell, np.where((part == 1)[:, None], cap, legs))
     return p + [2.0, 1.0, 0.0]
 
 
-def off_tank(p: np.ndarray) -> np.ndarray:
+def off_tank(p: np.ndarray, r: float = 0.6, dome: float = 0.25) -> np.ndarray:
     """Distance (m,) of points from the tank's shell, dome and bottom (legs aside)."""
     q = p - [2.0, 1.0, 0.0]
     rho = np.linalg.norm(q[:, :2], axis=1)
-    shell = np.where(q[:, 2] <= 1.8, np.abs(rho - 0.6), np.inf)
-    u = np.clip(rho / 0.6, 0, 1)
-    dome = np.where(q[:, 2] >= 1.8, np.abs(q[:, 2] - (1.8 + 0.25 * np.sqrt(1 - u**2))), np.inf)
-    below = np.where(q[:, 2] < 0.3, np.abs(rho - 0.6), np.inf)  # where the legs stand: the shell's line
-    bottom = np.where(rho <= 0.6, np.abs(q[:, 2] - 0.3), np.inf)
-    return np.minimum(np.minimum(shell, dome), np.minimum(below, bottom))
+    shell = np.where(q[:, 2] <= 1.8, np.abs(rho - r), np.inf)
+    u = np.clip(rho / r, 0, 1)
+    cap = np.where(q[:, 2] >= 1.8, np.abs(q[:, 2] - (1.8 + dome * np.sqrt(1 - u**2))), np.inf)
+    below = np.where(q[:, 2] < 0.3, np.abs(rho - r), np.inf)  # where the legs stand: the shell's line
+    bottom = np.where(rho <= r, np.abs(q[:, 2] - 0.3), np.inf)
+    return np.minimum(np.minimum(shell, cap), np.minimum(below, bottom))
 
 
 def test_the_cylinder_prior_revolves_the_scanned_profile_round_the_hidden_side():
@@ -68,6 +68,18 @@ def test_the_cylinder_prior_closes_a_dome_seen_only_from_below():
     drum = whole[whole[:, 2] <= 1.8]
     flat, _ = _priors.cylinder(drum[drum[:, 0] < 2.0], 0.02)
     assert abs(flat[:, 2].max() - 1.8) < 0.02 and (np.abs(flat[:, 2] - flat[:, 2].max()) < 1e-9).sum() > 500
+
+
+def test_the_cylinder_prior_fits_a_deep_dome_from_its_lower_half():
+    """A dome half as deep as its 1 m shell is wide, seen to 0.3 m above its base, as a scanner below
+    it sees it: the head's base and depth are fitted together, so the apex stands where it does
+    (from the last band at 98 % of the full radius, 10 cm above the base, the apex fell 9 cm short)."""
+    whole = tank_surface(30000, r=1.0, dome=0.5)
+    seen = whole[(whole[:, 0] < 2.0) & (whole[:, 2] < 2.1)]
+    pts, _ = _priors.cylinder(seen, 0.02)
+    assert abs(pts[:, 2].max() - 2.3) < 0.03
+    off = off_tank(pts, r=1.0, dome=0.5)
+    assert np.quantile(off, 0.95) < 0.02 and off.max() < 0.04
 
 
 def test_the_cylinder_prior_refuses_points_on_no_arc():
