@@ -64,14 +64,15 @@ def test_the_cylinder_prior_closes_a_dome_seen_only_from_below():
     assert np.quantile(off, 0.95) < 0.03 and off.max() < 0.05
     assert pts[:, 2].max() > 2.0  # the apex is at 2.05 m
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)
-    # a flat-topped drum keeps its flat lid
+    # a flat-topped drum keeps its flat lid, at its top, however a stray return over it lies
     drum = whole[whole[:, 2] <= 1.8]
-    flat, _ = _priors.cylinder(drum[drum[:, 0] < 2.0], 0.02)
-    assert abs(flat[:, 2].max() - 1.8) < 0.02 and (np.abs(flat[:, 2] - flat[:, 2].max()) < 1e-9).sum() > 500
+    drum = np.r_[drum[drum[:, 0] < 2.0], [[1.7, 1.0, 1.85]]]
+    flat, _ = _priors.cylinder(drum, 0.02)
+    assert abs(flat[:, 2].max() - 1.8) < 0.01 and (np.abs(flat[:, 2] - flat[:, 2].max()) < 1e-9).sum() > 500
 
 
 def test_the_cylinder_prior_fits_a_deep_dome_from_its_lower_half():
-    """A dome half as deep as its 1 m shell is wide, seen to 0.3 m above its base, as a scanner below
+    """A dome half as deep as its shell's 1 m radius, seen to 0.3 m above its base, as a scanner below
     it sees it: the head's base and depth are fitted together, so the apex stands where it does
     (from the last band at 98 % of the full radius, 10 cm above the base, the apex fell 9 cm short)."""
     whole = tank_surface(30000, r=1.0, dome=0.5)
