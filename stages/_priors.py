@@ -63,6 +63,7 @@ FACET_FIT = 0.012  # facets: m a face's returns may lie off its plane (at least 
 FACET_BRIDGE = 0.12  # facets: m between a face's returns that still join them (grazing rays, dropouts)
 FACET_AREA = 0.3  # facets: m^2 of hull a face must span to be filled
 FACET_COVER = 0.5  # facets: the share of its hull a face's bridged returns must cover
+FACET_BAY = 0.2  # facets: the share of its hull the largest stretch with no return near may take
 FACET_THIN = 0.5  # facets: points just off a face (1-3 fits, inside its rim) per point on it, at most
 LID_EDGE = 8  # lids: cells whose walls end at one height that make a rim
 LID_BRIDGE = 0.5  # lids: m between the cells of one rim, at most (corners return little)
@@ -685,9 +686,11 @@ def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
     over the convex hull of what the scan shows of it: the stretches a scanner met at a grazing
     angle and returned only a few points from, and a neighbour's shadow across it. A face is a
     plane of at least `FACET_POINTS` points (`_facet_planes`) split into pieces whose returns lie
-    within `FACET_BRIDGE` of each other; a piece is filled when its hull spans `FACET_AREA` and
-    its bridged returns cover `FACET_COVER` of it, and inside its rim at most `FACET_THIN` points
-    per return lie just off it (a plane through clutter is not a face).
+    within `FACET_BRIDGE` of each other; a piece is filled when its hull spans `FACET_AREA`, its
+    bridged returns cover `FACET_COVER` of it and leave no stretch of it larger than `FACET_BAY`
+    uncovered (a concave outline's hull closes a bay: a robot link's cut-out, the gap between two
+    boxes' fronts), and inside its rim at most `FACET_THIN` points per return lie just off it (a
+    plane through clutter is not a face).
     Normals face the scanners that saw the face (`origins` (n, 3): each point's scanner,
     world), else away from the points' centre; the third array numbers each piece."""
     from dtpipe.stages import _o3d
@@ -737,6 +740,11 @@ def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
             region = in_hull(centres, convex_hull(ij[mine] + 0.5)).reshape(shape)
             area = region.sum() * cell**2
             if area < FACET_AREA or (bridged & region).sum() < FACET_COVER * region.sum():
+                continue
+            # the largest stretch of the hull that no return comes near: a concave outline's bay (a
+            # robot link's cut-out, the gap between two boxes' fronts) is one, a sparse face's holes many
+            holes, _ = components(region & ~bridged)
+            if (holes >= 0).any() and np.bincount(holes[holes >= 0]).max() > FACET_BAY * region.sum():
                 continue
             # less its rim, where the faces beside it meet it
             inner = erode(region)

@@ -262,6 +262,19 @@ def test_facets_fill_a_face_returned_sparsely_and_face_its_scanner():
     assert len(clutter) == 0
 
 
+def test_facets_leave_a_concave_outline_unfilled():
+    """A 1.2 x 1.2 m plate with a 0.7 x 0.8 m cut-out from the middle of one side (a C, as a robot
+    link's side shows), returned densely: the hull of its returns would close the cut-out, a
+    stretch over a quarter of the hull with no return near (`FACET_BAY`), so it is no face to
+    fill. The sparse side above has holes as large in all, but none as large alone."""
+    plate = grid((0.0,), (0.0, 1.2), (0.0, 1.2))
+    cut = (plate[:, 1] > 0.5) & (plate[:, 2] > 0.2) & (plate[:, 2] < 1.0)
+    out, _, _ = _priors.facets(plate[~cut], 0.02)
+    assert not ((out[:, 1] > 0.6) & (out[:, 2] > 0.3) & (out[:, 2] < 0.9)).any()
+    whole, _, _ = _priors.facets(plate, 0.02)  # the plate whole is filled over its hull
+    assert len(whole) * 0.02**2 > 1.3  # points a spacing apart over its 1.44 m^2
+
+
 def machine(rng: np.random.Generator) -> np.ndarray:
     """A 2 x 1.2 x 1.3 m body with a 0.8 x 0.6 x 0.5 m head on the middle of its top, scanned from
     the front and both ends at eye height 1.5 m: no top is seen, nor the body's back or the head's."""
