@@ -684,13 +684,13 @@ def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """Points on every flat face of the scan (a machine's side, a cabinet's top, a shelf board),
     over the convex hull of what the scan shows of it: the stretches a scanner met at a grazing
-    angle and returned only a few points from, and a neighbour's shadow across it. A face is a
+    angle and returned only a few points from, and a neighbour's narrow shadow across it. A face is a
     plane of at least `FACET_POINTS` points (`_facet_planes`) split into pieces whose returns lie
     within `FACET_BRIDGE` of each other; a piece is filled when its hull spans `FACET_AREA`, its
     bridged returns cover `FACET_COVER` of it and leave no stretch of it larger than `FACET_BAY`
-    uncovered (a concave outline's hull closes a bay: a robot link's cut-out, the gap between two
-    boxes' fronts), and inside its rim at most `FACET_THIN` points per return lie just off it (a
-    plane through clutter is not a face).
+    uncovered (a concave outline's hull closes a bay: a robot link's side round its cut-out), and
+    inside its rim at most `FACET_THIN` points per return lie just off it (a plane through clutter
+    is not a face).
     Normals face the scanners that saw the face (`origins` (n, 3): each point's scanner,
     world), else away from the points' centre; the third array numbers each piece."""
     from dtpipe.stages import _o3d
@@ -742,7 +742,7 @@ def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
             if area < FACET_AREA or (bridged & region).sum() < FACET_COVER * region.sum():
                 continue
             # the largest stretch of the hull that no return comes near: a concave outline's bay (a
-            # robot link's cut-out, the gap between two boxes' fronts) is one, a sparse face's holes many
+            # robot link's cut-out) is one, a sparse face's holes are many and small
             holes, _ = components(region & ~bridged)
             if (holes >= 0).any() and np.bincount(holes[holes >= 0]).max() > FACET_BAY * region.sum():
                 continue
