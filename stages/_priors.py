@@ -274,8 +274,9 @@ def _head(at: np.ndarray, r_at: np.ndarray) -> tuple[float, float, float] | None
         depths = (at[-1] - base) + np.linspace(0, 1, 201)[:, None] * max(full - (at[-1] - base), 0)
         fit = np.where(at <= base, full, full * np.sqrt(np.clip(1 - ((at - base) / depths) ** 2, 0, 1)))
         miss = ((fit - r_at) ** 2).sum(1)  # (201,)
-        if miss.min() < best[0]:
-            best = (float(miss.min()), float(base), float(depths[np.argmin(miss), 0]))
+        k = int(np.argmin(miss))
+        if miss[k] < best[0]:
+            best = (float(miss[k]), float(base), float(depths[k, 0]))
     return best[1], full, best[2]
 
 
@@ -744,7 +745,7 @@ def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
             # the largest stretch of the hull that no return comes near: a concave outline's bay (a
             # robot link's cut-out) is one, a sparse face's holes are many and small
             holes, _ = components(region & ~bridged)
-            if (holes >= 0).any() and np.bincount(holes[holes >= 0]).max() > FACET_BAY * region.sum():
+            if np.bincount(holes[holes >= 0], minlength=1).max() > FACET_BAY * region.sum():
                 continue
             # less its rim, where the faces beside it meet it
             inner = erode(region)
