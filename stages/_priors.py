@@ -30,16 +30,21 @@ normals (m, 3), or None where the prior does not know them:
 - `lids`: the top and the hidden sides of every solid block whose walls' upper edges the scan
   shows (a machine's body and the head on it, a cabinet, seen from below their tops; a box on
   a shelf board, seen in front and behind, its top under the next board); the stage adds them
-  to objects no other prior closes.
+  to objects no other prior closes;
+- `pipes`: every horizontal pipe whose lower side the scan shows (a pipe rack's, above the
+  scanners), closed all round; the stage adds them to every object.
 
 `levels`, `undersides` and `boards` take the scanners' lowest height too, `facets` each point's
-scanner; they, and `lids`, return, third, each point's level, board, face or block: the stage
-judges each on its own and drops those that stand where a scanner saw through. Strays trailing
-off an edge (`_joined`: mixed pixels, each on its own ray) are left out of the box, the
-reflections and the levels, undersides, boards and lids.
+scanner, `lids` where the scanners' rays ended; they, and `pipes`, return, third, each point's
+level, board, face, block or pipe: the stage judges each on its own and drops those that stand
+where a scanner saw through. Strays trailing off an edge (`_joined`: mixed pixels, each on its
+own ray) are left out of the box, the reflections and the levels, undersides, boards, lids and
+pipes.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 
@@ -74,8 +79,19 @@ LID_DEEP = 0.5  # ... in at least this share of the rim's cells, over half that 
 LID_SQUARE = 0.7  # lids: how square a rim's walls must be (`_square`; a block's, not a drum's)
 LID_CLOSED = 0.9  # lids: the share of an open block's edge its rim must run along to get its top
 LID_CLEAR = 0.1  # lids: m of nothing above the rim of a block under something higher (a box on a shelf)
+LID_SEEN = 0.15  # lids: m past the cells a scanner saw into under a lid that the cut reaches (empty cells); no side faces them
 LID_HIDDEN = 0.02  # lids: ... the share of its inner cells that may show points inside it
 LAYER_CELLS = 50_000_000  # lids: an object's cells times height bands, at most, for blocks under others
+PIPE_RADIUS = (0.04, 0.5)  # pipes: m, the least and the greatest radius looked for
+PIPE_STEP = 0.01  # pipes: m, the cells of the vote over centres and radii
+PIPE_ALONG = 0.2  # pipes: a pipe's returns' normals' share along its axis, at most
+PIPE_TURN = 0.95  # pipes: ... and their share along the radius through them, at least
+PIPE_POINTS = 100  # pipes: returns that make a pipe
+PIPE_ARC = 75.0  # pipes: degrees of its section its returns must fill in one stretch (a board's lip fills less)
+PIPE_LENGTH = 4.0  # pipes: radii a pipe must run, at least (and 0.3 m)
+PIPE_GAP = 0.3  # pipes: m along its axis between a pipe's returns that still join them (a support in front)
+PIPE_INNER = 0.02  # pipes: returns inside its section per return on it, at most (a pipe is closed)
+PIPES = 24  # pipes: peaks of the vote tried per axis
 
 
 def _grid(extent_u: float, extent_v: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -818,7 +834,7 @@ def _rims(g: _Levels, wall: np.ndarray, top: np.ndarray) -> list[tuple[float, np
 
 
 def _sides(g: _Levels, region: np.ndarray, height: float, held: np.ndarray, top: np.ndarray,
-           spacing: float) -> list[tuple[np.ndarray, np.ndarray]]:  # fmt: skip
+           spacing: float, seen: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:  # fmt: skip
     """The sides of the lid at `height` over `region` (grid bool) of the points of `g`, as
     [(points (m, 3), outward normal (3,))], one per grid direction: down from its edge to the
     lower lid beside it (within 2 cells: the wall between them is no one's; `held`: each cell's
@@ -826,8 +842,10 @@ def _sides(g: _Levels, region: np.ndarray, height: float, held: np.ndarray, top:
     higher lid, points above it: `top`) is next door. k points across each cell, a spacing apart
     down, where the lid's returns end on that side in the cell's strip (a hidden back where its
     sides end; the outermost tenth left out, strays), within the cell or the one inside it, else
-    at the cell's middle."""
+    at the cell's middle. No side faces a cell a scanner saw through (`seen`, bool grid) within
+    `LID_SEEN`: the block's face there met that scanner's rays, and the scan holds it."""
     shape = tuple(g.shape)
+    reach = int(np.ceil(LID_SEEN / g.cell))
     k = max(1, round(g.cell / max(spacing, 1e-3)))
     along = (np.arange(k) + 0.5) / k
     local = ((g.pts[:, :2] - g.c) @ g.r + g.h) / g.cell  # the points in grid units
@@ -843,6 +861,10 @@ def _sides(g: _Levels, region: np.ndarray, height: float, held: np.ndarray, top:
         nbc = np.clip(nb, 0, np.array(shape) - 1)
         rises = np.maximum(held, top)[nbc[:, 0], nbc[:, 1]] > height + g.band  # a higher part next door
         keep = ~(on_grid & (region[nbc[:, 0], nbc[:, 1]] | rises)) & (below < height - g.band)
+        for step in range(1, reach + 1):  # no side facing what a scanner saw through
+            ahead = at + np.multiply(d, step)
+            inside = np.all((ahead >= 0) & (ahead < shape), axis=1)
+            keep[inside] &= ~seen[ahead[inside, 0], ahead[inside, 1]]
         at, below = at[keep], below[keep]
         if not len(at):
             continue
@@ -1017,18 +1039,71 @@ def _block(g: _Levels, wall: np.ndarray, height: float, at: np.ndarray, region: 
     return region, solid
 
 
-def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _unseen(g: _Levels, region: np.ndarray, at: np.ndarray, height: float, low: float,
+            through: Callable[[np.ndarray], np.ndarray] | None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The cells of `region` (bool grid), a lid's at `height`, that no scanner saw into, and those
+    it saw into (bool grids). A cell is probed at its middle every band from two bands under
+    the lid down `LID_DEPTH` (not below `low`); it was seen into where a ray that passed a probe
+    ended on the block's own wall (`through`: world points (m, 3) -> where the rays past them
+    ended, (scanners, m, 3), NaN where none did; an end within two cells of the region, under
+    the lid, in a cell and band that hold wall returns). A ray that ended beyond the block passed
+    over a top or a side too steep to return, and one that ended on a top skimmed it: neither
+    proves anything. Seen cells count in stretches of `LID_EDGE` (not a stray ray's or a mixed
+    pixel's) and reach on across empty cells for `LID_SEEN` (the wall the rays met lies that
+    margin beyond them). What is left is kept where it joins the rim cells `at` (k, 2). So the
+    lid leaves out the notch beside an L-shaped body's panel, which the rim's hull closes."""
+    from dtpipe.stages._planes import components, dilate
+
+    seen_cells = np.zeros(tuple(g.shape), bool)
+    heights = np.arange(height - 2 * g.band, max(height - LID_DEPTH, low + g.band) - 1e-9, -g.band)
+    if through is None or not region.any() or not len(heights):
+        return region, seen_cells
+    cells = np.argwhere(region)
+    xy = ((cells + 0.5) * g.cell - g.h) @ g.r.T + g.c
+    probe = np.c_[np.repeat(xy, len(heights), axis=0), np.tile(heights, len(cells))]
+    ends = through(probe).reshape(-1, 3)
+    ij = np.floor(((np.nan_to_num(ends[:, :2], nan=-1e9) - g.c) @ g.r + g.h) / g.cell).astype(np.int64)
+    on = np.all((ij >= 0) & (ij < g.shape), axis=1) & (np.nan_to_num(ends[:, 2], nan=np.inf) < height + g.band)
+    on[on] = dilate(dilate(region))[ij[on, 0], ij[on, 1]]
+    wall = g.nz < 0.5  # ... on a wall's returns there (a ray that skims a top ends on the top)
+    bands = int((g.z1 - g.z0) / g.band) + 3
+
+    def key(cells: np.ndarray, z: np.ndarray) -> np.ndarray:  # a cell and a band, as one number
+        band = np.clip(np.floor((z - g.z0) / g.band).astype(np.int64) + 1, 0, bands - 1)
+        return (cells[:, 0] * g.shape[1] + cells[:, 1]) * bands + band
+
+    keys = np.unique(key(g.ij[wall], g.pts[wall, 2]))
+    end_key = key(ij[on], ends[on, 2])
+    on[on] = np.isin(end_key, keys) | np.isin(end_key - 1, keys) | np.isin(end_key + 1, keys)
+    seen = on.reshape(-1, len(cells), len(heights)).any(axis=(0, 2))
+    seen_cells[cells[seen, 0], cells[seen, 1]] = True
+    labels, count = components(seen_cells)  # a stretch of `LID_EDGE` cells, not a stray ray's
+    sizes = np.bincount(labels[seen_cells], minlength=count)
+    seen_cells &= np.isin(labels, np.flatnonzero(sizes >= LID_EDGE))
+    if seen_cells.any():
+        empty = region & ~g.occupied(height - LID_DEPTH, height + g.band)
+        for _ in range(int(np.ceil(LID_SEEN / g.cell))):
+            seen_cells |= dilate(seen_cells) & empty
+    labels, _ = components(region & ~seen_cells)
+    joined = np.unique(labels[at[:, 0], at[:, 1]])
+    return np.isin(labels, joined[joined >= 0]), seen_cells
+
+
+def lids(points: np.ndarray, spacing: float, through: Callable[[np.ndarray], np.ndarray] | None = None
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """Points on the hidden tops and sides of the solid blocks of `points` (a machine's body and
     the head on it, a cabinet), on the footprint grid of `_Levels` squared with the walls.
 
     A rim (`_rims`) makes a block where its walls run down `LID_DEPTH` (`_deep`: a board's or a
     deck's edge does not) and stand at right angles (`LID_SQUARE`: a drum's do not). The rim,
     reflected across the middle of its own extent (two sides seen span the block), encloses the
-    lid at its height, less the cells a higher lid holds or something rises above, over at least
-    `LID_AREA`. Where more than `LID_OPEN` of its inner cells (two in from its edge) show points
-    below it, it is no solid (a bin, a shelf): it gets the lid alone where its rim runs round
-    `LID_CLOSED` of its edge (a cabinet open in front), else nothing. A solid's lid gets its
-    sides (`_sides`). Normals point out of the block (up, or across at a side); the third array
+    lid at its height, less the cells a higher lid holds or something rises above and, with
+    `through` (world points (m, 3) -> where the rays past them ended; the stage's free space),
+    the cells a scanner saw into under it (`_unseen`: the notch beside an L-shaped body), over
+    at least `LID_AREA`. Where more than `LID_OPEN` of its inner cells (two in from its edge)
+    show points below it, it is no solid (a bin, a shelf): it gets the lid alone where its rim
+    runs round `LID_CLOSED` of its edge (a cabinet open in front), else nothing. A solid's lid
+    gets its sides (`_sides`), but none facing what a scanner saw into. Normals point out of the block (up, or across at a side); the third array
     numbers each lid, its sides with it (a solid's sides are as hidden as its top), for the stage
     to judge as one.
 
@@ -1050,24 +1125,27 @@ def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np
     found = []
     for height, at in _rims(g, wall, top):
         free = g.hull(at, at.min(0) + at.max(0)) & np.isinf(held) & (top <= height + g.band)
+        free, seen = _unseen(g, free, at, height, g.z0, through)
         block = _block(g, wall, height, at, free, None, bottom)  # it stands on the object's bottom
         if block is not None:
             held[block[0]] = height
-            found.append((height, *block, False))
+            found.append((height, *block, False, seen))
     for height, at, cover in _shelved(g, wall, runs) if runs else []:  # ... as does a block under another
         taken = np.zeros(shape, bool)
-        for h, region, _, _ in found:
+        for h, region, *_ in found:
             if height - g.band <= h <= height + LID_CLEAR:
                 taken |= region
         free = cover & ~taken & ~g.occupied(height + g.band, height + LID_CLEAR)
-        block = _block(g, wall, height, at, free, _stand(g, runs, height, at), bottom)
+        stand = _stand(g, runs, height, at)
+        free, seen = _unseen(g, free, at, height, max(stand, g.z0), through)
+        block = _block(g, wall, height, at, free, stand, bottom)
         if block is not None:
-            found.append((height, *block, True))
+            found.append((height, *block, True, seen))
     out = []
-    for lid, (height, region, solid, shelved) in enumerate(found):
+    for lid, (height, region, solid, shelved, seen) in enumerate(found):
         out.append((g.surface(region, height), np.array([0.0, 0.0, 1.0]), lid))
         if solid and not shelved:  # an open block (a cabinet open in front) gets its top alone, ...
-            out += [(p, q, lid) for p, q in _sides(g, region, height, held, top, spacing)]
+            out += [(p, q, lid) for p, q in _sides(g, region, height, held, top, spacing, seen)]
     if not out:
         return _stack([])
     return (np.concatenate([p for p, _, _ in out]),
@@ -1075,5 +1153,128 @@ def lids(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np
             np.concatenate([np.full(len(p), j) for p, _, j in out]))  # fmt: skip
 
 
+def _circle_fit(p: np.ndarray, centre: np.ndarray, radius: float, steps: int = 10) -> tuple[np.ndarray, float]:
+    """The circle through 2-D points (k, 2) nearest them in least squares (Gauss-Newton from
+    `centre` (2,), `radius`) -> centre (2,), radius."""
+    x = np.r_[centre, radius]
+    for _ in range(steps if len(p) >= 3 else 0):
+        v = p - x[:2]
+        d = np.maximum(np.linalg.norm(v, axis=1), 1e-9)
+        jac = np.c_[-v / d[:, None], -np.ones(len(p))]
+        step = np.linalg.lstsq(jac, x[2] - d, rcond=None)[0]
+        x = x + step
+        if np.abs(step).max() < 1e-6:
+            break
+    return x[:2], float(x[2])
+
+
+def _arc(angles: np.ndarray, step: float = 10.0) -> tuple[float, float]:
+    """The longest stretch of a circle's `step`-degree sectors that angles (k,) (radians) each
+    fill -> its degrees and its first angle (radians)."""
+    bins = int(round(360 / step))
+    full = np.zeros(bins, bool)
+    full[np.floor((angles % (2 * np.pi)) / (2 * np.pi) * bins).astype(int) % bins] = True
+    if full.all():
+        return 360.0, 0.0
+    start = int(np.argmin(full))  # from an empty sector round
+    rolled = np.r_[np.roll(full, -start), False]
+    edges = np.flatnonzero(np.diff(np.r_[False, rolled].astype(int)))
+    first, ends = edges[::2], edges[1::2]
+    k = int(np.argmax(ends - first))
+    return float((ends[k] - first[k]) * step), float(np.radians(((first[k] + start) % bins) * step))
+
+
+def _on(q: np.ndarray, n2: np.ndarray, centre: np.ndarray, radius: float, fit: float) -> np.ndarray:
+    """Which section points q (k, 2), unit section normals n2 (k, 2), lie within `fit` of the
+    circle at `centre` (2,) of `radius`, their normals along its radius (`PIPE_TURN`) -> (k,)."""
+    v = q - centre
+    d = np.maximum(np.linalg.norm(v, axis=1), 1e-9)
+    return (np.abs(d - radius) < fit) & (np.abs(np.einsum("ij,ij->i", v, n2)) / d > PIPE_TURN)
+
+
+def _sections(q: np.ndarray, n2: np.ndarray) -> list[tuple[np.ndarray, float]]:
+    """Candidate circles of the section points q (k, 2) with unit section normals n2 (k, 2):
+    each point votes for the centres a radius in from it along its normal, either way, over
+    radii `PIPE_STEP` apart; the strongest cells of the vote (each with the 26 around), at
+    most `PIPES`, each a centre (2,) and a radius."""
+    radii = np.arange(PIPE_RADIUS[0], PIPE_RADIUS[1] + 1e-9, PIPE_STEP)
+    origin = q.min(0) - PIPE_RADIUS[1] - PIPE_STEP
+    votes = []
+    for sign in (1.0, -1.0):
+        centres = q[:, None, :] - sign * radii[None, :, None] * n2[:, None, :]
+        cells = np.floor((centres - origin) / PIPE_STEP).astype(np.int64).reshape(-1, 2)
+        votes.append(np.c_[cells, np.tile(np.arange(len(radii)), len(q))])
+    votes = np.concatenate(votes)
+    shape = tuple(votes.max(0) + 2)
+    count = np.bincount(np.ravel_multi_index(votes.T, shape), minlength=int(np.prod(shape))).reshape(shape)
+    padded = np.pad(count, 1)
+    score = sum(padded[1 + a : 1 + a + shape[0], 1 + b : 1 + b + shape[1], 1 + c : 1 + c + shape[2]]
+                for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1))  # fmt: skip
+    out = []
+    for _ in range(PIPES):
+        best = int(np.argmax(score))
+        if score.flat[best] < PIPE_POINTS:
+            break
+        i, j, k = np.unravel_index(best, shape)
+        score[max(i - 3, 0) : i + 4, max(j - 3, 0) : j + 4, max(k - 3, 0) : k + 4] = 0
+        out.append((origin + (np.array([i, j]) + 0.5) * PIPE_STEP, float(radii[k])))
+    return out
+
+
+def pipes(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points all round the horizontal pipes of `points` (a pipe rack's, seen from below: their
+    tops above the scanners), with outward normals, and each point's pipe.
+
+    Along each of the footprint's two axes, the returns whose normals lie across it
+    (`PIPE_ALONG`) are cut by a plane across the axis; their section's circles are found by a
+    vote (`_sections`), each refitted to the returns on it (within half a spacing, at least
+    5 mm, their normals along its radius, `PIPE_TURN`) and split along the axis where they
+    break off (`PIPE_GAP`). A pipe is a stretch of at least `PIPE_POINTS` returns that runs
+    `PIPE_LENGTH` radii, fills `PIPE_ARC` of its section in one stretch and holds nothing
+    inside it (`PIPE_INNER`): a board's rounded lip fills less of a circle, a box's corner
+    and a curved panel have what is behind them inside."""
+    pts = _joined(points.astype(np.float64))
+    normals = _normals(pts)
+    _, r, *_ = footprint(pts, square=True, normals=normals)
+    fit = max(0.005, spacing / 2)
+    out = []
+    for axis2 in r.T:
+        axis, across, up = np.r_[axis2, 0.0], np.r_[-axis2[1], axis2[0], 0.0], np.array([0.0, 0.0, 1.0])
+        along = pts @ axis
+        q = np.c_[pts @ across, pts[:, 2]]
+        n2 = np.c_[normals @ across, normals[:, 2]]
+        n2 /= np.maximum(np.linalg.norm(n2, axis=1, keepdims=True), 1e-9)
+        free = np.abs(normals @ axis) < PIPE_ALONG
+        if free.sum() < PIPE_POINTS:
+            continue
+        for centre, radius in _sections(q[free], n2[free]):
+            for _ in range(4):  # refitted to the returns on it
+                centre, radius = _circle_fit(q[free & _on(q, n2, centre, radius, fit)], centre, radius)
+            if not PIPE_RADIUS[0] <= radius <= PIPE_RADIUS[1]:
+                continue
+            mine = np.flatnonzero(free & _on(q, n2, centre, radius, fit))
+            free[mine] = False
+            if len(mine) < PIPE_POINTS:
+                continue
+            a = np.sort(along[mine])
+            cuts = np.flatnonzero(np.diff(a) > PIPE_GAP)
+            for lo, hi in zip(a[np.r_[0, cuts + 1]], a[np.r_[cuts, len(a) - 1]], strict=True):
+                run = mine[(along[mine] >= lo) & (along[mine] <= hi)]
+                arc, _ = _arc(np.arctan2(*(q[run] - centre).T[::-1]))
+                inside = (along >= lo) & (along <= hi) & (np.linalg.norm(q - centre, axis=1) < radius - 2 * fit)
+                if (len(run) < PIPE_POINTS or hi - lo < max(0.3, PIPE_LENGTH * radius) or arc < PIPE_ARC
+                        or inside.sum() > PIPE_INNER * len(run)):  # fmt: skip
+                    continue
+                around = max(8, int(np.ceil(2 * np.pi * radius / spacing)))
+                steps = np.linspace(lo, hi, int(np.ceil((hi - lo) / spacing)) + 1)
+                t, th = (m.ravel() for m in np.meshgrid(steps, np.arange(around) * 2 * np.pi / around))
+                ring = np.cos(th)[:, None] * across + np.sin(th)[:, None] * up
+                out.append((t[:, None] * axis + centre[0] * across + centre[1] * up + radius * ring, ring))
+    if not out:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, int)
+    return (np.concatenate([p for p, _ in out]), np.concatenate([n for _, n in out]),
+            np.concatenate([np.full(len(p), k) for k, (p, _) in enumerate(out)]))  # fmt: skip
+
+
 PRIORS = {"box": box, "cylinder": cylinder, "mirror": mirror, "levels": levels, "undersides": undersides,
-          "boards": boards, "facets": facets, "lids": lids}  # fmt: skip
+          "boards": boards, "facets": facets, "lids": lids, "pipes": pipes}  # fmt: skip

@@ -26,9 +26,12 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   a side met at a grazing angle returns a few points, a neighbour's shadow none); and, with
   `lids`, unless a prior that closes the object itself was chosen (`CLOSED`), the hidden top and
   sides of each solid block its walls' upper edges outline (`_priors.lids`: a machine's body and
-  the head on it; a box on a shelf board, its top alone; kept only where no scanner saw through
-  `SOLID` of them); boards, facets and lids only where they add `SMALL_FILL` of the observed
-  points; all these `FINISH_ALL`, not with `select: none`.
+  the head on it; a box on a shelf board, its top alone; less the cells where a scanner saw
+  through the block's inside, and kept only where no scanner saw through `SOLID` of them); with
+  `pipes`, each horizontal pipe whose lower side the scan shows, closed all round
+  (`_priors.pipes`: a pipe rack's above the scanners; kept only where no scanner saw through
+  `OPAQUE` of it); boards, facets, lids and pipes only where they add `SMALL_FILL` of the
+  observed points; all these `FINISH_ALL`, not with `select: none`.
 
 The **self-check** (`select: auto`) picks among them from the scan alone. It hides `trials`
 patches of the observed points (the top first, as scanners miss a machine's top; `_patches`), lets
@@ -69,7 +72,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 55
+VERSION = 59
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -78,12 +81,12 @@ GIVES = PointCloud
 
 log = logging.getLogger(__name__)
 PRIOR = 20  # self-check: points of precision 1 every candidate starts with
-SMALL_FILL = 0.02  # boards, facets, lids: what adds fewer points than this share of the observed adds none
+SMALL_FILL = 0.02  # boards, facets, lids, pipes: what adds fewer points than this share of the observed adds none
 FINISHED = {"mirror": "levels"}  # a chosen candidate -> the prior that completes it further
-FINISH_ALL = ("undersides", "boards", "facets", "lids")  # every object, whatever was chosen (the last 3 if asked)
+FINISH_ALL = ("undersides", "boards", "facets", "lids", "pipes")  # every object, whatever was chosen (the last 4 if asked)
 CLOSED = ("box", "cylinder")  # chosen, these close the object's top and sides themselves: no lids
 SOLID = 0.9  # lids: the least share of a lid's and its sides' points off the scan no scanner saw through
-OPAQUE = 0.97  # boards: the same for a board's faces (a board stops every ray; a plane through pipes, a desk's drawers, does not)
+OPAQUE = 0.97  # boards, pipes: the same for a board's faces, a pipe's round (each stops every ray; a plane through pipes, a desk's drawers, does not)
 TRIM = 4  # boards: spacings (in plan) a board seen on one face is cut back by from what was seen through
 TRIM_SHARE = 0.25  # boards: ... where that cuts at most this share of its points off the scan (else it goes)
 Candidate = Literal["fmpnet", "fmpnet_adapted", "box", "cylinder", "mirror"]
@@ -167,6 +170,10 @@ class Config(StageConfig):
     lids: bool = Field(
         True,
         description="Close the hidden top and sides of each solid block of an object (a machine's body, its head, a cabinet; a box on a shelf, its top) where its walls' upper edges outline it; not with select: none.",
+    )
+    pipes: bool = Field(
+        True,
+        description="Close each horizontal pipe whose lower side an object's scan shows (a pipe rack's, above the scanners) all round; not with select: none.",
     )
     min_points: int = Field(
         64, ge=1, description="Objects with fewer observed points are passed through uncompleted."
@@ -360,6 +367,8 @@ class _Completer:
             extra = {"eye": self.eye} if needs_eye else {}
             if name == "facets" and self.origins is not None and len(self.origins) == len(world):
                 extra = {"origins": self.origins}
+            if name == "lids" and self.views is not None:  # where the rays through a block's inside ended
+                extra = {"through": self._through}
             points, normals, *parts = _priors.PRIORS[name](world, self.spacing, **extra)
         oriented = normals is not None
         if normals is None and len(points):
@@ -368,10 +377,17 @@ class _Completer:
             points, normals = np.zeros((0, 3)), np.zeros((0, 3))
         normals = np.asarray(normals, np.float64).reshape(-1, 3)
         if parts and self.views is not None and len(points):
-            need = {"lids": SOLID, "boards": OPAQUE}.get(name, self.config.min_plausible)
+            need = {"lids": SOLID, "boards": OPAQUE, "pipes": OPAQUE}.get(name, self.config.min_plausible)
             keep = self._plausible_parts(world, points, normals, parts[0], need, trim=name == "boards")
             points, normals = points[keep], normals[keep]
         return points, normals, oriented
+
+    def _through(self, points: np.ndarray) -> np.ndarray:
+        """Where the rays of the scanners that saw the object ended that passed the world points
+        (m, 3) by more than `plausible_depth` -> world points (scanners, m, 3), NaN where none."""
+        inv = np.linalg.inv(self.pose)
+        ends = self.views.returns(points @ inv[:3, :3].T + inv[:3, 3], max(self.limit, self.config.plausible_depth))
+        return ends @ self.pose[:3, :3].T + self.pose[:3, 3]
 
     def _plausible_parts(self, world: np.ndarray, points: np.ndarray, normals: np.ndarray,
                          parts: np.ndarray, need: float, trim: bool = False) -> np.ndarray:  # fmt: skip
@@ -544,7 +560,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     # scanner above it sees, whatever else completes the object (unless told to add nothing)
     finishes = {}
     finishers = [FINISHED[chosen]] if chosen in FINISHED else []
-    asked = {"boards": config.boards, "facets": config.facets, "lids": config.lids}
+    asked = {"boards": config.boards, "facets": config.facets, "lids": config.lids, "pipes": config.pipes}
     finishers += [n for n in FINISH_ALL if asked.get(n, True) and not (n == "lids" and chosen in CLOSED)
                   ] if config.select != "none" else []  # fmt: skip
     for name in finishers:

@@ -188,10 +188,10 @@ def test_completion_turns_with_the_object(model_file):
 
 
 def scanned(parts: list[tuple], station=(0.0, 0.0, 1.6), res: float = 0.4, only: int | None = None,
-            ceiling: float | None = None):  # fmt: skip
-    """A scan from `station` of boxes [(size, centre)] on a floor before a wall (and under a
-    `ceiling` that high): the object cloud (every box's points, or box `only`'s), the scene cloud
-    (all of it) and the scan."""
+            ceiling: float | None = None, extra: tuple | None = None):  # fmt: skip
+    """A scan from `station` of boxes [(size, centre)] (and an `extra` mesh: vertices, faces) on
+    a floor before a wall (and under a `ceiling` that high): the object cloud (every box's
+    points, or box `only`'s), the scene cloud (all of it) and the scan."""
     from dtpipe.synth.scanner import TLS, Noise, scan
     from dtpipe.synth.scene import Scene, SceneObject
     from dtpipe.synth.shapes import box
@@ -200,6 +200,8 @@ def scanned(parts: list[tuple], station=(0.0, 0.0, 1.6), res: float = 0.4, only:
         SceneObject(f"b{i}", "cabinet", *box(size, centre), np.eye(4))
         for i, (size, centre) in enumerate(parts)
     )
+    if extra is not None:
+        objs += (SceneObject("mesh", "pipe_rack", *extra, np.eye(4)),)
     floor = SceneObject("floor", "floor", *box((40, 40, 0.2), (0, 0, -0.1)), np.eye(4))
     wall = SceneObject("wall", "wall", *box((0.2, 40, 6), (12, 0, 3)), np.eye(4))
     structure = (floor, wall)
@@ -291,7 +293,7 @@ def test_a_level_that_stands_where_the_scanner_saw_through_is_dropped(model_file
     obj, scene, _ = scanned(parts, res=0.3)
     out = run(obj, scene, model=model_file, select="mirror")
     info = out.meta["completion"]
-    assert info["finishes"] == {"levels": 0, "undersides": 0, "boards": 0, "facets": 0, "lids": 0}  # its top was seen; no slab
+    assert info["finishes"] == {"levels": 0, "undersides": 0, "boards": 0, "facets": 0, "lids": 0, "pipes": 0}  # no slab
     added = out.points[len(obj) :].astype(np.float64)
     high = added[added[:, 2] > 0.8]
     posts = np.array([[1.65, 0.15], [2.35, 0.15], [1.65, -0.15], [2.35, -0.15]])  # and its reflections
@@ -343,6 +345,46 @@ def test_a_machine_seen_from_below_its_top_gets_its_lids_and_hidden_sides(model_
     assert (np.abs(added[:, 2] - 1.8) < 0.02).sum() > 0.6 * 0.5 * 0.8 / spacing**2  # the head's top
     back = added[np.abs(added[:, 0] - 4.1) < 0.03]  # the body's back, down to the floor
     assert back[:, 2].min() < 0.1 and np.ptp(back[:, 1]) > 1.8
+
+
+def test_an_l_shaped_machine_gets_no_lid_over_the_notch_its_scanner_looked_into(model_file):
+    # a 1.2 x 2 x 1.3 m body with a 0.3 x 0.5 m panel as tall beside it, flush with its front, 2.5 m
+    # before a scanner 1.2 m up off the panel's end: it sees the body's end wall past the panel,
+    # through the notch the rim's hull closes
+    body, panel = ((1.2, 2.0, 1.3), (3.5, 0.0, 0.65)), ((0.3, 0.5, 1.3), (3.05, -1.25, 0.65))
+    obj, scene, _ = scanned([body, panel], station=(2.0, -4.0, 1.2), res=0.3)
+    out = run(obj, scene, model=model_file, candidates=["cylinder"])
+    info = out.meta["completion"]
+    assert info["method"] == "none" and info["finishes"]["lids"] > 0
+    added = out.points[len(obj) :].astype(np.float64)
+    top = added[np.abs(added[:, 2] - 1.3) < 0.02]
+    assert len(top) > 0.6 * 1.2 * 2.0 / info["spacing"] ** 2  # the body's top
+    notch = (added[:, 0] > 3.3) & (added[:, 0] < 4.05) & (added[:, 1] > -1.45) & (added[:, 1] < -1.1)
+    assert not notch.any()
+
+
+def test_a_pipe_rack_gets_its_pipes_closed_all_round(model_file):
+    # three 2.5 m pipes on two H supports, their undersides 2 m up, 1.2 m before a scanner 1.4 m up
+    from dtpipe.synth.shapes import box, concat, cylinder, pose
+
+    pipes = [(0.4, 0.06), (0.9, 0.08), (1.4, 0.1)]  # x of the axis, radius; along y
+    meshes = [cylinder(r, 2.5, pose(np.pi / 2, np.pi / 2, (x, -1.25, 2.0 + r)), 24) for x, r in pipes]
+    for y in (-1.0, 1.0):
+        meshes += [box((0.1, 0.1, 2.0), (x, y, 1.0)) for x in (0.2, 1.6)] + [box((1.5, 0.1, 0.1), (0.9, y, 1.95))]
+    v, f = concat(meshes)
+    v = v + [2.5, 0.0, 0.0]
+    obj, scene, _ = scanned([], station=(1.5, 0.0, 1.4), res=0.2, extra=(v, f))
+    out = run(obj, scene, model=model_file, candidates=["cylinder"])
+    info = out.meta["completion"]
+    assert info["finishes"]["pipes"] > 0
+    added = out.points[len(obj) :].astype(np.float64)
+    on = np.zeros(len(added), bool)
+    for x, r in pipes:
+        radial = np.hypot(added[:, 0] - 2.5 - x, added[:, 2] - 2.0 - r)
+        on |= (np.abs(radial - r) < 0.015) & (np.abs(added[:, 1]) < 1.3)
+        tops = on & (added[:, 2] > 2.0 + 1.8 * r) & (np.abs(added[:, 0] - 2.5 - x) < 0.3 * r)
+        assert np.ptp(added[tops, 1]) > 2.0  # its top, end to end
+    assert on.mean() > 0.9
 
 
 def test_a_shelf_gets_both_faces_of_its_boards_across_its_depth(model_file):

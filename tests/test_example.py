@@ -207,10 +207,16 @@ def test_completion_covers_more_hidden_surface_and_never_less(runs, tmp_path):
 
 def _completions(root: Path) -> dict[str, tuple[str, float]]:
     """Each object's segment -> the candidate the complete stage chose for it, and the points
-    it added per observed point."""
-    from dtpipe.evaluate import _Run
+    that candidate added per observed point (what the finishing priors add, a pipe rack's pipes,
+    closes a part, not the object)."""
+    import sys
 
+    from dtpipe.evaluate import _Run
+    from dtpipe.registry import get
+
+    parts = sys.modules[get("complete").run.__module__].FINISH_ALL  # not a mirror's levels: they complete it
     run = _Run(root / "out", root / "cache")
     items = run.load(run.stage("complete")).items
-    return {it.name: (it.meta["completion"]["method"], it.meta["completion"]["added"] / it.meta["completion"]["observed"])
-            for it in items if "completion" in it.meta}  # fmt: skip
+    info = {it.name: it.meta["completion"] for it in items if "completion" in it.meta}
+    return {name: (c["method"], (c["added"] - sum(c["finishes"].get(k, 0) for k in parts)) / c["observed"])
+            for name, c in info.items()}  # fmt: skip

@@ -275,6 +275,51 @@ def test_facets_leave_a_concave_outline_unfilled():
     assert len(whole) * 0.02**2 > 1.3  # points a spacing apart over its 1.44 m^2
 
 
+PIPES = [(0.25, 0.05), (0.55, 0.08), (0.9, 0.1)]  # a rack's pipes along x: y, radius; on beams at z 2
+
+
+def pipe_rack(rng: np.random.Generator) -> np.ndarray:
+    """Three pipes 2.5 m long on the beams of two H supports, scanned from below: each pipe's
+    lower half (returns 2 cm apart), the supports' fronts and undersides."""
+    pts = []
+    for y, r in PIPES:
+        turn = np.linspace(np.pi, 2 * np.pi, max(8, int(np.pi * r / 0.02)))
+        x, t = (m.ravel() for m in np.meshgrid(np.arange(0.0, 2.5, 0.02), turn))
+        pts.append(np.c_[x, y + r * np.cos(t), 2.0 + r + r * np.sin(t)])
+    for x in (0.3, 2.2):
+        pts += [grid((x - 0.05, x + 0.05), (y,), (0.0, 2.0)) for y in (0.0, 1.1)]  # the posts' fronts
+        pts += [grid((x - 0.05, x + 0.05), (0.0, 1.1), (1.9,)), grid((x - 0.05,), (0.0, 1.1), (1.9, 2.0))]  # the beam
+    out = np.concatenate(pts)
+    return out + rng.normal(0, 0.002, out.shape)
+
+
+def test_pipes_close_each_pipe_seen_from_below():
+    out, normals, parts = _priors.pipes(pipe_rack(np.random.default_rng(0)), 0.02)
+    assert len(np.unique(parts)) == len(PIPES)
+    for k in np.unique(parts):
+        p, n = out[parts == k], normals[parts == k]
+        y, r = min(PIPES, key=lambda pipe: abs(pipe[0] - p[:, 1].mean()))
+        radial = np.c_[p[:, 1] - y, p[:, 2] - 2.0 - r]
+        assert np.abs(np.linalg.norm(radial, axis=1) - r).max() < 0.01  # on the pipe, all round
+        assert p[:, 2].max() > 2.0 + 1.95 * r  # its top too
+        assert p[:, 0].min() < 0.05 and p[:, 0].max() > 2.43  # from end to end
+        np.testing.assert_allclose(n[:, 1:], radial / np.linalg.norm(radial, axis=1, keepdims=True), atol=0.05)
+
+
+def test_pipes_leave_beams_boxes_and_tanks_alone():
+    """A 0.2 m square beam seen all round (returns at random, 2 cm apart), a machine, a tank's
+    shell: no pipe (a beam of a few spacings reads as one: its corners stand 0.41 r out)."""
+    rng = np.random.default_rng(0)
+    x, u = rng.uniform(0, 2.5, (2, 4, 1250)) * [[[1.0]], [[0.08]]] - [[[0.0]], [[0.1]]]
+    side, flat = np.full(1250, 0.1), np.full(1250, -0.1)
+    beam = np.concatenate([np.c_[x[0], u[0], side], np.c_[x[1], u[1], flat], np.c_[x[2], side, u[2]],
+                           np.c_[x[3], flat, u[3]]]) + [0.0, 0.0, 2.0]  # fmt: skip
+    turn = np.linspace(0, 1.5 * np.pi, 120)
+    tank = np.concatenate([np.c_[0.6 * np.cos(turn), 0.6 * np.sin(turn), np.full(120, z)] for z in np.arange(0, 2, 0.02)])
+    for pts in (beam, machine(rng), tank):
+        assert len(_priors.pipes(pts + rng.normal(0, 0.002, pts.shape), 0.02)[0]) == 0
+
+
 def machine(rng: np.random.Generator) -> np.ndarray:
     """A 2 x 1.2 x 1.3 m body with a 0.8 x 0.6 x 0.5 m head on the middle of its top, scanned from
     the front and both ends at eye height 1.5 m: no top is seen, nor the body's back or the head's."""
@@ -302,6 +347,44 @@ def test_lids_close_a_machine_and_its_head_where_their_walls_end():
     head_back = pts[back & (pts[:, 1] < 1.0)]  # ... the head's to the body's top
     assert np.abs(head_back[:, 1] - 0.9).max() < 0.03 and head_back[:, 2].min() > 1.25
     assert len(np.unique(parts)) == 2  # each lid with its sides
+
+
+def l_shaped(rng: np.random.Generator) -> np.ndarray:
+    """A 2 x 1.2 x 1.3 m body with a 0.5 x 0.3 m panel as tall beside it at x 2-2.5, flush with its
+    front (y = 0), scanned from the front and both ends at eye height 1.5 m: the scanner at the
+    far end looks past the panel at the body's end wall through the notch behind the panel."""
+    faces = [grid((0.0, 2.5), (0.0,), (0.0, 1.3)), grid((0.0,), (0.0, 1.2), (0.0, 1.3)),
+             grid((2.5,), (0.0, 0.3), (0.0, 1.3)), grid((2.0, 2.5), (0.3,), (0.0, 1.3)),
+             grid((2.0,), (0.3, 1.2), (0.0, 1.3))]  # fmt: skip
+    pts = np.concatenate(faces)
+    return pts + rng.normal(0, 0.002, pts.shape)
+
+
+def test_lids_leave_out_the_notch_a_scanner_saw_through():
+    pts = l_shaped(np.random.default_rng(0))
+    notch = lambda p: (p[:, 0] > 2.0) & (p[:, 1] > 0.3)  # noqa: E731
+    closed, _, _ = _priors.lids(pts, 0.02)  # the rim's hull closes the notch ...
+    assert notch(closed).sum() > 1000
+
+    def ends(p: np.ndarray, beyond: bool = False) -> np.ndarray:
+        """Where the far end's scanner's rays through p ended: on the body's end wall behind the
+        notch (or, `beyond`, 3 m past the machine, as a ray over a top too steep to return)."""
+        out = np.full((1, len(p), 3), np.nan)
+        hit = notch(p) & (p[:, 2] < 1.3) if not beyond else (p[:, 2] < 1.3)
+        out[0, hit] = np.c_[np.full(hit.sum(), -3.0 if beyond else 2.0), p[hit, 1:]]
+        return out
+
+    past, _, _ = _priors.lids(pts, 0.02, through=lambda p: ends(p, beyond=True))
+    assert len(past) == len(closed)  # rays that ended beyond the machine prove nothing
+    out, normals, _ = _priors.lids(pts, 0.02, through=ends)
+    inside = (out[:, 0] > 2.05) & (out[:, 1] > 0.35)
+    assert not inside.any()  # neither top nor sides in the notch
+    top = out[normals[:, 2] > 0.99]
+    assert np.abs(top[:, 2] - 1.3).max() < 0.02 and top[:, 0].min() < 0.05 and top[:, 0].max() > 2.45
+    assert (top[top[:, 0] < 1.95, 1].max()) > 1.15  # the body's top to its back
+    back = out[(normals[:, 1] > 0.99) & (out[:, 1] > 1.1)]  # the body's back, hidden, runs down to its bottom
+    assert len(back) and np.abs(back[:, 1] - 1.2).max() < 0.03 and back[:, 0].max() < 2.05 and back[:, 2].min() < 0.05
+    assert not ((normals[:, 1] > 0.99) & (out[:, 1] < 0.5)).any()  # no side before the panel's seen back
 
 
 BOXES = [(0.1, 0.7, 1.0), (1.0, 1.8, 1.1)]  # on a shelf: x from, x to, top; 0.1 to 0.7 deep

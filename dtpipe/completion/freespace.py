@@ -45,6 +45,7 @@ class FreeSpace:
         from dtpipe.completion import ops
 
         self.maps: list[tuple] = []
+        self.own: list[np.ndarray] = []  # each map's cells' own nearest return, not the 8 around
         self.whole = scene is not None
         index = cloud.point_sensors()
         if index is None:
@@ -99,6 +100,7 @@ class FreeSpace:
             near = np.min([pad[1 + a : 1 + a + shape[0], 1 + b : 1 + b + shape[1]]
                            for a in (-1, 0, 1) for b in (-1, 0, 1)], axis=0)  # fmt: skip
             self.maps.append((origin, towards, cell, lo, near))
+            self.own.append(depth)
 
     @staticmethod
     def polar(xyz: np.ndarray, origin: np.ndarray, towards: float) -> tuple[np.ndarray, np.ndarray]:
@@ -108,6 +110,24 @@ class FreeSpace:
         el = np.arcsin(np.clip(v[:, 2] / np.maximum(r, 1e-9), -1, 1))
         az = (np.arctan2(v[:, 1], v[:, 0]) - towards + np.pi) % (2 * np.pi) - np.pi
         return np.stack([az * np.cos(el), el], 1), r
+
+    def returns(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Where the rays that passed `points` (m, 3) by more than `margin` ended, per scanner ->
+        (scanners, m, 3): the nearest return in each point's own cell (not the 8 around: a ray
+        that a steep surface returned nothing of has no end, and its neighbour's is not its
+        own), at its range along the point's ray; NaN where that scanner's ray met something
+        before it (or nothing at all)."""
+        out = np.full((len(self.maps), len(points), 3), np.nan)
+        for k, ((origin, towards, cell, lo, _), depth) in enumerate(zip(self.maps, self.own, strict=True)):
+            ang, r = self.polar(points, origin, towards)
+            ij = np.floor(ang / cell).astype(np.int64) - lo
+            inside = np.all((ij >= 0) & (ij < depth.shape), axis=1)
+            d = np.full(len(points), np.inf)
+            d[inside] = depth[ij[inside, 0], ij[inside, 1]]
+            passed = np.isfinite(d) & (r < d - margin)
+            ray = (points[passed] - origin) / np.maximum(r[passed], 1e-9)[:, None]
+            out[k, passed] = origin + ray * d[passed, None]
+        return out
 
     def hidden(
         self, points: np.ndarray, margin: float = 0.0, normals: np.ndarray | None = None
