@@ -31,8 +31,9 @@ normals (m, 3), or None where the prior does not know them:
   shows (a machine's body and the head on it, a cabinet, seen from below their tops; a box on
   a shelf board, seen in front and behind, its top under the next board); the stage adds them
   to objects no other prior closes;
-- `pipes`: every horizontal pipe whose lower side the scan shows (a pipe rack's, above the
-  scanners), closed all round; the stage adds them to every object.
+- `pipes`: every pipe or round column the scan shows part of its round, horizontal (a pipe
+  rack's, above the scanners) or upright (a robot's base), closed all round; the stage adds
+  them to every object.
 
 `levels`, `undersides` and `boards` take the scanners' lowest height too, `facets` each point's
 scanner, `lids` where the scanners' rays ended; they, and `pipes`, return, third, each point's
@@ -91,6 +92,8 @@ PIPE_ARC = 75.0  # pipes: degrees of its section its returns must fill in one st
 PIPE_LENGTH = 4.0  # pipes: radii a pipe must run, at least (and 0.3 m)
 PIPE_GAP = 0.3  # pipes: m along its axis between a pipe's returns that still join them (a support in front)
 PIPE_INNER = 0.02  # pipes: returns inside its section per return on it, at most (a pipe is closed)
+PIPE_RISE = 0.2  # pipes: m an upright one must run, at least ...
+UPRIGHT_ARC = 150.0  # pipes: ... and the degrees of its section it must fill (every height adds to the same circle)
 PIPES = 24  # pipes: peaks of the vote tried per axis
 
 
@@ -1222,27 +1225,31 @@ def _sections(q: np.ndarray, n2: np.ndarray) -> list[tuple[np.ndarray, float]]:
 
 
 def pipes(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points all round the horizontal pipes of `points` (a pipe rack's, seen from below: their
-    tops above the scanners), with outward normals, and each point's pipe.
+    """Points all round the pipes and round columns of `points` (a pipe rack's pipes, seen from
+    below: their tops above the scanners; a robot's base, its back to a wall), with outward
+    normals, and each point's pipe.
 
-    Along each of the footprint's two axes, the returns whose normals lie across it
-    (`PIPE_ALONG`) are cut by a plane across the axis; their section's circles are found by a
-    vote (`_sections`), each refitted to the returns on it (within half a spacing, at least
+    Along each of the footprint's two axes, and upright, the returns whose normals lie across
+    the axis (`PIPE_ALONG`) are cut by a plane across it; their section's circles are found by
+    a vote (`_sections`), each refitted to the returns on it (within half a spacing, at least
     5 mm, their normals along its radius, `PIPE_TURN`) and split along the axis where they
     break off (`PIPE_GAP`). A pipe is a stretch of at least `PIPE_POINTS` returns that runs
     `PIPE_LENGTH` radii, fills `PIPE_ARC` of its section in one stretch and holds nothing
     inside it (`PIPE_INNER`): a board's rounded lip fills less of a circle, a box's corner
-    and a curved panel have what is behind them inside."""
+    and a curved panel have what is behind them inside. An upright one may be short and wide
+    (a robot's base): it runs `PIPE_RISE` and fills `UPRIGHT_ARC` instead."""
     pts = _joined(points.astype(np.float64))
     normals = _normals(pts)
     _, r, *_ = footprint(pts, square=True, normals=normals)
     fit = max(0.005, spacing / 2)
+    z = np.array([0.0, 0.0, 1.0])
+    frames = [(np.r_[a, 0.0], np.r_[-a[1], a[0], 0.0], z) for a in r.T]  # axis, across, up
     out = []
-    for axis2 in r.T:
-        axis, across, up = np.r_[axis2, 0.0], np.r_[-axis2[1], axis2[0], 0.0], np.array([0.0, 0.0, 1.0])
+    for axis, across, up in [*frames, (z, frames[0][0], frames[0][1])]:
+        upright = axis[2] > 0.5
         along = pts @ axis
-        q = np.c_[pts @ across, pts[:, 2]]
-        n2 = np.c_[normals @ across, normals[:, 2]]
+        q = np.c_[pts @ across, pts @ up]
+        n2 = np.c_[normals @ across, normals @ up]
         n2 /= np.maximum(np.linalg.norm(n2, axis=1, keepdims=True), 1e-9)
         free = np.abs(normals @ axis) < PIPE_ALONG
         if free.sum() < PIPE_POINTS:
@@ -1262,8 +1269,8 @@ def pipes(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
                 run = mine[(along[mine] >= lo) & (along[mine] <= hi)]
                 arc, _ = _arc(np.arctan2(*(q[run] - centre).T[::-1]))
                 inside = (along >= lo) & (along <= hi) & (np.linalg.norm(q - centre, axis=1) < radius - 2 * fit)
-                if (len(run) < PIPE_POINTS or hi - lo < max(0.3, PIPE_LENGTH * radius) or arc < PIPE_ARC
-                        or inside.sum() > PIPE_INNER * len(run)):  # fmt: skip
+                length, need = (PIPE_RISE, UPRIGHT_ARC) if upright else (max(0.3, PIPE_LENGTH * radius), PIPE_ARC)
+                if len(run) < PIPE_POINTS or hi - lo < length or arc < need or inside.sum() > PIPE_INNER * len(run):
                     continue
                 around = max(8, int(np.ceil(2 * np.pi * radius / spacing)))
                 steps = np.linspace(lo, hi, int(np.ceil((hi - lo) / spacing)) + 1)

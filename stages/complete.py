@@ -28,9 +28,9 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   sides of each solid block its walls' upper edges outline (`_priors.lids`: a machine's body and
   the head on it; a box on a shelf board, its top alone; less the cells where a scanner saw
   through the block's inside, and kept only where no scanner saw through `SOLID` of them); with
-  `pipes`, each horizontal pipe whose lower side the scan shows, closed all round
-  (`_priors.pipes`: a pipe rack's above the scanners; kept only where no scanner saw through
-  `OPAQUE` of it); boards, facets, lids and pipes only where they add `SMALL_FILL` of the
+  `pipes`, each pipe or round column the scan shows part of the round of, closed all round
+  (`_priors.pipes`: a pipe rack's above the scanners, a robot's base; kept only where no
+  scanner saw through `OPAQUE` of it); boards, facets, lids and pipes only where they add `SMALL_FILL` of the
   observed points; all these `FINISH_ALL`, not with `select: none`.
 
 The **self-check** (`select: auto`) picks among them from the scan alone. It hides `trials`
@@ -72,7 +72,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 59
+VERSION = 60
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -173,7 +173,7 @@ class Config(StageConfig):
     )
     pipes: bool = Field(
         True,
-        description="Close each horizontal pipe whose lower side an object's scan shows (a pipe rack's, above the scanners) all round; not with select: none.",
+        description="Close each pipe or round column part of whose round an object's scan shows (a pipe rack's pipes above the scanners, a robot's base) all round; not with select: none.",
     )
     min_points: int = Field(
         64, ge=1, description="Objects with fewer observed points are passed through uncompleted."

@@ -306,6 +306,22 @@ def test_pipes_close_each_pipe_seen_from_below():
         np.testing.assert_allclose(n[:, 1:], radial / np.linalg.norm(radial, axis=1, keepdims=True), atol=0.05)
 
 
+def test_pipes_close_a_round_base_seen_from_one_side():
+    """A robot's 0.3 m round base, 0.45 m tall, seen round 200 degrees (its back to a wall), a
+    box arm on it: the base is closed all round, up its height; nothing else is a pipe."""
+    rng = np.random.default_rng(0)
+    turn = rng.uniform(np.radians(-100), np.radians(100), 6000)
+    base = np.c_[0.3 * np.cos(turn), 0.3 * np.sin(turn), rng.uniform(0, 0.45, 6000)]
+    arm = np.concatenate([grid((x,), (-0.08, 0.08), (0.45, 1.4)) for x in (-0.08, 0.08)]
+                         + [grid((-0.08, 0.08), (y,), (0.45, 1.4)) for y in (-0.08, 0.08)])  # fmt: skip
+    pts = np.concatenate([base, arm])
+    out, normals, parts = _priors.pipes(pts + rng.normal(0, 0.002, pts.shape), 0.02)
+    assert len(np.unique(parts)) == 1
+    assert np.abs(np.hypot(out[:, 0], out[:, 1]) - 0.3).max() < 0.01 and out[:, 2].max() < 0.47
+    assert (out[:, 0] < -0.29).any() and out[:, 2].min() < 0.03  # its back, down to the floor
+    np.testing.assert_allclose(normals[:, :2], out[:, :2] / 0.3, atol=0.05)
+
+
 def test_pipes_leave_beams_boxes_and_tanks_alone():
     """A 0.2 m square beam seen all round (returns at random, 2 cm apart), a machine, a tank's
     shell: no pipe (a beam of a few spacings reads as one: its corners stand 0.41 r out)."""
