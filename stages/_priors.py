@@ -94,7 +94,9 @@ PIPE_GAP = 0.3  # pipes: m along its axis between a pipe's returns that still jo
 PIPE_INNER = 0.02  # pipes: returns inside its section per return on it, at most (a pipe is closed)
 PIPE_RISE = 0.2  # pipes: m an upright one must run, at least ...
 UPRIGHT_ARC = 150.0  # pipes: ... and the degrees of its section it must fill (every height adds to the same circle)
+UPRIGHT_OUTER = 0.05  # pipes: ... and the returns just outside its round (to 1.5 radii, along its arc) per return on it, at most
 PIPES = 24  # pipes: peaks of the vote tried per axis
+PIPE_VOTERS = 20_000  # pipes: returns that vote, at most
 
 
 def _grid(extent_u: float, extent_v: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -1197,9 +1199,14 @@ def _on(q: np.ndarray, n2: np.ndarray, centre: np.ndarray, radius: float, fit: f
 
 def _sections(q: np.ndarray, n2: np.ndarray) -> list[tuple[np.ndarray, float]]:
     """Candidate circles of the section points q (k, 2) with unit section normals n2 (k, 2):
-    each point votes for the centres a radius in from it along its normal, either way, over
-    radii `PIPE_STEP` apart; the strongest cells of the vote (each with the 26 around), at
-    most `PIPES`, each a centre (2,) and a radius."""
+    each point (`PIPE_VOTERS` of them at most, seeded) votes for the centres a radius in from
+    it along its normal, either way, over radii `PIPE_STEP` apart; the strongest cells of the
+    vote (each with the 26 around), at most `PIPES`, each a centre (2,) and a radius. Only the
+    cells voted for are kept (a 30 m line's section is 10^8 cells)."""
+    share = min(1.0, PIPE_VOTERS / max(len(q), 1))
+    if share < 1.0:
+        pick = np.sort(np.random.default_rng(0).choice(len(q), PIPE_VOTERS, replace=False))
+        q, n2 = q[pick], n2[pick]
     radii = np.arange(PIPE_RADIUS[0], PIPE_RADIUS[1] + 1e-9, PIPE_STEP)
     origin = q.min(0) - PIPE_RADIUS[1] - PIPE_STEP
     votes = []
@@ -1208,18 +1215,24 @@ def _sections(q: np.ndarray, n2: np.ndarray) -> list[tuple[np.ndarray, float]]:
         cells = np.floor((centres - origin) / PIPE_STEP).astype(np.int64).reshape(-1, 2)
         votes.append(np.c_[cells, np.tile(np.arange(len(radii)), len(q))])
     votes = np.concatenate(votes)
-    shape = tuple(votes.max(0) + 2)
-    count = np.bincount(np.ravel_multi_index(votes.T, shape), minlength=int(np.prod(shape))).reshape(shape)
-    padded = np.pad(count, 1)
-    score = sum(padded[1 + a : 1 + a + shape[0], 1 + b : 1 + b + shape[1], 1 + c : 1 + c + shape[2]]
-                for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1))  # fmt: skip
+    shape = tuple(int(n) for n in votes.max(0) + 2)
+    cells, count = np.unique(np.ravel_multi_index(votes.T, shape), return_counts=True)
+    ijk = np.stack(np.unravel_index(cells, shape), 1)
+    score = np.zeros(len(cells), np.int64)
+    for step in np.indices((3, 3, 3)).reshape(3, -1).T - 1:  # each cell with the 26 around
+        near = ijk + step
+        ok = np.all((near >= 0) & (near < shape), axis=1)
+        key = np.ravel_multi_index(near[ok].T, shape)
+        at = np.minimum(np.searchsorted(cells, key), len(cells) - 1)
+        hit = cells[at] == key
+        score[np.flatnonzero(ok)[hit]] += count[at[hit]]
     out = []
     for _ in range(PIPES):
         best = int(np.argmax(score))
-        if score.flat[best] < PIPE_POINTS:
+        if score[best] < PIPE_POINTS * share:
             break
-        i, j, k = np.unravel_index(best, shape)
-        score[max(i - 3, 0) : i + 4, max(j - 3, 0) : j + 4, max(k - 3, 0) : k + 4] = 0
+        score[np.all(np.abs(ijk - ijk[best]) <= 3, axis=1)] = 0
+        i, j, k = ijk[best]
         out.append((origin + (np.array([i, j]) + 0.5) * PIPE_STEP, float(radii[k])))
     return out
 
@@ -1237,7 +1250,9 @@ def pipes(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
     `PIPE_LENGTH` radii, fills `PIPE_ARC` of its section in one stretch and holds nothing
     inside it (`PIPE_INNER`): a board's rounded lip fills less of a circle, a box's corner
     and a curved panel have what is behind them inside. An upright one may be short and wide
-    (a robot's base): it runs `PIPE_RISE` and fills `UPRIGHT_ARC` instead."""
+    (a robot's base): it runs `PIPE_RISE` and fills `UPRIGHT_ARC` instead, and has next to no
+    returns just outside its round (`UPRIGHT_OUTER`: a square post read as its inscribed round
+    has its faces' returns there, out to its corners)."""
     pts = _joined(points.astype(np.float64))
     normals = _normals(pts)
     _, r, *_ = footprint(pts, square=True, normals=normals)
@@ -1267,11 +1282,17 @@ def pipes(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
             cuts = np.flatnonzero(np.diff(a) > PIPE_GAP)
             for lo, hi in zip(a[np.r_[0, cuts + 1]], a[np.r_[cuts, len(a) - 1]], strict=True):
                 run = mine[(along[mine] >= lo) & (along[mine] <= hi)]
-                arc, _ = _arc(np.arctan2(*(q[run] - centre).T[::-1]))
-                inside = (along >= lo) & (along <= hi) & (np.linalg.norm(q - centre, axis=1) < radius - 2 * fit)
+                arc, first = _arc(np.arctan2(*(q[run] - centre).T[::-1]))
+                span, dist = (along >= lo) & (along <= hi), np.linalg.norm(q - centre, axis=1)
+                inside = span & (dist < radius - 2 * fit)
                 length, need = (PIPE_RISE, UPRIGHT_ARC) if upright else (max(0.3, PIPE_LENGTH * radius), PIPE_ARC)
                 if len(run) < PIPE_POINTS or hi - lo < length or arc < need or inside.sum() > PIPE_INNER * len(run):
                     continue
+                if upright:  # a square post's faces run on out to its corners, past its inscribed round
+                    turn = (np.arctan2(q[:, 1] - centre[1], q[:, 0] - centre[0]) - first) % (2 * np.pi)
+                    outer = span & (dist > radius + 2 * fit) & (dist < 1.5 * radius) & (turn <= np.radians(arc))
+                    if outer.sum() > UPRIGHT_OUTER * len(run):
+                        continue
                 around = max(8, int(np.ceil(2 * np.pi * radius / spacing)))
                 steps = np.linspace(lo, hi, int(np.ceil((hi - lo) / spacing)) + 1)
                 t, th = (m.ravel() for m in np.meshgrid(steps, np.arange(around) * 2 * np.pi / around))

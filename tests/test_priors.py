@@ -323,17 +323,23 @@ def test_pipes_close_a_round_base_seen_from_one_side():
 
 
 def test_pipes_leave_beams_boxes_and_tanks_alone():
-    """A 0.2 m square beam seen all round (returns at random, 2 cm apart), a machine, a tank's
-    shell: no pipe (a beam of a few spacings reads as one: its corners stand 0.41 r out)."""
+    """A 0.2 m square beam and a 0.1 m square post 2 m tall, seen all round (returns at random,
+    2 and 1.4 cm apart), a machine, a tank's shell: no pipe. The post fills 150° of its
+    inscribed round, but its faces' returns run on outside it (`UPRIGHT_OUTER`); a beam of a few
+    spacings reads as a pipe (its corners stand 0.41 r out)."""
     rng = np.random.default_rng(0)
     x, u = rng.uniform(0, 2.5, (2, 4, 1250)) * [[[1.0]], [[0.08]]] - [[[0.0]], [[0.1]]]
     side, flat = np.full(1250, 0.1), np.full(1250, -0.1)
     beam = np.concatenate([np.c_[x[0], u[0], side], np.c_[x[1], u[1], flat], np.c_[x[2], side, u[2]],
                            np.c_[x[3], flat, u[3]]]) + [0.0, 0.0, 2.0]  # fmt: skip
+    z, u = rng.uniform(0, 2.0, (4, 1000)), rng.uniform(-0.05, 0.05, (4, 1000))
+    side, flat = np.full(1000, 0.05), np.full(1000, -0.05)
+    post = np.concatenate([np.c_[u[0], side, z[0]], np.c_[side, u[2], z[2]], np.c_[u[1], flat, z[1]],
+                           np.c_[flat, u[3], z[3]]])  # fmt: skip
     turn = np.linspace(0, 1.5 * np.pi, 120)
     tank = np.concatenate([np.c_[0.6 * np.cos(turn), 0.6 * np.sin(turn), np.full(120, z)] for z in np.arange(0, 2, 0.02)])
-    for pts in (beam, machine(rng), tank):
-        assert len(_priors.pipes(pts + rng.normal(0, 0.002, pts.shape), 0.02)[0]) == 0
+    for pts, spacing in ((beam, 0.02), (post, 0.015), (machine(rng), 0.02), (tank, 0.02)):
+        assert len(_priors.pipes(pts + rng.normal(0, 0.002, pts.shape), spacing)[0]) == 0
 
 
 def machine(rng: np.random.Generator) -> np.ndarray:
