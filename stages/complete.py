@@ -26,12 +26,13 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   a side met at a grazing angle returns a few points, a neighbour's shadow none); and, with
   `lids`, unless a prior that closes the object itself was chosen (`CLOSED`), the hidden top and
   sides of each solid block its walls' upper edges outline (`_priors.lids`: a machine's body and
-  the head on it; a box on a shelf board, its top alone; less the cells where a scanner saw
-  through the block's inside, and kept only where no scanner saw through `SOLID` of them); with
-  `pipes`, each pipe or round column the scan shows part of the round of, closed all round
-  (`_priors.pipes`: a pipe rack's above the scanners, a robot's base; kept only where no
-  scanner saw through `OPAQUE` of it); boards, facets, lids and pipes only where they add `SMALL_FILL` of the
-  observed points; all these `FINISH_ALL`, not with `select: none`.
+  the head on it; a box on a shelf board, its top alone; less the cells under it where a
+  scanner's ray reached the block's own wall, the notch beside an L-shaped body, and kept only
+  where no scanner saw through `SOLID` of them); with `pipes`, each pipe or round column part
+  of whose round the scan shows, closed all round (`_priors.pipes`: a pipe rack's above the
+  scanners, a robot's base; kept only where no scanner saw through `OPAQUE` of it); boards,
+  facets, lids and pipes only where they add `SMALL_FILL` of the observed points; all these
+  `FINISH_ALL`, not with `select: none`.
 
 The **self-check** (`select: auto`) picks among them from the scan alone. It hides `trials`
 patches of the observed points (the top first, as scanners miss a machine's top; `_patches`), lets
