@@ -61,6 +61,8 @@ SLAB = 0.2  # levels: a level whose rim's walls stop within this below it tops a
 EDGE_CLEAR = 0.1  # boards: m of nothing above and below a board's edge, seen alone (and below it, beside it)
 EDGE_UPRIGHT = 0.1  # boards: the vertical share of an edge's normals, at most (within 6 degrees of level)
 BOARD_SPAN = 0.3  # boards: the share of the object's longer side a board's face or edge must show along
+BOARD_END = 0.15  # boards: m from the object's end within which a board's edge seen only there lies (the rack seen end on) ...
+END_WITHIN = 0.8  # ... and the share of it that must lie within a board that spans the object
 BOARD_SOLID = 0.05  # boards: the share of a board's inner cells with returns between its faces, at most
 FACETS = 16  # facets: planes looked for in an object's scan, at most
 FACET_POINTS = 30  # facets: returns that make a face
@@ -443,7 +445,7 @@ class _Levels:
         cell numbers, sorted by cell, then height."""
         ask = ask & (lo >= self.z0 + EDGE_CLEAR)
         out = np.zeros(len(at), bool)
-        reach = int(np.ceil(EDGE_CLEAR / self.cell))
+        reach = self.cells(EDGE_CLEAR)
         out[ask] = ~self.any_within(at[ask], lo[ask] - EDGE_CLEAR, lo[ask] - self.gap / 2, reach, (zs, cs))
         return out
 
@@ -485,7 +487,7 @@ class _Levels:
         from dtpipe.stages._planes import erode
 
         inner = region
-        for _ in range(int(np.ceil(EDGE_CLEAR / self.cell))):
+        for _ in range(self.cells(EDGE_CLEAR)):
             inner = erode(inner)
         held = self.occupied(bottom + self.gap / 2, top - self.gap / 2)
         return float((held & inner).sum() / max(inner.sum(), 1))
@@ -498,9 +500,13 @@ class _Levels:
         cells[self.ij[inside, 0], self.ij[inside, 1]] = True
         return cells
 
-    def span(self, cells: np.ndarray) -> float:
-        """The share of the footprint's longer side along which the cells (k, 2) lie."""
-        a = int(np.argmax(self.shape))
+    def cells(self, metres: float) -> int:
+        """The cells that cover `metres`, at least."""
+        return int(np.ceil(metres / self.cell))
+
+    def span(self, cells: np.ndarray, shorter: bool = False) -> float:
+        """The share of the footprint's longer side (or `shorter` one) along which the cells (k, 2) lie."""
+        a = int(np.argmin(self.shape) if shorter else np.argmax(self.shape))
         return float(len(np.unique(cells[:, a])) / self.shape[a])
 
     def hull(self, cells: np.ndarray, mid: np.ndarray) -> np.ndarray:
@@ -514,11 +520,12 @@ class _Levels:
         return region
 
     def carried(self, height: float, near: np.ndarray, seeds: np.ndarray, under: float | None = None,
-                own: bool = False) -> np.ndarray:  # fmt: skip
+                own: bool = False, over: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
         """The cells (bool grid) a level at `height` covers: the convex hull of the cells of the
         points `near` it (n,) bool, reflected across the footprint's mid-planes (a top seen on two
         sides spans the box) or, `own`, across those of their own extent (a board seen at its
-        front edge and posts spans the rack, not to a foot sticking out below), less what lies
+        front edge and posts spans the rack, not to a foot sticking out below), or the cells
+        `over` (bool grid: another board's, for one seen only at the rack's end), less what lies
         beyond a wall rising from it (points with horizontal normals up to `LEVEL_RISE` above: a
         desk does not run on into the cabinet behind it) or, for a slab's underside at `under`, a
         wall that rises from it and runs on below that (a cabinet behind a desk, not a box on a
@@ -526,7 +533,7 @@ class _Levels:
         from dtpipe.stages._planes import components
 
         shape, cells = self.shape, self.ij[near]
-        free = self.hull(cells, cells.min(0) + cells.max(0) if own else shape - 1)
+        free = over.copy() if over is not None else self.hull(cells, cells.min(0) + cells.max(0) if own else shape - 1)
         wall, z = self.nz < 0.5, self.pts[:, 2]
         rising = np.zeros(shape, bool)
         up = wall & (z > height + self.band) & (z < height + LEVEL_RISE)
@@ -627,11 +634,15 @@ def boards(
     edge (`_Levels.edges`) down from it, its underside where that edge stops; seen from below
     above them with an edge up from it, its top likewise; or seen only at its edge (a board at the
     scanners' height). A board's face or lone edge runs along `BOARD_SPAN` of the object (a box
-    on a shelf is no board); a face with no such edge is none either (a cabinet's top, pipes'
+    on a shelf is no board), or, seen only along its end (a rack seen end on: an edge within
+    `BOARD_END` of it, along `BOARD_SPAN` of the shorter side, as thick as the widest board and
+    `END_WITHIN` over it), takes the widest board's extent; a face with no such edge is none either (a cabinet's top, pipes'
     bottoms seen from below: their sides curve); nor is a slab whose inside holds returns away
     from its rim (`_Levels.hollow` over `BOARD_SOLID`: a row of pipes seen from below and in
     front, a frame). Normals point out of the board (up at a top, down at an underside); the
     third array numbers each board, both faces with it, for the stage to judge as one."""
+    from dtpipe.stages._planes import dilate
+
     g = _Levels(points, spacing, np.inf)
     pts, ij, band = g.pts, g.ij, g.band
     flat = g.nz > 0.9
@@ -639,28 +650,45 @@ def boards(
              LEVEL_AREA / max(spacing, 1e-3) ** 2 / 2)]  # fmt: skip
     faces = [(h, seen) for h, seen in faces if g.span(ij[flat & (np.abs(pts[:, 2] - h) <= band)]) >= BOARD_SPAN]  # fmt: skip
     edges = g.edges()  # a face's edge shows its thickness; an edge seen alone must span the object too
-    beside = [next(((lo, hi) for lo, hi, _ in edges if abs((hi if seen == "top" else lo) - h) <= band), None)
-              for h, seen in faces]  # fmt: skip
-    faces += [((lo, hi), "edge") for lo, hi, at in edges if g.span(at) >= BOARD_SPAN
-              and not any(lo - band <= h <= hi + band for h, _ in faces)]  # fmt: skip
-    surfaces = []
-    for part, (h, seen) in enumerate(faces):
+    lone = [((lo, hi), "edge") for lo, hi, at in edges if g.span(at) >= BOARD_SPAN
+            and not any(lo - band <= h <= hi + band for h, _ in faces)]  # fmt: skip
+    # a board seen only at the rack's end: an edge there along its shorter side, as thick as one that spans it
+    ends = [(lo, hi, at) for lo, hi, at in edges if g.span(at) < BOARD_SPAN and g.span(at, shorter=True) >= BOARD_SPAN
+            and not any(lo - band <= h <= hi + band for h, _ in faces)]  # fmt: skip
+
+    def edge_of(h: float, seen: str) -> tuple[float, float] | None:  # the edge of a face seen from above or below
+        return next(((lo, hi) for lo, hi, _ in edges if abs((hi if seen == "top" else lo) - h) <= band), None)
+
+    def board(h, seen: str, over: np.ndarray | None = None) -> list[tuple[float, float, np.ndarray]]:
+        """Both faces of the board at face height `h` (or edge (lo, hi)): (height, normal z, region) each."""
         lo, hi = h if seen == "edge" else (h, h)
         near = (pts[:, 2] >= lo - band) & (pts[:, 2] <= hi + band)
         own = near & flat if seen != "edge" else near
         if near.sum() < 8:
-            continue
+            return []
         seeds = ij[own] if own.sum() >= 8 else ij[near]
-        edge = beside[part] if part < len(beside) else None  # the edge of a board seen from above or below
         if seen != "edge":
+            edge = edge_of(h, seen)
             if edge is None:
-                continue  # a face with no edge to show a slab: no board (a cabinet's top, pipes' bottoms)
+                return []  # a face with no edge to show a slab: no board (a cabinet's top, pipes' bottoms)
             lo, hi = (min(edge[0], h - g.gap / 2), h) if seen == "top" else (h, max(edge[1], h + g.gap / 2))
         both = ((hi, 1.0), (lo, -1.0))
-        regions = [g.carried(hi, near, seeds, under=None if up > 0 else z, own=True) for z, up in both]
+        regions = [g.carried(hi, near, seeds, under=None if up > 0 else z0, own=True, over=over)
+                   for z0, up in both]  # fmt: skip
         if g.hollow(regions[0], lo, hi) > BOARD_SOLID:
-            continue  # returns between its faces, away from its rim: pipes side by side, a frame; no board
-        surfaces += [(g.surface(r, z), up, part) for r, (z, up) in zip(regions, both, strict=True)]
+            return []  # returns between its faces, away from its rim: pipes side by side, a frame; no board
+        return [(z0, up, r) for r, (z0, up) in zip(regions, both, strict=True)]
+
+    boards_found = [b for b in (board(h, seen) for h, seen in faces + lone) if b]
+    if boards_found and ends:  # the widest board found: what a board seen at the rack's end spans too
+        (top, _, widest), (bottom, _, _) = max(boards_found, key=lambda b: b[0][2].sum())
+        widest, a = dilate(widest), int(np.argmax(g.shape))
+        for lo, hi, at in ends:
+            along = (np.median(at[:, a]) + 0.5) * g.cell
+            if (min(along, g.shape[a] * g.cell - along) <= BOARD_END and abs((hi - lo) - (top - bottom)) <= g.gap
+                    and widest[at[:, 0], at[:, 1]].mean() >= END_WITHIN):  # fmt: skip
+                boards_found += [b for b in [board((lo, hi), "edge", over=widest)] if b]
+    surfaces = [(g.surface(r, z0), up, part) for part, b in enumerate(boards_found) for z0, up, r in b]
     return _stack(surfaces)
 
 
@@ -850,7 +878,7 @@ def _sides(g: _Levels, region: np.ndarray, height: float, held: np.ndarray, top:
     at the cell's middle. No side faces a cell a scanner saw through (`seen`, bool grid) within
     `LID_SEEN`: the block's face there met that scanner's rays, and the scan holds it."""
     shape = tuple(g.shape)
-    reach = int(np.ceil(LID_SEEN / g.cell))
+    reach = g.cells(LID_SEEN)
     k = max(1, round(g.cell / max(spacing, 1e-3)))
     along = (np.arange(k) + 0.5) / k
     local = ((g.pts[:, :2] - g.c) @ g.r + g.h) / g.cell  # the points in grid units
@@ -1087,7 +1115,7 @@ def _unseen(g: _Levels, region: np.ndarray, at: np.ndarray, height: float, low: 
     seen_cells &= np.isin(labels, np.flatnonzero(sizes >= LID_EDGE))
     if seen_cells.any():
         empty = region & ~g.occupied(height - LID_DEPTH, height + g.band)
-        for _ in range(int(np.ceil(LID_SEEN / g.cell))):
+        for _ in range(g.cells(LID_SEEN)):
             seen_cells |= dilate(seen_cells) & empty
     labels, _ = components(region & ~seen_cells)
     joined = np.unique(labels[at[:, 0], at[:, 1]])

@@ -213,6 +213,27 @@ def test_boards_find_a_board_at_the_scanners_height_under_boxes_standing_flush_o
     assert np.isin(np.round(pts[:, 2], 3), [1.32, 1.36]).all()
 
 
+def test_boards_carry_a_board_seen_only_at_the_racks_end_across_the_board_that_spans_it():
+    """A 3 x 0.8 m rack seen end on (from x > 3): its 4 cm bottom board's top seen along all its
+    length, the two boards above it only at their edges along the end (x = 3). Each spans the
+    rack as the bottom board does, both faces; a 4 cm edge across the rack away from its end (a
+    box's lid), or one at the end twice as thick, makes none."""
+    posts = [grid((x, x + 0.04), (y,), (0.0, 2.2)) for x in (0.0, 2.96) for y in (0.0, 0.76)]
+    bottom = [grid((0.0, 3.0), (0.0, 0.8), (0.5,)), grid((2.98,), (0.0, 0.8), (0.46, 0.5))]
+    ends = [grid((2.98,), (0.04, 0.76), (z - 0.04, z), 0.01) for z in (1.2, 1.9)]
+    pts, normals, parts = _priors.boards(np.concatenate(posts + bottom + ends), 0.02, eye=1.0)
+    assert len(np.unique(parts)) == 3
+    for lo, hi in ((1.16, 1.2), (1.86, 1.9)):
+        for z, up in ((hi, True), (lo, False)):
+            face = pts[((normals[:, 2] > 0) == up) & (np.abs(pts[:, 2] - z) < 0.011)]
+            assert len(face) > 0.8 * 3.0 * 0.8 / 0.02**2, (z, up)  # 6,000 a spacing apart
+            assert face[:, 0].min() < 0.1 and face[:, 0].max() > 2.9 and np.ptp(face[:, 1]) > 0.7
+    lid = grid((1.3,), (0.04, 0.76), (1.5, 1.54), 0.01)
+    thick = grid((2.98,), (0.04, 0.76), (1.52, 1.62), 0.01)
+    pts, _, parts = _priors.boards(np.concatenate(posts + bottom + [lid, thick]), 0.02, eye=1.0)
+    assert len(np.unique(parts)) == 1 and not (pts[:, 2] > 0.6).any()
+
+
 def test_boards_leave_a_cabinet_a_flange_and_a_sloping_panel_alone():
     """A cabinet (sides running from its top to the floor) has no board; nor has the 5 cm flange
     of a column (under a third of the object's length), nor a console whose panel slopes at 70

@@ -44,8 +44,9 @@ class FreeSpace:
 
         from dtpipe.completion import ops
 
+        # per scanner: (origin, towards, cell, lo, near, own): the nearest return of each cell and
+        # the 8 around it (`near`), and of the cell alone (`own`)
         self.maps: list[tuple] = []
-        self.own: list[np.ndarray] = []  # each map's cells' own nearest return, not the 8 around
         self.whole = scene is not None
         index = cloud.point_sensors()
         if index is None:
@@ -99,8 +100,7 @@ class FreeSpace:
             pad = np.pad(depth, 1, constant_values=np.inf)
             near = np.min([pad[1 + a : 1 + a + shape[0], 1 + b : 1 + b + shape[1]]
                            for a in (-1, 0, 1) for b in (-1, 0, 1)], axis=0)  # fmt: skip
-            self.maps.append((origin, towards, cell, lo, near))
-            self.own.append(depth)
+            self.maps.append((origin, towards, cell, lo, near, depth))
 
     @staticmethod
     def polar(xyz: np.ndarray, origin: np.ndarray, towards: float) -> tuple[np.ndarray, np.ndarray]:
@@ -111,6 +111,18 @@ class FreeSpace:
         az = (np.arctan2(v[:, 1], v[:, 0]) - towards + np.pi) % (2 * np.pi) - np.pi
         return np.stack([az * np.cos(el), el], 1), r
 
+    @classmethod
+    def _depth(cls, grid: np.ndarray, points: np.ndarray, origin: np.ndarray, towards: float, cell: float,
+               lo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """The depth `grid` holds on the ray of each of `points` (m, 3) (inf outside it) and the
+        points' ranges -> (m,), (m,)."""
+        ang, r = cls.polar(points, origin, towards)
+        ij = np.floor(ang / cell).astype(np.int64) - lo
+        inside = np.all((ij >= 0) & (ij < grid.shape), axis=1)
+        d = np.full(len(points), np.inf)
+        d[inside] = grid[ij[inside, 0], ij[inside, 1]]
+        return d, r
+
     def returns(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """Where the rays that passed `points` (m, 3) by more than `margin` ended, per scanner ->
         (scanners, m, 3): the nearest return in each point's own cell (not the 8 around: a ray
@@ -118,12 +130,8 @@ class FreeSpace:
         own), at its range along the point's ray; NaN where that scanner's ray met something
         before it (or nothing at all)."""
         out = np.full((len(self.maps), len(points), 3), np.nan)
-        for k, ((origin, towards, cell, lo, _), depth) in enumerate(zip(self.maps, self.own, strict=True)):
-            ang, r = self.polar(points, origin, towards)
-            ij = np.floor(ang / cell).astype(np.int64) - lo
-            inside = np.all((ij >= 0) & (ij < depth.shape), axis=1)
-            d = np.full(len(points), np.inf)
-            d[inside] = depth[ij[inside, 0], ij[inside, 1]]
+        for k, (origin, towards, cell, lo, _, own) in enumerate(self.maps):
+            d, r = self._depth(own, points, origin, towards, cell, lo)
             passed = np.isfinite(d) & (r < d - margin)
             ray = (points[passed] - origin) / np.maximum(r[passed], 1e-9)[:, None]
             out[k, passed] = origin + ray * d[passed, None]
@@ -143,14 +151,10 @@ class FreeSpace:
         Sensors that saw none of the object say nothing; without sensors every point is hidden."""
         hidden = np.ones(len(points), bool)
         cut = np.cos(np.radians(GRAZING))
-        for origin, towards, cell, lo, near in self.maps:
+        for origin, towards, cell, lo, near, _ in self.maps:
             if not len(points):
                 break
-            ang, r = self.polar(points, origin, towards)
-            ij = np.floor(ang / cell).astype(np.int64) - lo
-            inside = np.all((ij >= 0) & (ij < near.shape), axis=1)
-            d = np.full(len(points), np.inf)
-            d[inside] = near[ij[inside, 0], ij[inside, 1]]
+            d, r = self._depth(near, points, origin, towards, cell, lo)
             seen = r < d - margin  # an empty cell (d inf) passes: the ray went by the object
             if self.whole:
                 seen &= np.isfinite(d)  # ... unless the scene is known: then no return is no proof
