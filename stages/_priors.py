@@ -867,16 +867,17 @@ def _rims(g: _Levels, wall: np.ndarray, top: np.ndarray) -> list[tuple[float, np
 
 
 def _sides(g: _Levels, region: np.ndarray, height: float, held: np.ndarray, top: np.ndarray,
-           spacing: float, seen: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:  # fmt: skip
+           spacing: float, seen: np.ndarray, floor: float) -> list[tuple[np.ndarray, np.ndarray]]:  # fmt: skip
     """The sides of the lid at `height` over `region` (grid bool) of the points of `g`, as
     [(points (m, 3), outward normal (3,))], one per grid direction: down from its edge to the
     lower lid beside it (within 2 cells: the wall between them is no one's; `held`: each cell's
-    lid height), else to the object's bottom, but not where the region or a higher part (a
-    higher lid, points above it: `top`) is next door. k points across each cell, a spacing apart
-    down, where the lid's returns end on that side in the cell's strip (a hidden back where its
-    sides end; the outermost tenth left out, strays), within the cell or the one inside it, else
-    at the cell's middle. No side faces a cell a scanner saw through (`seen`, bool grid) within
-    `LID_SEEN`: the block's face there met that scanner's rays, and the scan holds it."""
+    lid height), else to `floor` (the object's bottom, or the board the block stands on), but
+    not where the region or a higher part (a higher lid, points above it: `top`) is next door.
+    k points across each cell, a spacing apart down, where the lid's returns end on that side in
+    the cell's strip (a hidden back where its sides end; the outermost tenth left out, strays),
+    within the cell or the one inside it, else at the cell's middle. No side faces a cell a
+    scanner saw through (`seen`, bool grid) within `LID_SEEN`: the block's face there met that
+    scanner's rays, and the scan holds it."""
     shape = tuple(g.shape)
     reach = g.cells(LID_SEEN)
     k = max(1, round(g.cell / max(spacing, 1e-3)))
@@ -889,8 +890,8 @@ def _sides(g: _Levels, region: np.ndarray, height: float, held: np.ndarray, top:
         at = np.argwhere(region)
         nb = at + d
         on_grid = np.all((nb >= 0) & (nb < shape), axis=1)
-        below = np.full(len(at), g.z0)
-        below[on_grid] = np.maximum(beside[nb[on_grid, 0], nb[on_grid, 1]], g.z0)
+        below = np.full(len(at), floor)
+        below[on_grid] = np.maximum(beside[nb[on_grid, 0], nb[on_grid, 1]], floor)
         nbc = np.clip(nb, 0, np.array(shape) - 1)
         rises = np.maximum(held, top)[nbc[:, 0], nbc[:, 1]] > height + g.band  # a higher part next door
         keep = ~(on_grid & (region[nbc[:, 0], nbc[:, 1]] | rises)) & (below < height - g.band)
@@ -1133,12 +1134,15 @@ def lids(points: np.ndarray, spacing: float, through: Callable[[np.ndarray], np.
     lid at its height, less the cells a higher lid holds or something rises above and, with
     `through` (world points (m, 3) -> where the rays past them ended; the stage's free space),
     the cells a scanner saw into under it (`_unseen`: the notch beside an L-shaped body), over
-    at least `LID_AREA`. Where more than `LID_OPEN` of its inner cells (two in from its edge)
-    show points below it, it is no solid (a bin, a shelf): it gets the lid alone where its rim
-    runs round `LID_CLOSED` of its edge (a cabinet open in front), else nothing. A solid's lid
-    gets its sides (`_sides`), but none facing what a scanner saw into. Normals point out of the block (up, or across at a side); the third array
-    numbers each lid, its sides with it (a solid's sides are as hidden as its top), for the stage
-    to judge as one.
+    at least `LID_AREA`. A block stands on the object's bottom, or on the board or level its
+    walls begin at (`_stand`, at a board's edge or a level, `LID_DEPTH` / 2 above the bottom: a
+    box on a rack's top board). Where more than `LID_OPEN` of its inner cells (two in from its
+    edge) show points below it (`LID_HIDDEN` down to a board it stands on), it is no solid (a
+    bin, a shelf): it gets the lid alone where its rim runs round `LID_CLOSED` of its edge (a
+    cabinet open in front), else nothing. A solid's lid gets its sides (`_sides`) down to what
+    it stands on, but none facing what a scanner saw into. Normals point out of the block (up,
+    or across at a side); the third array numbers each lid, its sides with it (a solid's sides
+    are as hidden as its top), for the stage to judge as one.
 
     A block under something higher (`_shelved`: a box on a shelf board, the board over it) is a
     layer of its own: its rim also joins the rim it faces (`_facing`: the box's back), its lid
@@ -1156,13 +1160,18 @@ def lids(points: np.ndarray, spacing: float, through: Callable[[np.ndarray], np.
     runs = _runs(g, wall)
     held = np.full(shape, -np.inf)  # the height of the lid over each cell
     found = []
+    boards = [hi for _, hi, _ in g.edges()] + g.found  # the heights of boards and levels, each block's floor
     for height, at in _rims(g, wall, top):
         free = g.hull(at, at.min(0) + at.max(0)) & np.isinf(held) & (top <= height + g.band)
-        free, seen = _unseen(g, free, at, height, g.z0, through)
-        block = _block(g, wall, height, at, free, None, bottom)  # it stands on the object's bottom
+        stand = _stand(g, runs, height, at) if runs else g.z0  # it stands on the object's bottom, or ...
+        on_board = any(abs(stand - b) <= 2 * g.band for b in boards)
+        if not (on_board and min(stand - g.z0, height - stand) >= LID_DEPTH / 2):
+            stand = None  # ... on a board its walls begin at (a box on a shelf with nothing over it)
+        free, seen = _unseen(g, free, at, height, g.z0 if stand is None else stand, through)
+        block = _block(g, wall, height, at, free, stand, bottom)
         if block is not None:
             held[block[0]] = height
-            found.append((height, *block, False, seen))
+            found.append((height, *block, False, seen, stand))
     for height, at, cover in _shelved(g, wall, runs) if runs else []:  # ... as does a block under another
         taken = np.zeros(shape, bool)
         for h, region, *_ in found:
@@ -1173,12 +1182,13 @@ def lids(points: np.ndarray, spacing: float, through: Callable[[np.ndarray], np.
         free, seen = _unseen(g, free, at, height, max(stand, g.z0), through)
         block = _block(g, wall, height, at, free, stand, bottom)
         if block is not None:
-            found.append((height, *block, True, seen))
+            found.append((height, *block, True, seen, stand))
     out = []
-    for lid, (height, region, solid, shelved, seen) in enumerate(found):
+    for lid, (height, region, solid, shelved, seen, stand) in enumerate(found):
         out.append((g.surface(region, height), np.array([0.0, 0.0, 1.0]), lid))
         if solid and not shelved:  # an open block (a cabinet open in front) gets its top alone, ...
-            out += [(p, q, lid) for p, q in _sides(g, region, height, held, top, spacing, seen)]
+            floor = g.z0 if stand is None else max(stand, g.z0)
+            out += [(p, q, lid) for p, q in _sides(g, region, height, held, top, spacing, seen, floor)]
     if not out:
         return _stack([])
     return (np.concatenate([p for p, _, _ in out]),

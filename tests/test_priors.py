@@ -463,6 +463,24 @@ def test_lids_close_boxes_on_a_shelf_below_the_board_over_them():
     assert len(np.unique(parts)) == 2
 
 
+def test_lids_stand_a_box_on_a_racks_top_board_on_that_board():
+    """A 0.6 x 0.5 x 0.4 m box on a rack's top board (1.3 m, seen at its edges), nothing over it,
+    seen in front and on one side: its top and its hidden sides close it down to the board it
+    stands on, not to the floor under the rack."""
+    posts = [grid((x, x + 0.04), (y,), (0.0, 1.3)) for x in (0.0, 1.96) for y in (0.0, 0.8)]
+    boards = [grid((0.0, 2.0), (y,), (z - 0.03, z)) for y in (0.0, 0.8) for z in (0.7, 1.3)]
+    box = [grid((0.2, 0.8), (0.1,), (1.3, 1.7)), grid((0.8,), (0.1, 0.6), (1.3, 1.7))]
+    pts, normals, parts = _priors.lids(np.concatenate(posts + boards + box), 0.02)
+    assert len(np.unique(parts)) == 1
+    top = pts[normals[:, 2] == 1]
+    assert np.allclose(top[:, 2], 1.7, atol=0.03) and top[:, 0].min() < 0.25 and top[:, 1].max() > 0.55
+    sides = pts[normals[:, 2] == 0]
+    back, left = sides[normals[normals[:, 2] == 0, 1] > 0.9], sides[normals[normals[:, 2] == 0, 0] < -0.9]
+    for side in (back, left):
+        assert len(side) and side[:, 2].min() > 1.25 and side[:, 2].max() > 1.6
+    assert np.abs(back[:, 1] - 0.6).max() < 0.05 and np.abs(left[:, 0] - 0.2).max() < 0.05
+
+
 def test_lids_leave_a_crate_on_a_shelf_open_where_its_inside_shows():
     """A crate on a shelf board (a tray inside it seen) gets no lid; the box beside it does."""
     pts, normals, _ = _priors.lids(loaded_shelf(inside=True), 0.02)
