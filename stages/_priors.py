@@ -99,6 +99,8 @@ UPRIGHT_ARC = 150.0  # pipes: ... and the degrees of its section it must fill (e
 UPRIGHT_OUTER = 0.05  # pipes: ... and the returns just outside its round (to 1.5 radii, along its arc) per return on it, at most
 PIPES = 24  # pipes: peaks of the vote tried per axis
 PIPE_VOTERS = 20_000  # pipes: returns that vote, at most
+BEAM_WIDTH = 0.25  # beams: m, the widest top a beam's may be (a rail's, not a deck's)
+BEAM_FACING = 0.9  # beams: a face's returns' normals' share along a grid axis, at least
 
 
 def _grid(extent_u: float, extent_v: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -1342,5 +1344,146 @@ def pipes(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
             np.concatenate([np.full(len(p), k) for k, (p, _) in enumerate(out)]))  # fmt: skip
 
 
+def _beam_width(top: np.ndarray, at: tuple[int, int], inward: tuple[int, int], height: float, gap: float,
+                reach: int) -> int:  # fmt: skip
+    """The cells from the face cell `at` inward (`inward`: a grid step) that hold the top of a beam
+    at `height` (`top`: each cell's highest point, -inf where empty): a run of tops within `gap`
+    of it (one empty cell between them at most), ended by a lower top seen beyond it; 0 where
+    none ends so within `reach` cells, or it is under 2 cells wide (no thickness to go by)."""
+    last, empty = 0, 0
+    for step in range(1, reach + 3):
+        i, j = at[0] + inward[0] * step, at[1] + inward[1] * step
+        if not (0 <= i < top.shape[0] and 0 <= j < top.shape[1]):
+            return 0
+        t = top[i, j]
+        if not np.isfinite(t):
+            empty += 1
+            if empty > 1 and not last:
+                return 0
+        elif abs(t - height) <= gap and empty <= 1:
+            last, empty = step, 0
+        else:
+            return last + 1 if t < height - gap and 2 <= last + 1 <= reach else 0
+    return 0
+
+
+def beams(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points on the hidden back and bottom of each raised box-section beam the scan shows on
+    one face and its top (a conveyor's side rails, a frame's rails), on the footprint grid of
+    `_Levels`: a face (returns whose normals lie within `BEAM_FACING` of a grid axis, in cells
+    with nothing in the next one along it: the object's outside) that runs down `LID_DEPTH`
+    from the top of its cell to a bottom `LID_DEPTH` / 2 above the object's, with nothing below
+    that in its cell (the beam is raised; a block's front goes on down), whose top runs inward
+    as a strip (`_beam_width`: at least 2 cells, at most `BEAM_WIDTH`) that ends at a lower top
+    seen beyond it (the deck between the rails), with nothing inside it (no return under the
+    strip more than two bands below its top: a closed section). `LID_EDGE` such cells along one
+    face line, each within `LID_BRIDGE` of the next, make a beam, along as far as the face runs
+    on (its cells one within `LID_BRIDGE` of the next): its back is the face's returns there
+    (between the face's median bottom and its median top) moved the strip's median width
+    inward, its bottom a spacing apart under the strip at that bottom. Normals point out of the
+    beam (inward, away from the face; down); the third array numbers each beam."""
+    g = _Levels(points, spacing, np.inf)
+    shape, cells, z = tuple(g.shape), g.ij[:, 0] * g.shape[1] + g.ij[:, 1], g.pts[:, 2]
+
+    def per_cell(mask: np.ndarray, reduce, fill: float) -> np.ndarray:
+        out = np.full(int(g.shape.prod()), fill)
+        reduce.at(out, cells[mask], z[mask])
+        return out.reshape(shape)
+
+    everything = np.ones(len(z), bool)
+    top, low = per_cell(everything, np.maximum, -np.inf), per_cell(everything, np.minimum, np.inf)
+    flat_normals = g.normals[:, :2] @ g.r  # in the grid's frame
+    grid_at = ((g.pts[:, :2] - g.c) @ g.r + g.h) / g.cell  # the points in grid units
+    reach = max(2, int(BEAM_WIDTH / g.cell))
+    bridge = max(1, int(LID_BRIDGE / g.cell))
+    k = max(1, round(g.cell / max(spacing, 1e-3)))
+    out: list = []
+    for d in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        a, sign = (0, d[0]) if d[0] else (1, d[1])  # the grid axis the face faces along, and which way
+        facing = (np.abs(flat_normals[:, a]) > BEAM_FACING) & (g.nz < 0.3)  # normals face either way
+        face_top, face_bottom = per_cell(facing, np.maximum, -np.inf), per_cell(facing, np.minimum, np.inf)
+        beyond = np.pad(np.isinf(top), 1, constant_values=True)  # nothing in the cell it faces
+        beyond = beyond[1 + d[0] : 1 + d[0] + shape[0], 1 + d[1] : 1 + d[1] + shape[1]]
+        with np.errstate(invalid="ignore"):
+            face = ((face_top - face_bottom >= LID_DEPTH) & (face_bottom >= g.z0 + LID_DEPTH / 2) & beyond
+                    & (np.abs(top - face_top) <= g.band) & (low >= face_bottom - g.gap))  # fmt: skip
+        at = np.argwhere(face)
+        if not len(at):
+            continue
+        inward = (-d[0], -d[1])
+        first = np.clip(at + inward, 0, np.array(shape) - 1)
+        height = np.maximum(top[at[:, 0], at[:, 1]], top[first[:, 0], first[:, 1]])  # a rounded corner
+        width = np.array([_beam_width(top, (i, j), inward, h, g.gap, reach) for (i, j), h in zip(at, height, strict=True)])
+        for step in range(1, reach + 1):  # a closed section: nothing under its top's strip
+            under = np.clip(at + np.multiply(inward, step), 0, np.array(shape) - 1)
+            width[(width > step) & (low[under[:, 0], under[:, 1]] < height - 2 * g.band)] = 0
+        across, along = at[:, a], at[:, 1 - a]
+        sure = np.flatnonzero(width > 0)
+        made: list[tuple[float, int, int]] = []  # each beam's face line and its stretch along it
+        for run in _runs_along(across[sure], along[sure], bridge):
+            run = sure[run]
+            if len(run) < LID_EDGE:
+                continue
+            at_line = float(np.median(across[run]))
+            line = np.abs(across - at_line) <= 1  # the face runs on: so does the beam
+            lo, hi = _reach(np.sort(along[line]), int(along[run].min()), int(along[run].max()), bridge)
+            if any(abs(m - at_line) <= 1 and lo <= h1 and h0 <= hi for m, h0, h1 in made):
+                continue  # another run on the same face line made this beam
+            made.append((at_line, lo, hi))
+            w, h = int(np.median(width[run])), float(np.median(height[run]))
+            b = float(np.median(face_bottom[at[run, 0], at[run, 1]]))
+            front = at_line + 0.5 + sign * 0.5  # the face's side of its cell, grid units
+            # the back: the face's own returns moved onto it (as dense as the scan there: a denser
+            # back outweighs the face in the mesh's fit, which then bulges out past it)
+            mine = (facing & (np.abs(g.ij[:, a] - at_line) <= 1) & (g.ij[:, 1 - a] >= lo) & (g.ij[:, 1 - a] <= hi)
+                    & (z >= b - g.band) & (z <= h + g.band))  # fmt: skip
+            moved = grid_at[mine].copy()
+            moved[:, a] = front - sign * w
+            face_pts = np.c_[(moved * g.cell - g.h) @ g.r.T + g.c, z[mine]]
+            ts = np.arange(lo, hi + 1, 1.0 / k) + 0.5 / k
+            strip = np.zeros((len(ts) * w * k, 2))
+            strip[:, 1 - a] = np.repeat(ts, w * k)
+            strip[:, a] = np.tile(front - sign * (np.arange(w * k) + 0.5) / k, len(ts))
+            inside = -(g.r @ np.array(d, float))
+            beam = len(out) // 2
+            out.append((face_pts, np.r_[inside, 0.0], beam))
+            bottom = np.c_[(strip * g.cell - g.h) @ g.r.T + g.c, np.full(len(strip), b)]
+            out.append((bottom, np.array([0.0, 0.0, -1.0]), beam))
+    if not out:
+        return _stack([])
+    return (np.concatenate([p for p, _, _ in out]),
+            np.concatenate([np.broadcast_to(q, p.shape) for p, q, _ in out]),
+            np.concatenate([np.full(len(p), j) for p, _, j in out]))  # fmt: skip
+
+
+def _runs_along(across: np.ndarray, along: np.ndarray, bridge: int) -> list[np.ndarray]:
+    """The cells (their positions `across` a face line and `along` it, (k,)) as runs: on one line
+    (within a cell of each other) and each within `bridge` cells of the next along it -> the
+    indices of each run."""
+    order = np.lexsort((along, across))
+    runs, current = [], [order[0]] if len(order) else []
+    for q in order[1:]:
+        p = current[-1]
+        if abs(across[q] - across[p]) <= 1 and along[q] - along[p] <= bridge:
+            current.append(q)
+        else:
+            runs.append(np.array(current))
+            current = [q]
+    return runs + [np.array(current)] if current else runs
+
+
+def _reach(line: np.ndarray, lo: int, hi: int, bridge: int) -> tuple[int, int]:
+    """[lo, hi] grown along the sorted positions `line` as far as each lies within `bridge` of it."""
+    for q in line[line < lo][::-1]:
+        if lo - q > bridge:
+            break
+        lo = int(q)
+    for q in line[line > hi]:
+        if q - hi > bridge:
+            break
+        hi = int(q)
+    return lo, hi
+
+
 PRIORS = {"box": box, "cylinder": cylinder, "mirror": mirror, "levels": levels, "undersides": undersides,
-          "boards": boards, "facets": facets, "lids": lids, "pipes": pipes}  # fmt: skip
+          "boards": boards, "facets": facets, "lids": lids, "pipes": pipes, "beams": beams}  # fmt: skip

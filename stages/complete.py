@@ -30,8 +30,10 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   scanner's ray reached the block's own wall, the notch beside an L-shaped body, and kept only
   where no scanner saw through `SOLID` of them); with `pipes`, each pipe or round column part
   of whose round the scan shows, closed all round (`_priors.pipes`: a pipe rack's above the
-  scanners, a robot's base; kept only where no scanner saw through `OPAQUE` of it); boards,
-  facets, lids and pipes only where they add `SMALL_FILL` of the observed points; all these
+  scanners, a robot's base; kept only where no scanner saw through `OPAQUE` of it); with
+  `beams`, the hidden back and bottom of each raised box-section beam the scan shows on one face
+  and its top (`_priors.beams`: a conveyor's side rails; kept likewise); boards, facets, lids,
+  pipes and beams only where they add `SMALL_FILL` of the observed points; all these
   `FINISH_ALL`, not with `select: none`.
 
 The **self-check** (`select: auto`) picks among them from the scan alone. It hides `trials`
@@ -73,7 +75,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 68
+VERSION = 70
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -82,12 +84,12 @@ GIVES = PointCloud
 
 log = logging.getLogger(__name__)
 PRIOR = 20  # self-check: points of precision 1 every candidate starts with
-SMALL_FILL = 0.02  # boards, facets, lids, pipes: what adds fewer points than this share of the observed adds none
+SMALL_FILL = 0.02  # boards, facets, lids, pipes, beams: what adds fewer points than this share of the observed adds none
 FINISHED = {"mirror": "levels"}  # a chosen candidate -> the prior that completes it further
-FINISH_ALL = ("undersides", "boards", "facets", "lids", "pipes")  # every object, whatever was chosen (the last 4 if asked)
+FINISH_ALL = ("undersides", "boards", "facets", "lids", "pipes", "beams")  # every object, whatever was chosen (the last 5 if asked)
 CLOSED = ("box", "cylinder")  # chosen, these close the object's top and sides themselves: no lids
 SOLID = 0.9  # lids: the least share of a lid's and its sides' points off the scan no scanner saw through
-OPAQUE = 0.97  # boards, pipes: the same for a board's faces, a pipe's round (each stops every ray; a plane through pipes, a desk's drawers, does not)
+OPAQUE = 0.97  # boards, pipes, beams: the same for a board's faces, a pipe's round, a beam's back (each stops every ray; a plane through pipes, a desk's drawers, does not)
 TRIM = 4  # boards: spacings (in plan) a board seen on one face is cut back by from what was seen through
 TRIM_SHARE = 0.25  # boards: ... where that cuts at most this share of its points off the scan (else it goes)
 Candidate = Literal["fmpnet", "fmpnet_adapted", "box", "cylinder", "mirror"]
@@ -175,6 +177,10 @@ class Config(StageConfig):
     pipes: bool = Field(
         True,
         description="Close each pipe or round column part of whose round an object's scan shows (a pipe rack's pipes above the scanners, a robot's base) all round; not with select: none.",
+    )
+    beams: bool = Field(
+        True,
+        description="Close each raised box-section beam an object's scan shows on one face and its top (a conveyor's side rails) behind and under; not with select: none.",
     )
     min_points: int = Field(
         64, ge=1, description="Objects with fewer observed points are passed through uncompleted."
@@ -378,7 +384,7 @@ class _Completer:
             points, normals = np.zeros((0, 3)), np.zeros((0, 3))
         normals = np.asarray(normals, np.float64).reshape(-1, 3)
         if parts and self.views is not None and len(points):
-            need = {"lids": SOLID, "boards": OPAQUE, "pipes": OPAQUE}.get(name, self.config.min_plausible)
+            need = {"lids": SOLID, "boards": OPAQUE, "pipes": OPAQUE, "beams": OPAQUE}.get(name, self.config.min_plausible)
             keep = self._plausible_parts(world, points, normals, parts[0], need, trim=name == "boards")
             points, normals = points[keep], normals[keep]
         return points, normals, oriented
@@ -561,7 +567,8 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     # scanner above it sees, whatever else completes the object (unless told to add nothing)
     finishes = {}
     finishers = [FINISHED[chosen]] if chosen in FINISHED else []
-    asked = {"boards": config.boards, "facets": config.facets, "lids": config.lids, "pipes": config.pipes}
+    asked = {"boards": config.boards, "facets": config.facets, "lids": config.lids, "pipes": config.pipes,
+             "beams": config.beams}  # fmt: skip
     finishers += [n for n in FINISH_ALL if asked.get(n, True) and not (n == "lids" and chosen in CLOSED)
                   ] if config.select != "none" else []  # fmt: skip
     for name in finishers:

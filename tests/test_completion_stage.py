@@ -293,7 +293,8 @@ def test_a_level_that_stands_where_the_scanner_saw_through_is_dropped(model_file
     obj, scene, _ = scanned(parts, res=0.3)
     out = run(obj, scene, model=model_file, select="mirror")
     info = out.meta["completion"]
-    assert info["finishes"] == {"levels": 0, "undersides": 0, "boards": 0, "facets": 0, "lids": 0, "pipes": 0}  # no slab
+    assert info["finishes"] == {"levels": 0, "undersides": 0, "boards": 0, "facets": 0, "lids": 0, "pipes": 0,
+                                "beams": 0}  # no slab
     added = out.points[len(obj) :].astype(np.float64)
     high = added[added[:, 2] > 0.8]
     posts = np.array([[1.65, 0.15], [2.35, 0.15], [1.65, -0.15], [2.35, -0.15]])  # and its reflections
@@ -385,6 +386,24 @@ def test_a_pipe_rack_gets_its_pipes_closed_all_round(model_file):
         tops = on & (added[:, 2] > 2.0 + 1.8 * r) & (np.abs(added[:, 0] - 2.5 - x) < 0.3 * r)
         assert np.ptp(added[tops, 1]) > 2.0  # its top, end to end
     assert on.mean() > 0.9
+
+
+def test_a_conveyor_gets_the_back_and_bottom_of_the_rail_its_scanner_sees(model_file):
+    # a 3 m conveyor 2.5 m before a scanner 1.6 m up: box-section rails 10 cm wide from 0.5 to
+    # 0.9 m, its bed's top 5 cm lower between them, on legs; the near rail's outer face and top
+    # are seen, its inner face and bottom are not
+    rails = [((3.0, 0.1, 0.4), (1.5, y, 0.7)) for y in (0.05, 0.65)]
+    bed = [((3.0, 0.46, 0.26), (1.5, 0.35, 0.72))]
+    legs = [((0.06, 0.06, 0.5), (x, y, 0.25)) for x in (0.1, 2.9) for y in (0.05, 0.65)]
+    obj, scene, _ = scanned([*rails, *bed, *legs], station=(1.5, -2.5, 1.6), res=0.2)
+    out = run(obj, scene, model=model_file, candidates=["cylinder"])  # nothing else completes it
+    info = out.meta["completion"]
+    assert info["finishes"]["beams"] > 0
+    added = out.points[len(obj) :].astype(np.float64)
+    back = added[(np.abs(added[:, 1] - 0.1) < 0.03) & (added[:, 2] > 0.5) & (added[:, 2] < 0.88)]
+    assert np.ptp(back[:, 0]) > 2.5 and np.ptp(back[:, 2]) > 0.3  # the rail's inner face, end to end
+    bottom = added[(np.abs(added[:, 2] - 0.5) < 0.02) & (added[:, 1] > -0.01) & (added[:, 1] < 0.11)]
+    assert np.ptp(bottom[:, 0]) > 2.5
 
 
 def test_a_shelf_gets_both_faces_of_its_boards_across_its_depth(model_file):

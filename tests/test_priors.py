@@ -263,6 +263,45 @@ def test_boards_leave_a_cabinet_a_flange_and_a_sloping_panel_alone():
     assert len(_priors.boards(np.concatenate([*beams, posts]), 0.02, eye=1.5)[0]) == 0
 
 
+def conveyor(far_face: bool) -> np.ndarray:
+    """A 3 m conveyor: two box-section rails 10 cm wide from 0.5 to 0.9 m (y 0-0.1 and 0.6-0.7)
+    and the deck's top at 0.85 m between them, on legs; seen from y < 0 and above: the near
+    rail's outer face and top, the deck, the far rail's top and, if `far_face`, its outer face."""
+    rails = [grid((0.0, 3.0), (0.0, 0.1), (0.9,)), grid((0.0, 3.0), (0.6, 0.7), (0.9,)), grid((0.0, 3.0), (0.0,), (0.5, 0.9))]
+    rails += [grid((0.0, 3.0), (0.7,), (0.5, 0.9))] if far_face else []
+    deck = grid((0.0, 3.0), (0.12, 0.58), (0.85,))
+    legs = [grid((x, x + 0.06), (y,), (0.0, 0.48)) for x in (0.1, 2.84) for y in (0.02, 0.62)]
+    return np.concatenate(rails + [deck] + legs)
+
+
+def test_beams_close_a_conveyors_rails_behind_and_under():
+    """Each rail seen on its outer face and its top gets its hidden inner face (10 cm behind,
+    0.5 to 0.9 m) and its bottom (at 0.5 m, under its top), as one beam each, along the rail."""
+    pts, normals, parts = _priors.beams(conveyor(far_face=True), 0.02)
+    assert len(np.unique(parts)) == 2
+    for y_face, y_back, inward in ((0.0, 0.1, 1.0), (0.7, 0.6, -1.0)):
+        back = pts[np.isclose(normals[:, 1], inward)]
+        back = back[np.abs(back[:, 1] - y_back) < 0.05]
+        assert len(back) > 0.8 * 3.0 * 0.4 / 0.02**2 / 2  # 1,500 a spacing apart, half of it
+        assert np.abs(back[:, 1] - y_back).max() < 0.025 and back[:, 2].min() < 0.52 and back[:, 2].max() > 0.87
+        assert np.ptp(back[:, 0]) > 2.8
+        bottom = pts[np.isclose(normals[:, 2], -1) & (np.abs(pts[:, 1] - (y_face + y_back) / 2) < 0.06)]
+        assert len(bottom) and np.allclose(bottom[:, 2], 0.5, atol=0.02)
+    one = _priors.beams(conveyor(far_face=False), 0.02)
+    assert len(np.unique(one[2])) == 1 and (one[0][:, 1] < 0.2).all()  # the far rail's face unseen: no beam
+
+
+def test_beams_leave_blocks_benches_and_boards_alone():
+    """A block with a 10 cm step on its top (its front runs down to the floor), a bench whose
+    top's edge is 4 cm thick, and a shelf board make no beam."""
+    block = np.concatenate([grid((0.0, 2.0), (0.0,), (0.0, 1.0)), grid((0.0, 2.0), (0.0, 0.1), (1.0,)),
+                            grid((0.0, 2.0), (0.12, 0.8), (0.9,))])  # fmt: skip
+    assert len(_priors.beams(block, 0.02)[0]) == 0
+    bench = np.concatenate([grid((0.0, 2.0), (0.0,), (0.86, 0.9)), grid((0.0, 2.0), (0.0, 0.1), (0.9,)),
+                            grid((0.0, 2.0), (0.12, 0.7), (0.85,))])  # fmt: skip
+    assert len(_priors.beams(bench, 0.02)[0]) == 0
+
+
 def test_facets_fill_a_face_returned_sparsely_and_face_its_scanner():
     """A 1.5 x 1 x 1.2 m box: its front densely returned, its side (x = 1.5) met at a grazing
     angle: rays 10 cm apart, half of them returning nothing. The side is filled over its hull about a spacing apart,
