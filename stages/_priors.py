@@ -33,11 +33,13 @@ normals (m, 3), or None where the prior does not know them:
   to objects no other prior closes;
 - `pipes`: every pipe or round column the scan shows part of its round, horizontal (a pipe
   rack's, above the scanners) or upright (a robot's base), closed all round; the stage adds
-  them to every object.
+  them to every object;
+- `beams`: the hidden back and bottom of every raised box-section beam the scan shows on one
+  face and its top (a conveyor's rails); the stage adds them to every object.
 
 `levels`, `undersides` and `boards` take the scanners' lowest height too, `facets` each point's
-scanner, `lids` where the scanners' rays ended; they, and `pipes`, return, third, each point's
-level, board, face, block or pipe: the stage judges each on its own and drops those that stand
+scanner, `lids` where the scanners' rays ended; they, `pipes` and `beams` return, third, each
+point's level, board, face, block, pipe or beam: the stage judges each on its own and drops those that stand
 where a scanner saw through. Strays trailing off an edge (`_joined`: mixed pixels, each on its
 own ray) are left out of the box, the reflections and the levels, undersides, boards, lids and
 pipes.
@@ -361,8 +363,8 @@ class _Levels:
         self.band = max(3 * spacing, 0.03)
         self.gap = max(2 * spacing, 0.02)  # between an edge's points, at most
         self.shape = np.maximum(np.ceil(2 * self.h / self.cell).astype(int), 1)
-        cells = np.floor(((pts[:, :2] - self.c) @ self.r + self.h) / self.cell).astype(int)
-        self.ij = np.clip(cells, 0, self.shape - 1)
+        self.local = ((pts[:, :2] - self.c) @ self.r + self.h) / self.cell  # in grid units (n, 2)
+        self.ij = np.clip(np.floor(self.local).astype(int), 0, self.shape - 1)
         self.centres = np.indices(self.shape).reshape(2, -1).T + 0.5
         # points about a spacing apart in each cell, MAX_POINTS a level at most
         k = max(1, min(round(self.cell / max(spacing, 1e-3)), int(np.sqrt(MAX_POINTS / self.shape.prod()))))
@@ -502,6 +504,14 @@ class _Levels:
         cells[self.ij[inside, 0], self.ij[inside, 1]] = True
         return cells
 
+    def per_cell(self, mask: np.ndarray, highest: bool) -> np.ndarray:
+        """The highest (or lowest) height of the points `mask` (n,) bool in each cell (grid; -inf
+        or inf where none)."""
+        out = np.full(int(self.shape.prod()), -np.inf if highest else np.inf)
+        (np.maximum if highest else np.minimum).at(out, (self.ij[:, 0] * self.shape[1] + self.ij[:, 1])[mask],
+                                                   self.pts[mask, 2])  # fmt: skip
+        return out.reshape(tuple(self.shape))
+
     def cells(self, metres: float) -> int:
         """The cells that cover `metres`, at least."""
         return int(np.ceil(metres / self.cell))
@@ -638,8 +648,8 @@ def boards(
     scanners' height). A board's face or lone edge runs along `BOARD_SPAN` of the object (a box
     on a shelf is no board), or, seen only along its end (a rack seen end on: an edge within
     `BOARD_END` of it, along `BOARD_SPAN` of the shorter side, as thick as the widest board and
-    `END_WITHIN` over it), takes the widest board's extent; a face with no such edge is none either (a cabinet's top, pipes'
-    bottoms seen from below: their sides curve); nor is a slab whose inside holds returns away
+    `END_WITHIN` over it), takes the widest board's extent; a face with no such edge is none
+    either (a cabinet's top, pipes' bottoms seen from below: their sides curve); nor is a slab whose inside holds returns away
     from its rim (`_Levels.hollow` over `BOARD_SOLID`: a row of pipes seen from below and in
     front, a frame). Normals point out of the board (up at a top, down at an underside); the
     third array numbers each board, both faces with it, for the stage to judge as one."""
@@ -884,7 +894,7 @@ def _sides(g: _Levels, region: np.ndarray, height: float, held: np.ndarray, top:
     reach = g.cells(LID_SEEN)
     k = max(1, round(g.cell / max(spacing, 1e-3)))
     along = (np.arange(k) + 0.5) / k
-    local = ((g.pts[:, :2] - g.c) @ g.r + g.h) / g.cell  # the points in grid units
+    local = g.local
     own = region[g.ij[:, 0], g.ij[:, 1]]
     beside = _spread(np.where(held < height - g.band, held, -np.inf), 2)
     out = []
@@ -1153,20 +1163,17 @@ def lids(points: np.ndarray, spacing: float, through: Callable[[np.ndarray], np.
     gets its top alone: between its neighbours its sides' places are guesses (on the benchmark,
     with them the p95 went from 2.5 to 2.8 cm on a workshop)."""
     g = _Levels(points, spacing, np.inf)
-    shape, cell, z = tuple(g.shape), g.ij[:, 0] * g.shape[1] + g.ij[:, 1], g.pts[:, 2]
-    top, bottom = np.full(int(g.shape.prod()), -np.inf), np.full(int(g.shape.prod()), np.inf)
-    np.maximum.at(top, cell, z)
-    np.minimum.at(bottom, cell, z)
-    top, bottom = top.reshape(shape), bottom.reshape(shape)
+    shape, everything = tuple(g.shape), np.ones(len(g.pts), bool)
+    top, bottom = g.per_cell(everything, highest=True), g.per_cell(everything, highest=False)
     wall = g.nz < 0.5
     runs = _runs(g, wall)
     held = np.full(shape, -np.inf)  # the height of the lid over each cell
     found = []
-    boards = [hi for _, hi, _ in g.edges()] + g.found  # the heights of boards and levels, each block's floor
+    floors = [hi for _, hi, _ in g.edges()] + g.found  # the heights of boards and levels a block may stand on
     for height, at in _rims(g, wall, top):
         free = g.hull(at, at.min(0) + at.max(0)) & np.isinf(held) & (top <= height + g.band)
         stand = _stand(g, runs, height, at) if runs else g.z0  # it stands on the object's bottom, or ...
-        on_board = any(abs(stand - b) <= 2 * g.band for b in boards)
+        on_board = any(abs(stand - f) <= 2 * g.band for f in floors)
         if not (on_board and min(stand - g.z0, height - stand) >= LID_DEPTH / 2):
             stand = None  # ... on a board its walls begin at (a box on a shelf with nothing over it)
         free, seen = _unseen(g, free, at, height, g.z0 if stand is None else stand, through)
@@ -1383,17 +1390,9 @@ def beams(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
     inward, its bottom a spacing apart under the strip at that bottom. Normals point out of the
     beam (inward, away from the face; down); the third array numbers each beam."""
     g = _Levels(points, spacing, np.inf)
-    shape, cells, z = tuple(g.shape), g.ij[:, 0] * g.shape[1] + g.ij[:, 1], g.pts[:, 2]
-
-    def per_cell(mask: np.ndarray, reduce, fill: float) -> np.ndarray:
-        out = np.full(int(g.shape.prod()), fill)
-        reduce.at(out, cells[mask], z[mask])
-        return out.reshape(shape)
-
-    everything = np.ones(len(z), bool)
-    top, low = per_cell(everything, np.maximum, -np.inf), per_cell(everything, np.minimum, np.inf)
+    shape, z, everything = tuple(g.shape), g.pts[:, 2], np.ones(len(g.pts), bool)
+    top, low = g.per_cell(everything, highest=True), g.per_cell(everything, highest=False)
     flat_normals = g.normals[:, :2] @ g.r  # in the grid's frame
-    grid_at = ((g.pts[:, :2] - g.c) @ g.r + g.h) / g.cell  # the points in grid units
     reach = max(2, int(BEAM_WIDTH / g.cell))
     bridge = max(1, int(LID_BRIDGE / g.cell))
     k = max(1, round(g.cell / max(spacing, 1e-3)))
@@ -1401,7 +1400,7 @@ def beams(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
     for d in ((1, 0), (-1, 0), (0, 1), (0, -1)):
         a, sign = (0, d[0]) if d[0] else (1, d[1])  # the grid axis the face faces along, and which way
         facing = (np.abs(flat_normals[:, a]) > BEAM_FACING) & (g.nz < 0.3)  # normals face either way
-        face_top, face_bottom = per_cell(facing, np.maximum, -np.inf), per_cell(facing, np.minimum, np.inf)
+        face_top, face_bottom = g.per_cell(facing, highest=True), g.per_cell(facing, highest=False)
         beyond = np.pad(np.isinf(top), 1, constant_values=True)  # nothing in the cell it faces
         beyond = beyond[1 + d[0] : 1 + d[0] + shape[0], 1 + d[1] : 1 + d[1] + shape[1]]
         with np.errstate(invalid="ignore"):
@@ -1437,7 +1436,7 @@ def beams(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
             # back outweighs the face in the mesh's fit, which then bulges out past it)
             mine = (facing & (np.abs(g.ij[:, a] - at_line) <= 1) & (g.ij[:, 1 - a] >= lo) & (g.ij[:, 1 - a] <= hi)
                     & (z >= b - g.band) & (z <= h + g.band))  # fmt: skip
-            moved = grid_at[mine].copy()
+            moved = g.local[mine].copy()
             moved[:, a] = front - sign * w
             face_pts = np.c_[(moved * g.cell - g.h) @ g.r.T + g.c, z[mine]]
             ts = np.arange(lo, hi + 1, 1.0 / k) + 0.5 / k

@@ -567,8 +567,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     # scanner above it sees, whatever else completes the object (unless told to add nothing)
     finishes = {}
     finishers = [FINISHED[chosen]] if chosen in FINISHED else []
-    asked = {"boards": config.boards, "facets": config.facets, "lids": config.lids, "pipes": config.pipes,
-             "beams": config.beams}  # fmt: skip
+    asked = {n: getattr(config, n) for n in FINISH_ALL if n in Config.model_fields}  # each switch of its own
     finishers += [n for n in FINISH_ALL if asked.get(n, True) and not (n == "lids" and chosen in CLOSED)
                   ] if config.select != "none" else []  # fmt: skip
     for name in finishers:
