@@ -103,6 +103,10 @@ PIPES = 24  # pipes: peaks of the vote tried per axis
 PIPE_VOTERS = 20_000  # pipes: returns that vote, at most
 BEAM_WIDTH = 0.25  # beams: m, the widest top a beam's may be (a rail's, not a deck's)
 BEAM_FACING = 0.9  # beams: a face's returns' normals' share along a grid axis, at least
+LOAD_FACING = 0.95  # loads: a load's front's returns' normals' share across the rack, at least
+LOAD_RISE = 0.1  # loads: m a load's front must rise above its board, at least, ...
+LOAD_FOOT = 0.1  # loads: ... from within this of the board's top (what stands on it)
+LOAD_WIDTH = 0.15  # loads: m along the rack a load's front must run, at least
 
 
 def _grid(extent_u: float, extent_v: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -118,10 +122,15 @@ def _joined(points: np.ndarray) -> np.ndarray:
     """The points (n, 3) with at least `JOINED` others within `JOIN_REACH` median spacings: a
     surface's, however sparse (a far edge's points run along it), not the strays trailing off an
     edge (mixed pixels, each on its own ray); all of them where fewer than 16 would be left."""
+    return points[_joined_mask(points)]
+
+
+def _joined_mask(points: np.ndarray) -> np.ndarray:
+    """(n,) bool: which of the points (n, 3) `_joined` keeps."""
     from dtpipe.stages import _o3d
 
     if len(points) < 64:
-        return points
+        return np.ones(len(points), bool)
     o3d = _o3d.o3d()
     q = o3d.core.Tensor(points.astype(np.float32))
     nns = o3d.core.nns.NearestNeighborSearch(q)
@@ -131,7 +140,7 @@ def _joined(points: np.ndarray) -> np.ndarray:
     nns.hybrid_index(radius)
     _, _, counts = nns.hybrid_search(q, radius, JOINED + 1)
     keep = counts.numpy() > JOINED
-    return points[keep] if keep.sum() >= 16 else points
+    return keep if keep.sum() >= 16 else np.ones(len(points), bool)
 
 
 def footprint(
@@ -354,8 +363,10 @@ class _Levels:
     shows (normals within 25 degrees of vertical; above the scanners, the bottoms of pipes side by
     side would look like one)."""
 
-    def __init__(self, points: np.ndarray, spacing: float, eye: float) -> None:
-        self.pts = pts = _joined(points.astype(np.float64))
+    def __init__(self, points: np.ndarray, spacing: float, eye: float, origins: np.ndarray | None = None) -> None:
+        joined = _joined_mask(points)
+        self.pts = pts = points[joined].astype(np.float64)
+        self.origins = None if origins is None else origins[joined]  # each point's scanner (n, 3), if known
         self.normals = _normals(pts)
         self.nz = np.abs(self.normals[:, 2])
         self.c, self.r, self.h, self.z0, self.z1 = footprint(pts, square=True, normals=self.normals)
@@ -496,10 +507,11 @@ class _Levels:
         held = self.occupied(bottom + self.gap / 2, top - self.gap / 2)
         return float((held & inner).sum() / max(inner.sum(), 1))
 
-    def occupied(self, low: float, high: float) -> np.ndarray:
-        """The cells (bool grid) that hold a point between `low` and `high` high."""
+    def occupied(self, low: float, high: float, flat: bool = False) -> np.ndarray:
+        """The cells (bool grid) that hold a point between `low` and `high` high (`flat`: a point
+        on a horizontal face, its normal within 25 degrees of vertical)."""
         z = self.pts[:, 2]
-        inside = (z > low) & (z < high)
+        inside = (z > low) & (z < high) & (self.nz > 0.9 if flat else True)
         cells = np.zeros(tuple(self.shape), bool)
         cells[self.ij[inside, 0], self.ij[inside, 1]] = True
         return cells
@@ -653,9 +665,16 @@ def boards(
     from its rim (`_Levels.hollow` over `BOARD_SOLID`: a row of pipes seen from below and in
     front, a frame). Normals point out of the board (up at a top, down at an underside); the
     third array numbers each board, both faces with it, for the stage to judge as one."""
+    g = _Levels(points, spacing, np.inf)
+    surfaces = [(g.surface(r, z0), up, part) for part, b in enumerate(_boards(g, spacing, eye)) for z0, up, r in b]
+    return _stack(surfaces)
+
+
+def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, float, np.ndarray]]]:
+    """The boards of the points of `g` (see `boards`), each as its two faces: (height, normal's
+    z, cells (bool grid)), the top first."""
     from dtpipe.stages._planes import dilate
 
-    g = _Levels(points, spacing, np.inf)
     pts, ij, band = g.pts, g.ij, g.band
     flat = g.nz > 0.9
     faces: list = [(h, "top" if h < eye else "under") for h in _heights(pts[flat, 2], g.z0, g.gap,
@@ -700,8 +719,7 @@ def boards(
             if (min(along, g.shape[a] * g.cell - along) <= BOARD_END and abs((hi - lo) - (top - bottom)) <= g.gap
                     and widest[at[:, 0], at[:, 1]].mean() >= END_WITHIN):  # fmt: skip
                 boards_found += [b for b in [board((lo, hi), "edge", over=widest)] if b]
-    surfaces = [(g.surface(r, z0), up, part) for part, b in enumerate(boards_found) for z0, up, r in b]
-    return _stack(surfaces)
+    return boards_found
 
 
 def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:
@@ -1484,5 +1502,147 @@ def _reach(line: np.ndarray, lo: int, hi: int, bridge: int) -> tuple[int, int]:
     return lo, hi
 
 
+def _clear_over(g: _Levels, held: set, face: np.ndarray, a: int, cols: np.ndarray) -> np.ndarray:
+    """Whether the scanner saw over the front's top in each of the columns `cols` (k,) along grid
+    axis `a` (the front's returns `face` (n,) bool): no cell and band of `g` that holds a return
+    (`held`: (row, column, band) keys) lies on the ray from the scanner of the column's highest
+    return to a band over it, from 10 cm before it back to the scanner (a board's lip in front
+    hides the front's top: the edge seen there is its shadow's)."""
+    idx = np.flatnonzero(face)
+    if not len(idx):
+        return np.zeros(len(cols), bool)
+    order = idx[np.lexsort((g.pts[idx, 2], g.ij[idx, a]))]
+    last = np.r_[g.ij[order[1:], a] != g.ij[order[:-1], a], True]  # each column's highest return
+    highest = dict(zip(g.ij[order[last], a].tolist(), order[last].tolist(), strict=True))
+    out = np.zeros(len(cols), bool)
+    for k, u in enumerate(cols.tolist()):
+        if u not in highest:
+            continue
+        start = g.pts[highest[u]] + [0.0, 0.0, g.band]
+        ray = g.origins[highest[u]] - start
+        length = float(np.linalg.norm(ray))
+        q = start + np.outer(np.arange(0.1, max(length, 0.1), g.cell / 2) / max(length, 1e-9), ray)
+        ij = np.floor(((q[:, :2] - g.c) @ g.r + g.h) / g.cell).astype(int)
+        inside = np.all((ij >= 0) & (ij < g.shape), axis=1)
+        h = np.floor((q[inside, 2] - g.z0) / g.band).astype(int)
+        out[k] = not any(key in held for key in zip(ij[inside, 0].tolist(), ij[inside, 1].tolist(), h.tolist(), strict=True))
+    return out
+
+
+def loads(points: np.ndarray, spacing: float, origins: np.ndarray | None = None, eye: float = np.inf
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Points on the hidden tops of the loads a rack's boards carry (boxes on its shelves, above
+    the scanners and seen only in front), on the footprint grid of `_Levels`, for points seen from
+    `origins` (n, 3: each point's scanner; none without them, as which way a face looks is where
+    its scanner stood). On each board (`boards`; `eye`: the scanners' lowest height) under
+    another (a rack's shelf: what stands on a top board, a desk's lamp, is `lids`'), a load's front
+    is a face across the rack (returns whose normals lie within `LOAD_FACING` of its depth, seen
+    from that side) that, in a column along the rack (with the one either side: a sparse scan's
+    stripes; its returns within 2 cells of their median depth), rises from within `LOAD_FOOT` of
+    the board's top at least `LOAD_RISE` to under the next board. Columns each within
+    `LID_BRIDGE` of the next whose fronts' tops lie within a band of their median, along
+    `LOAD_WIDTH`, make a load. Its top, at that height, runs back from the front to the rack's
+    far side (what lies at the board's height and above), in each column only as far as the
+    first cell that holds returns inside it (its back seen from behind, a thing behind it, a
+    crate's inside) or on the board's top (the ray to it passed over a shorter load), less the
+    cells where something rises above it, as far as it joins the front. A column whose front's
+    top the scanner did not see over (`_clear_over`: a lip in front hid it) or that rises to the
+    next board makes none. Where the tops of loads seen from either side overlap, the higher
+    holds (a front's top seen lower than the box's is a shadow's edge). Each covers `LID_AREA`
+    and more than a strip (5 cells deep somewhere). Normals point up; the third array numbers
+    each load."""
+    from dtpipe.stages._planes import components, erode
+
+    if origins is None or len(origins) != len(points):
+        return _stack([])
+    g = _Levels(points, spacing, np.inf, origins)
+    shape, z = tuple(g.shape), g.pts[:, 2]
+    a = int(np.argmax(g.shape))  # along the rack; b across it
+    b = 1 - a
+    boards = sorted((faces[1][0], faces[0][0]) for faces in _boards(g, spacing, eye))  # (bottom, top) each
+    held = set(zip(g.ij[:, 0].tolist(), g.ij[:, 1].tolist(),
+                   np.floor((g.pts[:, 2] - g.z0) / g.band).astype(int).tolist(), strict=True))  # fmt: skip
+    across = np.abs((g.normals[:, :2] @ g.r)[:, b]) > LOAD_FACING
+    towards = np.sign(((g.origins - g.pts)[:, :2] @ g.r)[:, b])  # the side its scanner stood on
+    bridge = max(1, int(LID_BRIDGE / g.cell))
+    out: list = []
+    for (bottom, floor), (ceiling, _) in zip(boards, boards[1:], strict=False):  # under the board above
+        on = (z > floor + g.band) & (z < ceiling - g.gap)  # what stands on the board
+        if on.sum() < LID_EDGE:
+            continue
+        near, far = np.quantile(g.local[(z > bottom - g.band) & (z < ceiling - g.gap), b], [0.01, 0.99])
+        # what stops a load's top going back: returns inside it, or on the board's top
+        board_top = g.occupied(floor - g.band, floor + g.band, flat=True)
+        found: list[tuple[np.ndarray, float]] = []  # each load's cells and height
+        for sign in (-1.0, 1.0):  # fronts seen from -b run back to `far`, from +b to `near`
+            face = on & (g.nz < 0.3) & across & (towards == sign)
+            if face.sum() < LID_EDGE:
+                continue
+            depth = np.full(shape[a], np.nan)  # where the front lies in each column: its returns' median
+            idx = np.flatnonzero(face)
+            idx = idx[np.argsort(g.ij[idx, a], kind="stable")]
+            col, first = np.unique(g.ij[idx, a], return_index=True)
+            depth[col] = [np.median(part) for part in np.split(g.local[idx, b], first[1:])]
+            face[face] = np.abs(g.local[face, b] - depth[g.ij[face, a]]) <= 2  # not what lies before or behind it
+            top, foot = np.full(shape[a] + 2, -np.inf), np.full(shape[a] + 2, np.inf)
+            for step in (0, 1, 2):  # each column with the one either side (padded by one)
+                np.maximum.at(top, g.ij[face, a] + step, z[face])
+                np.minimum.at(foot, g.ij[face, a] + step, z[face])
+            top, foot = top[1:-1], foot[1:-1]
+            # the front's edge: its last returns' normals turn towards the top, so they are no face's
+            with np.errstate(invalid="ignore"):
+                edge = on & (np.abs(g.local[:, b] - depth[g.ij[:, a]]) <= 2) & (z > top[g.ij[:, a]]) \
+                    & (z <= top[g.ij[:, a]] + 2 * g.band)  # fmt: skip
+            np.maximum.at(top, g.ij[edge, a], z[edge])
+            seen_top = np.zeros(shape[a], bool)  # the scanner saw over the front's top: no shadow's edge
+            tops = np.flatnonzero(np.isfinite(top) & np.isfinite(depth))
+            seen_top[tops] = _clear_over(g, held, face, a, tops)
+            with np.errstate(invalid="ignore"):
+                standing = np.flatnonzero((foot <= floor + LOAD_FOOT) & (top >= floor + LOAD_RISE) & np.isfinite(depth)
+                                          & (top < ceiling - g.gap - g.band) & seen_top)  # fmt: skip
+            groups: list[list[int]] = []
+            for u in standing:
+                if groups and u - groups[-1][-1] <= bridge and abs(top[u] - np.median(top[groups[-1]])) <= g.band:
+                    groups[-1].append(int(u))
+                else:
+                    groups.append([int(u)])
+            for run in groups:
+                if (run[-1] - run[0] + 1) * g.cell < LOAD_WIDTH:
+                    continue
+                height, start = float(np.quantile(top[run], 0.9)), float(np.median(depth[run]))  # as `_rims`
+                back = far if sign < 0 else near
+                stop = g.occupied(floor + g.band, height - g.band) | board_top
+                cols = np.arange(run[0], run[-1] + 1)
+                step = 1 if back > start else -1
+                lines = np.arange(int(np.floor(start)), int(np.floor(back)) + step, step)
+                lines = lines[(lines >= 0) & (lines < shape[b])]
+                if not len(lines):
+                    continue
+                stops = stop[cols][:, lines] if a == 0 else stop[lines][:, cols].T  # (columns, lines)
+                stops[:, : g.cells(2 * g.gap) + 1] = False  # the front's own returns
+                ends = np.where(stops.any(1), stops.argmax(1), len(lines))
+                region, front = np.zeros(shape, bool), np.zeros(shape, bool)
+                for u, e in zip(cols, ends, strict=True):
+                    cells = (u, lines[: e + 1]) if a == 0 else (lines[: e + 1], u)
+                    region[cells] = True
+                    front[(u, lines[0]) if a == 0 else (lines[0], u)] = True
+                region &= ~g.occupied(height + g.band, ceiling - g.gap)  # something rises above it
+                labels, _ = components(region)
+                joined = np.unique(labels[front & region])
+                region &= np.isin(labels, joined[joined >= 0])
+                found.append((region, height))
+        # where loads seen from either side overlap, the higher top holds: a front seen lower than
+        # the box is the edge of a shadow (a lip in front), never the other way round
+        best = np.full(shape, -np.inf)
+        for region, height in found:
+            best[region] = np.maximum(best[region], height)
+        for region, height in found:
+            region = region & (best <= height)
+            if region.sum() * g.cell**2 >= LID_AREA and erode(erode(region)).any():  # not a strip
+                out.append((g.surface(region, height), 1.0, len(out)))
+    return _stack(out)
+
+
 PRIORS = {"box": box, "cylinder": cylinder, "mirror": mirror, "levels": levels, "undersides": undersides,
-          "boards": boards, "facets": facets, "lids": lids, "pipes": pipes, "beams": beams}  # fmt: skip
+          "boards": boards, "facets": facets, "lids": lids, "pipes": pipes, "beams": beams,
+          "loads": loads}  # fmt: skip

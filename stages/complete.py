@@ -32,8 +32,11 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   of whose round the scan shows, closed all round (`_priors.pipes`: a pipe rack's above the
   scanners, a robot's base; kept only where no scanner saw through `OPAQUE` of it); with
   `beams`, the hidden back and bottom of each raised box-section beam the scan shows on one face
-  and its top (`_priors.beams`: a conveyor's side rails; kept likewise); boards, facets, lids,
-  pipes and beams only where they add `SMALL_FILL` of the observed points; all these
+  and its top (`_priors.beams`: a conveyor's side rails; kept likewise); with `loads`, the hidden
+  top of each load on a rack's shelf seen only in front, back to the rack's far side or what the
+  scan shows behind it (`_priors.loads`: boxes on shelves above the scanners; it needs the
+  scanners' positions; kept where no scanner saw through `SOLID` of it); boards, facets, lids,
+  pipes, beams and loads only where they add `SMALL_FILL` of the observed points; all these
   `FINISH_ALL`, not with `select: none`.
 
 The **self-check** (`select: auto`) picks among them from the scan alone. It hides `trials`
@@ -75,7 +78,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 70
+VERSION = 74
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -84,11 +87,11 @@ GIVES = PointCloud
 
 log = logging.getLogger(__name__)
 PRIOR = 20  # self-check: points of precision 1 every candidate starts with
-SMALL_FILL = 0.02  # boards, facets, lids, pipes, beams: what adds fewer points than this share of the observed adds none
+SMALL_FILL = 0.02  # boards, facets, lids, pipes, beams, loads: what adds fewer points than this share of the observed adds none
 FINISHED = {"mirror": "levels"}  # a chosen candidate -> the prior that completes it further
-FINISH_ALL = ("undersides", "boards", "facets", "lids", "pipes", "beams")  # every object, whatever was chosen (the last 5 if asked)
+FINISH_ALL = ("undersides", "boards", "facets", "lids", "pipes", "beams", "loads")  # every object, whatever was chosen (the last 6 if asked)
 CLOSED = ("box", "cylinder")  # chosen, these close the object's top and sides themselves: no lids
-SOLID = 0.9  # lids: the least share of a lid's and its sides' points off the scan no scanner saw through
+SOLID = 0.9  # lids, loads: the least share of a lid's and its sides' (a load's top's) points off the scan no scanner saw through
 OPAQUE = 0.97  # boards, pipes, beams: the same for a board's faces, a pipe's round, a beam's back (each stops every ray; a plane through pipes, a desk's drawers, does not)
 TRIM = 4  # boards: spacings (in plan) a board seen on one face is cut back by from what was seen through
 TRIM_SHARE = 0.25  # boards: ... where that cuts at most this share of its points off the scan (else it goes)
@@ -181,6 +184,10 @@ class Config(StageConfig):
     beams: bool = Field(
         True,
         description="Close each raised box-section beam an object's scan shows on one face and its top (a conveyor's side rails) behind and under; not with select: none.",
+    )
+    loads: bool = Field(
+        True,
+        description="Close the hidden top of each load a rack's board carries (a box on a shelf above the scanners, seen only in front) back to the rack's far side; needs the scanners' positions; not with select: none.",
     )
     min_points: int = Field(
         64, ge=1, description="Objects with fewer observed points are passed through uncompleted."
@@ -370,10 +377,10 @@ class _Completer:
         if name.startswith("fmpnet"):
             points, normals, parts = self.fmpnet(world, name), None, []
         else:
-            needs_eye = name in ("levels", "undersides", "boards")  # they need the scanners' height
-            extra = {"eye": self.eye} if needs_eye else {}
-            if name == "facets" and self.origins is not None and len(self.origins) == len(world):
-                extra = {"origins": self.origins}
+            needs_eye = name in ("levels", "undersides", "boards", "loads")  # they need the scanners' height
+            extra: dict = {"eye": self.eye} if needs_eye else {}
+            if name in ("facets", "loads") and self.origins is not None and len(self.origins) == len(world):
+                extra["origins"] = self.origins  # and these where each point's scanner stood
             if name == "lids" and self.views is not None:  # where the rays through a block's inside ended
                 extra = {"through": self._through}
             points, normals, *parts = _priors.PRIORS[name](world, self.spacing, **extra)
@@ -384,7 +391,7 @@ class _Completer:
             points, normals = np.zeros((0, 3)), np.zeros((0, 3))
         normals = np.asarray(normals, np.float64).reshape(-1, 3)
         if parts and self.views is not None and len(points):
-            need = {"lids": SOLID, "boards": OPAQUE, "pipes": OPAQUE, "beams": OPAQUE}.get(name, self.config.min_plausible)
+            need = {"lids": SOLID, "loads": SOLID, "boards": OPAQUE, "pipes": OPAQUE, "beams": OPAQUE}.get(name, self.config.min_plausible)
             keep = self._plausible_parts(world, points, normals, parts[0], need, trim=name == "boards")
             points, normals = points[keep], normals[keep]
         return points, normals, oriented

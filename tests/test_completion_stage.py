@@ -294,7 +294,7 @@ def test_a_level_that_stands_where_the_scanner_saw_through_is_dropped(model_file
     out = run(obj, scene, model=model_file, select="mirror")
     info = out.meta["completion"]
     assert info["finishes"] == {"levels": 0, "undersides": 0, "boards": 0, "facets": 0, "lids": 0, "pipes": 0,
-                                "beams": 0}  # no slab
+                                "beams": 0, "loads": 0}  # no slab
     added = out.points[len(obj) :].astype(np.float64)
     high = added[added[:, 2] > 0.8]
     posts = np.array([[1.65, 0.15], [2.35, 0.15], [1.65, -0.15], [2.35, -0.15]])  # and its reflections
@@ -404,6 +404,23 @@ def test_a_conveyor_gets_the_back_and_bottom_of_the_rail_its_scanner_sees(model_
     assert np.ptp(back[:, 0]) > 2.5 and np.ptp(back[:, 2]) > 0.3  # the rail's inner face, end to end
     bottom = added[(np.abs(added[:, 2] - 0.5) < 0.02) & (added[:, 1] > -0.01) & (added[:, 1] < 0.11)]
     assert np.ptp(bottom[:, 0]) > 2.5
+
+
+def test_a_box_on_a_rack_shelf_above_the_scanner_gets_its_top_back_to_the_racks_far_side(model_file):
+    # a 2 x 0.6 m rack 2.5 m before a scanner 1.1 m up, 4 cm boards at 0.7, 1.3 and 1.9 m on four
+    # posts; on the board at 1.3 m a 0.8 x 0.5 x 0.35 m box, of which the scanner sees the front
+    rack = [((2.0, 0.6, 0.04), (1.0, 0.3, z - 0.02)) for z in (0.7, 1.3, 1.9)]
+    rack += [((0.04, 0.04, 2.0), (x, y, 1.0)) for x in (0.02, 1.98) for y in (0.02, 0.58)]
+    box_ = ((0.8, 0.5, 0.35), (0.6, 0.3, 1.475))  # its top at 1.65 m, from y 0.05 to 0.55
+    obj, scene, _ = scanned([*rack, box_], station=(1.0, -2.5, 1.1), res=0.2)
+    out = run(obj, scene, model=model_file, candidates=["cylinder"])  # nothing else completes it
+    info = out.meta["completion"]
+    assert info["finishes"]["loads"] > 0
+    added = out.points[len(obj) :].astype(np.float64)
+    top = added[np.abs(added[:, 2] - 1.65) < 0.03]
+    assert len(top) > 0.7 * 0.8 * 0.5 / info["spacing"] ** 2 / 4  # over the box, at least half as dense as the scan
+    assert top[:, 0].min() > 0.15 and top[:, 0].max() < 1.05  # over the box alone
+    assert top[:, 1].min() < 0.1 and top[:, 1].max() > 0.5 and top[:, 1].max() < 0.64  # front to back
 
 
 def test_a_shelf_gets_both_faces_of_its_boards_across_its_depth(model_file):

@@ -520,6 +520,55 @@ def test_lids_stand_a_box_on_a_racks_top_board_on_that_board():
     assert np.abs(back[:, 1] - 0.6).max() < 0.05 and np.abs(left[:, 0] - 0.2).max() < 0.05
 
 
+LOADS = [(0.2, 1.0, 0.1, 1.8), (1.4, 2.4, 0.3, 1.65)]  # on a rack's board at 1.4 m: x from, x to, front y, top
+
+
+def loaded_rack(*extra: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A 3 x 0.8 m rack, 4 cm boards at 0.7, 1.4 and 2.1 m on four posts, scanned from the front
+    (y < 0) at 1.2 m: the boards seen only at their front edges, and the `LOADS` on the board at
+    1.4 m (above the scanner) only in front, one set back 30 cm. Points and their scanner's
+    position (n, 3) each."""
+    posts = [grid((x, x + 0.04), (y,), (0.0, 2.4)) for x in (0.0, 2.96) for y in (0.0, 0.76)]
+    edges = [grid((0.0, 3.0), (0.0,), (z - 0.04, z), 0.01) for z in (0.7, 1.4, 2.1)]
+    fronts = [grid((x0, x1), (y,), (1.4, top)) for x0, x1, y, top in LOADS]
+    pts = np.concatenate(posts + edges + fronts + list(extra))
+    return pts, np.broadcast_to([1.5, -3.0, 1.2], pts.shape)
+
+
+def test_loads_close_the_tops_of_boxes_seen_in_front_back_to_the_racks_far_side():
+    pts, origins = loaded_rack()
+    pts, normals, parts = _priors.loads(pts, 0.02, origins)
+    assert (normals == [0.0, 0.0, 1.0]).all() and len(np.unique(parts)) == 2
+    for x0, x1, y, top in LOADS:
+        on = np.abs(pts[:, 2] - top) < 0.03
+        lid = pts[on]
+        assert len(np.unique(parts[on])) == 1
+        assert len(lid) > 0.8 * (x1 - x0) * (0.8 - y) / 0.02**2, top  # over the box, a spacing apart
+        assert lid[:, 0].min() > x0 - 0.04 and lid[:, 0].max() < x1 + 0.04
+        assert lid[:, 1].min() > y - 0.04 and lid[:, 1].max() > 0.72 and lid[:, 1].max() < 0.82  # front to back
+    assert np.isin(np.round(pts[:, 2], 2), [1.8, 1.65, 1.64, 1.79]).all()  # no other board carries a load
+
+
+def test_loads_stop_where_the_scan_shows_what_lies_behind_a_front():
+    """A crate (its tray inside seen through its front) gets no top; a short box on the lowest
+    board, whose top the scanner sees behind the box's shadow, gets its top over the shadow
+    alone; a vise on a bench (no board over it: `lids`' work) gets none, nor does anything
+    without the scanners' positions (which way a front faces is where its scanner stood)."""
+    tray = grid((0.25, 0.95), (0.15, 0.75), (1.6,))
+    short = [grid((0.5, 1.5), (0.1,), (0.7, 0.9)), grid((0.5, 1.5), (0.4, 0.76), (0.7,))]
+    pts, origins = loaded_rack(tray, *short)
+    out, _, parts = _priors.loads(pts, 0.02, origins)
+    assert len(np.unique(parts)) == 2 and not (out[:, 2] > 1.7).any()  # the crate none, the box beside it its top
+    low = out[out[:, 2] < 1.0]
+    assert len(low) and np.allclose(low[:, 2], 0.9) and low[:, 1].max() < 0.45 and low[:, 1].min() > 0.06
+    assert len(_priors.loads(pts, 0.02)[0]) == 0
+    legs = [grid((x, x + 0.04), (y,), (0.0, 0.9)) for x in (0.0, 1.96) for y in (0.0, 0.76)]
+    bench = [grid((0.0, 2.0), (0.0, 0.8), (0.9,)), grid((0.0, 2.0), (0.0,), (0.86, 0.9), 0.01)]
+    vise = grid((0.8, 1.1), (0.05,), (0.9, 1.1), 0.01)
+    bench_pts = np.concatenate(legs + bench + [vise])
+    assert len(_priors.loads(bench_pts, 0.02, np.broadcast_to([1.0, -2.0, 1.6], bench_pts.shape))[0]) == 0
+
+
 def test_lids_leave_a_crate_on_a_shelf_open_where_its_inside_shows():
     """A crate on a shelf board (a tray inside it seen) gets no lid; the box beside it does."""
     pts, normals, _ = _priors.lids(loaded_shelf(inside=True), 0.02)
