@@ -35,14 +35,17 @@ normals (m, 3), or None where the prior does not know them:
   rack's, above the scanners) or upright (a robot's base), closed all round; the stage adds
   them to every object;
 - `beams`: the hidden back and bottom of every raised box-section beam the scan shows on one
-  face and its top (a conveyor's rails); the stage adds them to every object.
+  face and its top (a conveyor's rails); the stage adds them to every object;
+- `loads`: the hidden top of every load on a rack's shelf under another that the scan shows only
+  in front (boxes above the scanners), back to the rack's far side or to what the scan shows
+  behind it; the stage adds them to every object.
 
-`levels`, `undersides` and `boards` take the scanners' lowest height too, `facets` each point's
-scanner, `lids` where the scanners' rays ended; they, `pipes` and `beams` return, third, each
-point's level, board, face, block, pipe or beam: the stage judges each on its own and drops those that stand
-where a scanner saw through. Strays trailing off an edge (`_joined`: mixed pixels, each on its
-own ray) are left out of the box, the reflections and the levels, undersides, boards, lids and
-pipes.
+`levels`, `undersides`, `boards` and `loads` take the scanners' lowest height too, `facets` and
+`loads` each point's scanner, `lids` where the scanners' rays ended; they, `pipes` and `beams`
+return, third, each point's level, board, face, block, pipe, beam or load: the stage judges each
+on its own and drops those that stand where a scanner saw through. Strays trailing off an edge
+(`_joined`: mixed pixels, each on its own ray) are left out of the box, the reflections and the
+levels, undersides, boards, lids, pipes, beams and loads.
 """
 
 from __future__ import annotations

@@ -187,7 +187,7 @@ class Config(StageConfig):
     )
     loads: bool = Field(
         True,
-        description="Close the hidden top of each load a rack's board carries (a box on a shelf above the scanners, seen only in front) back to the rack's far side; needs the scanners' positions; not with select: none.",
+        description="Close the hidden top of each load on a rack's shelf under another (a box above the scanners, seen only in front) back to the rack's far side; needs the scanners' positions; not with select: none.",
     )
     min_points: int = Field(
         64, ge=1, description="Objects with fewer observed points are passed through uncompleted."
