@@ -549,11 +549,26 @@ def test_loads_close_the_tops_of_boxes_seen_in_front_back_to_the_racks_far_side(
     assert np.isin(np.round(pts[:, 2], 2), [1.8, 1.65, 1.64, 1.79]).all()  # no other board carries a load
 
 
+def test_loads_seen_from_both_sides_keep_the_higher_top():
+    """A box on the rack's middle board seen in front only up to 1.7 m (the rest of its front in
+    a shadow) and behind up to its top at 1.8 m, each by its own scanner: one top, at 1.8 m,
+    from its front to its back, not a second one 10 cm under it."""
+    posts = [grid((x, x + 0.04), (y,), (0.0, 2.4)) for x in (0.0, 2.96) for y in (0.0, 0.76)]
+    edges = [grid((0.0, 3.0), (y,), (z - 0.04, z), 0.01) for z in (0.7, 1.4, 2.1) for y in (0.0, 0.8)]
+    front, back = grid((0.2, 1.0), (0.1,), (1.4, 1.7)), grid((0.2, 1.0), (0.7,), (1.4, 1.8))
+    pts = np.concatenate(posts + edges + [front, back])
+    origins = np.where((pts[:, 1] > 0.4)[:, None], [1.5, 3.8, 1.2], [1.5, -3.0, 1.2])
+    out, _, parts = _priors.loads(pts, 0.02, origins)
+    assert len(np.unique(parts)) == 1 and np.allclose(out[:, 2], 1.8)
+    assert out[:, 1].min() < 0.15 and out[:, 1].max() > 0.65 and out[:, 1].max() < 0.75
+
+
 def test_loads_stop_where_the_scan_shows_what_lies_behind_a_front():
     """A crate (its tray inside seen through its front) gets no top; a short box on the lowest
     board, whose top the scanner sees behind the box's shadow, gets its top over the shadow
-    alone; a vise on a bench (no board over it: `lids`' work) gets none, nor does anything
-    without the scanners' positions (which way a front faces is where its scanner stood)."""
+    alone; a box whose front's top a lip in front hides (its top could be higher) gets none; a
+    vise on a bench (no board over it: `lids`' work) gets none, nor does anything without the
+    scanners' positions (which way a front faces is where its scanner stood)."""
     tray = grid((0.25, 0.95), (0.15, 0.75), (1.6,))
     short = [grid((0.5, 1.5), (0.1,), (0.7, 0.9)), grid((0.5, 1.5), (0.4, 0.76), (0.7,))]
     pts, origins = loaded_rack(tray, *short)
@@ -562,6 +577,10 @@ def test_loads_stop_where_the_scan_shows_what_lies_behind_a_front():
     low = out[out[:, 2] < 1.0]
     assert len(low) and np.allclose(low[:, 2], 0.9) and low[:, 1].max() < 0.45 and low[:, 1].min() > 0.06
     assert len(_priors.loads(pts, 0.02)[0]) == 0
+    lip = grid((1.35, 2.45), (0.0, 0.06), (1.67,))  # in front of the set-back box, on the ray over its front
+    lipped, lipped_origins = loaded_rack(lip)
+    shadowed, _, _ = _priors.loads(lipped, 0.02, lipped_origins)
+    assert len(shadowed) and not (shadowed[:, 0] > 1.2).any()  # its top unknown: none
     legs = [grid((x, x + 0.04), (y,), (0.0, 0.9)) for x in (0.0, 1.96) for y in (0.0, 0.76)]
     bench = [grid((0.0, 2.0), (0.0, 0.8), (0.9,)), grid((0.0, 2.0), (0.0,), (0.86, 0.9), 0.01)]
     vise = grid((0.8, 1.1), (0.05,), (0.9, 1.1), 0.01)
