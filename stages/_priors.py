@@ -1563,6 +1563,8 @@ def loads(points: np.ndarray, spacing: float, origins: np.ndarray | None = None,
     a = int(np.argmax(g.shape))  # along the rack; b across it
     b = 1 - a
     boards = sorted((faces[1][0], faces[0][0]) for faces in _boards(g, spacing, eye))  # (bottom, top) each
+    if len(boards) < 2:
+        return _stack([])  # no shelf under another
     held = set(zip(g.ij[:, 0].tolist(), g.ij[:, 1].tolist(),
                    np.floor((g.pts[:, 2] - g.z0) / g.band).astype(int).tolist(), strict=True))  # fmt: skip
     across = np.abs((g.normals[:, :2] @ g.r)[:, b]) > LOAD_FACING
