@@ -68,6 +68,8 @@ EDGE_UPRIGHT = 0.1  # boards: the vertical share of an edge's normals, at most (
 BOARD_SPAN = 0.3  # boards: the share of the object's longer side a board's face or edge must show along
 BOARD_END = 0.15  # boards: m from the object's end within which a board's edge seen only there lies (the rack seen end on) ...
 END_WITHIN = 0.8  # ... and the share of it that must lie within a board that spans the object
+BOARD_REACH = 0.15  # boards: m inside its carried extent within which a board's face returns end where it does (posts round it stick out)
+RAIL = 0.12  # boards: m across the object a face's returns must run (90th percentile along it) to be a board's, not a rail's
 BOARD_SOLID = 0.05  # boards: the share of a board's inner cells with returns between its faces, at most
 FACETS = 16  # facets: planes looked for in an object's scan, at most
 FACET_POINTS = 30  # facets: returns that make a face
@@ -110,6 +112,8 @@ LOAD_FACING = 0.95  # loads: a load's front's returns' normals' share across the
 LOAD_RISE = 0.1  # loads: m a load's front must rise above its board, at least, ...
 LOAD_FOOT = 0.1  # loads: ... from within this of the board's top (what stands on it)
 LOAD_WIDTH = 0.15  # loads: m along the rack a load's front must run, at least
+LOAD_STEP = 0.04  # loads: m a front's top may step from one column to the next of the same load (two boxes side by side step more)
+RACK_BOARDS = 3  # loads: boards that make a rack, whose top board carries loads too
 
 
 def _grid(extent_u: float, extent_v: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -536,6 +540,15 @@ class _Levels:
         a = int(np.argmin(self.shape) if shorter else np.argmax(self.shape))
         return float(len(np.unique(cells[:, a])) / self.shape[a])
 
+    def deep(self, cells: np.ndarray) -> float:
+        """How far across the footprint's shorter side the cells (k, 2) run in a line along its
+        longer one (from the first to the last, m), the 90th percentile over the lines."""
+        a = int(np.argmax(self.shape))
+        order = np.argsort(cells[:, a], kind="stable")
+        line, first = np.unique(cells[order, a], return_index=True)
+        across = np.split(cells[order, 1 - a], first[1:])
+        return float(np.quantile([q.max() - q.min() + 1 for q in across], 0.9) * self.cell) if len(line) else 0.0
+
     def hull(self, cells: np.ndarray, mid: np.ndarray) -> np.ndarray:
         """The cells (bool grid) of the convex hull of the cells (k, 2) and their reflections
         across the grid lines at `mid` / 2 (2,) (the footprint's mid-planes: `shape - 1`)."""
@@ -666,10 +679,26 @@ def boards(
     `END_WITHIN` over it), takes the widest board's extent; a face with no such edge is none
     either (a cabinet's top, pipes' bottoms seen from below: their sides curve); nor is a slab whose inside holds returns away
     from its rim (`_Levels.hollow` over `BOARD_SOLID`: a row of pipes seen from below and in
-    front, a frame). Normals point out of the board (up at a top, down at an underside); the
-    third array numbers each board, both faces with it, for the stage to judge as one."""
+    front, a frame), nor an underside whose returns run less than `RAIL` across (a top rail's).
+    A board whose faces' returns run `RAIL` across ends a spacing past them on each side where
+    they reach within `BOARD_REACH` of its carried extent (the posts round it stand proud of it).
+    Normals point out of the board (up at a top, down at an underside); the third array numbers
+    each board, both faces with it, for the stage to judge as one."""
     g = _Levels(points, spacing, np.inf)
-    surfaces = [(g.surface(r, z0), up, part) for part, b in enumerate(_boards(g, spacing, eye)) for z0, up, r in b]
+    surfaces = []
+    for part, b in enumerate(_boards(g, spacing, eye)):
+        (top, _, _), (bottom, _, _) = b
+        own = (g.nz > 0.9) & (g.pts[:, 2] >= bottom - g.band) & (g.pts[:, 2] <= top + g.band)
+        for z0, up, r in b:
+            pts = g.surface(r, z0)
+            if own.sum() >= 8 and g.deep(g.ij[own]) > RAIL:  # its faces show where it ends
+                at = (pts[:, :2] - g.c) @ g.r + g.h  # metres in the footprint frame
+                seen = g.local[own] * g.cell
+                lo, hi = seen.min(0) - spacing, seen.max(0) + spacing
+                lo = np.where(lo - at.min(0) <= BOARD_REACH, lo, -np.inf)
+                hi = np.where(at.max(0) - hi <= BOARD_REACH, hi, np.inf)
+                pts = pts[np.all((at >= lo) & (at <= hi), axis=1)]
+            surfaces.append((pts, up, part))
     return _stack(surfaces)
 
 
@@ -713,6 +742,11 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
             return []  # returns between its faces, away from its rim: pipes side by side, a frame; no board
         return [(z0, up, r) for r, (z0, up) in zip(regions, both, strict=True)]
 
+    # an underside seen no deeper than `RAIL` is a rail's (the rack's top rail seen from below: a
+    # board's shows as far back as the tier under it lets the rays through), and so is the edge
+    # at its height: no board (a top seen at the scanners' height shows a strip of grazing returns)
+    faces = [(h, seen) for h, seen in faces
+             if seen == "top" or g.deep(ij[flat & (np.abs(pts[:, 2] - h) <= band)]) > RAIL]  # fmt: skip
     boards_found = [b for b in (board(h, seen) for h, seen in faces + lone) if b]
     if boards_found and ends:  # the widest board found: what a board seen at the rack's end spans too
         (top, _, widest), (bottom, _, _) = max(boards_found, key=lambda b: b[0][2].sum())
@@ -1538,13 +1572,15 @@ def loads(points: np.ndarray, spacing: float, origins: np.ndarray | None = None,
     the scanners and seen only in front), on the footprint grid of `_Levels`, for points seen from
     `origins` (n, 3: each point's scanner; none without them, as which way a face looks is where
     its scanner stood). On each board (`boards`; `eye`: the scanners' lowest height) under
-    another (a rack's shelf: what stands on a top board, a desk's lamp, is `lids`'), a load's front
-    is a face across the rack (returns whose normals lie within `LOAD_FACING` of its depth, seen
-    from that side) that, in a column along the rack (with the one either side: a sparse scan's
-    stripes; its returns within 2 cells of their median depth), rises from within `LOAD_FOOT` of
-    the board's top at least `LOAD_RISE` to under the next board. Columns each within
-    `LID_BRIDGE` of the next whose fronts' tops lie within a band of their median, along
-    `LOAD_WIDTH`, make a load. Its top, at that height, runs back from the front to the rack's
+    another, or on the top board of a rack of `RACK_BOARDS` or more (what stands on a desk's top,
+    a lamp, is `lids`'), a load's front is a face across the rack (returns whose normals lie within
+    `LOAD_FACING` of its depth, seen from that side) that, in a column along the rack (with the
+    one either side, what lies at its depth: a sparse scan's stripes; its returns within 2 cells
+    of their median depth), rises from within `LOAD_FOOT` of the board's top at least `LOAD_RISE`
+    to under the next board (or the rack's top), and ends there (nothing just over its top at
+    its depth: a post runs on up). Columns each within `LID_BRIDGE` of the next whose fronts'
+    tops step at most `LOAD_STEP` (or a gap) from one to the next and lie within a band of their
+    median, along `LOAD_WIDTH`, make a load. Its top, at that height, runs back from the front to the rack's
     far side (what lies at the board's height and above), in each column only as far as the
     first cell that holds returns inside it (its back seen from behind, a thing behind it, a
     crate's inside) or on the board's top (the ray to it passed over a shorter load), less the
@@ -1565,13 +1601,16 @@ def loads(points: np.ndarray, spacing: float, origins: np.ndarray | None = None,
     boards = sorted((faces[1][0], faces[0][0]) for faces in _boards(g, spacing, eye))  # (bottom, top) each
     if len(boards) < 2:
         return _stack([])  # no shelf under another
+    # what bounds each board's loads: the next board's underside; on a rack's top board (one of
+    # `RACK_BOARDS` or more: a desk's top over its low board is none), the rack's highest return
+    ceilings = [under for under, _ in boards[1:]] + ([float(z.max())] if len(boards) >= RACK_BOARDS else [])
     held = set(zip(g.ij[:, 0].tolist(), g.ij[:, 1].tolist(),
                    np.floor((g.pts[:, 2] - g.z0) / g.band).astype(int).tolist(), strict=True))  # fmt: skip
     across = np.abs((g.normals[:, :2] @ g.r)[:, b]) > LOAD_FACING
     towards = np.sign(((g.origins - g.pts)[:, :2] @ g.r)[:, b])  # the side its scanner stood on
     bridge = max(1, int(LID_BRIDGE / g.cell))
     out: list = []
-    for (bottom, floor), (ceiling, _) in zip(boards, boards[1:], strict=False):  # under the board above
+    for (bottom, floor), ceiling in zip(boards, ceilings, strict=False):
         on = (z > floor + g.band) & (z < ceiling - g.gap)  # what stands on the board
         if on.sum() < LID_EDGE:
             continue
@@ -1589,11 +1628,14 @@ def loads(points: np.ndarray, spacing: float, origins: np.ndarray | None = None,
             col, first = np.unique(g.ij[idx, a], return_index=True)
             depth[col] = [np.median(part) for part in np.split(g.local[idx, b], first[1:])]
             face[face] = np.abs(g.local[face, b] - depth[g.ij[face, a]]) <= 2  # not what lies before or behind it
-            top, foot = np.full(shape[a] + 2, -np.inf), np.full(shape[a] + 2, np.inf)
-            for step in (0, 1, 2):  # each column with the one either side (padded by one)
-                np.maximum.at(top, g.ij[face, a] + step, z[face])
-                np.minimum.at(foot, g.ij[face, a] + step, z[face])
-            top, foot = top[1:-1], foot[1:-1]
+            top, foot = np.full(shape[a], -np.inf), np.full(shape[a], np.inf)
+            col, across_at, zf = g.ij[face, a], g.local[face, b], z[face]
+            for step in (-1, 0, 1):  # each column with the one either side, what lies at its depth
+                to = np.clip(col + step, 0, shape[a] - 1)
+                with np.errstate(invalid="ignore"):
+                    mine = (col + step == to) & (np.abs(across_at - depth[to]) <= 2)
+                np.maximum.at(top, to[mine], zf[mine])
+                np.minimum.at(foot, to[mine], zf[mine])
             # the front's edge: its last returns' normals turn towards the top, so they are no face's
             with np.errstate(invalid="ignore"):
                 edge = on & (np.abs(g.local[:, b] - depth[g.ij[:, a]]) <= 2) & (z > top[g.ij[:, a]]) \
@@ -1602,12 +1644,18 @@ def loads(points: np.ndarray, spacing: float, origins: np.ndarray | None = None,
             seen_top = np.zeros(shape[a], bool)  # the scanner saw over the front's top: no shadow's edge
             tops = np.flatnonzero(np.isfinite(top) & np.isfinite(depth))
             seen_top[tops] = _clear_over(g, held, face, a, tops)
+            # the front ends at its top: nothing just over it at its depth (a post runs on up)
+            with np.errstate(invalid="ignore"):
+                over = (np.abs(g.local[:, b] - depth[g.ij[:, a]]) <= 2) & (z > top[g.ij[:, a]] + g.band) \
+                    & (z < np.minimum(top[g.ij[:, a]] + g.band + EDGE_CLEAR, ceiling - g.gap))  # fmt: skip
+            seen_top[g.ij[over, a]] = False
             with np.errstate(invalid="ignore"):
                 standing = np.flatnonzero((foot <= floor + LOAD_FOOT) & (top >= floor + LOAD_RISE) & np.isfinite(depth)
                                           & (top < ceiling - g.gap - g.band) & seen_top)  # fmt: skip
             groups: list[list[int]] = []
             for u in standing:
-                if groups and u - groups[-1][-1] <= bridge and abs(top[u] - np.median(top[groups[-1]])) <= g.band:
+                if (groups and u - groups[-1][-1] <= bridge and abs(top[u] - top[groups[-1][-1]]) <= max(g.gap, LOAD_STEP)
+                        and abs(top[u] - np.median(top[groups[-1]])) <= g.band):  # a step between two loads ends one  # fmt: skip
                     groups[-1].append(int(u))
                 else:
                     groups.append([int(u)])

@@ -33,7 +33,7 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   scanners, a robot's base; kept only where no scanner saw through `OPAQUE` of it); with
   `beams`, the hidden back and bottom of each raised box-section beam the scan shows on one face
   and its top (`_priors.beams`: a conveyor's side rails; kept likewise); with `loads`, the hidden
-  top of each load on a rack's shelf seen only in front, back to the rack's far side or what the
+  top of each load on a rack's shelf (its top board too) seen only in front, back to the rack's far side or what the
   scan shows behind it (`_priors.loads`: boxes on shelves above the scanners; it needs the
   scanners' positions; kept where no scanner saw through `SOLID` of it); boards, facets, lids,
   pipes, beams and loads only where they add `SMALL_FILL` of the observed points; all these
@@ -78,7 +78,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 74
+VERSION = 82
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -187,7 +187,7 @@ class Config(StageConfig):
     )
     loads: bool = Field(
         True,
-        description="Close the hidden top of each load on a rack's shelf under another (a box above the scanners, seen only in front) back to the rack's far side; needs the scanners' positions; not with select: none.",
+        description="Close the hidden top of each load on a rack's shelf (under another, or a rack's top board: a box above the scanners, seen only in front) back to the rack's far side; needs the scanners' positions; not with select: none.",
     )
     min_points: int = Field(
         64, ge=1, description="Objects with fewer observed points are passed through uncompleted."

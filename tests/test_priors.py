@@ -234,6 +234,33 @@ def test_boards_carry_a_board_seen_only_at_the_racks_end_across_the_board_that_s
     assert len(np.unique(parts)) == 1 and not (pts[:, 2] > 0.6).any()
 
 
+def test_boards_end_where_their_faces_do_not_at_the_posts_standing_proud_of_them():
+    """A 3 x 0.6 m shelf whose four posts stand 8 cm proud of its boards in front and behind,
+    its boards at 0.4 and 0.9 m seen from above all over: each board's faces end within a
+    spacing of its returns, not at the posts' faces."""
+    posts = [grid((x, x + 0.04), (y,), (0.0, 1.2)) for x in (0.0, 2.96) for y in (-0.08, 0.68)]
+    posts += [grid((x,), (-0.08, 0.68), (0.0, 1.2), 0.04) for x in (0.0, 3.0)]
+    boards = [grid((0.04, 2.96), (0.0, 0.6), (z,)) for z in (0.4, 0.9)]
+    boards += [grid((0.04, 2.96), (0.0,), (z - 0.03, z), 0.01) for z in (0.4, 0.9)]
+    pts, _, parts = _priors.boards(np.concatenate(posts + boards), 0.02, eye=1.45)
+    assert len(np.unique(parts)) == 2
+    assert pts[:, 1].min() > -0.03 and pts[:, 1].max() < 0.63  # not out to the posts at -0.08 and 0.68
+    assert pts[:, 1].max() > 0.57 and pts[:, 0].min() < 0.1 and pts[:, 0].max() > 2.9
+
+
+def test_boards_take_a_rail_seen_from_below_for_none():
+    """A rack's 4 cm top rail along its front at 2.3 m, seen from below (its underside and front
+    face): no board, where a board seen from below on its front 20 cm is one."""
+    posts = [grid((x, x + 0.04), (y,), (0.0, 2.4)) for x in (0.0, 2.96) for y in (0.0, 0.76)]
+    boards = [grid((0.0, 3.0), (0.0,), (z - 0.04, z), 0.01) for z in (0.7, 1.4)]
+    rail = [grid((0.0, 3.0), (0.0, 0.04), (2.3,), 0.01), grid((0.0, 3.0), (0.0,), (2.3, 2.34), 0.01)]
+    pts, _, _ = _priors.boards(np.concatenate(posts + boards + rail), 0.02, eye=1.2)
+    assert len(pts) and not (pts[:, 2] > 2.0).any()
+    board = [grid((0.0, 3.0), (0.0, 0.2), (2.3,)), grid((0.0, 3.0), (0.0,), (2.3, 2.34), 0.01)]
+    pts, _, _ = _priors.boards(np.concatenate(posts + boards + board), 0.02, eye=1.2)
+    assert np.ptp(pts[np.abs(pts[:, 2] - 2.3) < 0.05, 1]) > 0.7  # carried to the back
+
+
 def test_boards_leave_a_cabinet_a_flange_and_a_sloping_panel_alone():
     """A cabinet (sides running from its top to the floor) has no board; nor has the 5 cm flange
     of a column (under a third of the object's length), nor a console whose panel slopes at 70
@@ -586,6 +613,34 @@ def test_loads_stop_where_the_scan_shows_what_lies_behind_a_front():
     vise = grid((0.8, 1.1), (0.05,), (0.9, 1.1), 0.01)
     bench_pts = np.concatenate(legs + bench + [vise])
     assert len(_priors.loads(bench_pts, 0.02, np.broadcast_to([1.0, -2.0, 1.6], bench_pts.shape))[0]) == 0
+
+
+def test_loads_close_a_box_on_a_racks_top_board_but_none_on_a_desks():
+    """A box on the top board of a rack (three boards or more) gets its top; one on a desk's top
+    (two boards: the top over a low shelf) gets none (what stands there is `lids`' work)."""
+    pts, origins = loaded_rack(grid((0.4, 1.2), (0.1,), (2.1, 2.25)))
+    out, _, parts = _priors.loads(pts, 0.02, origins)
+    top = out[np.abs(out[:, 2] - 2.25) < 0.03]
+    assert len(np.unique(parts)) == 3 and len(top) > 0.8 * 0.8 * 0.7 / 0.02**2
+    assert top[:, 0].min() > 0.36 and top[:, 0].max() < 1.24 and top[:, 1].max() > 0.72
+    legs = [grid((x, x + 0.04), (y,), (0.0, 1.8)) for x in (0.0, 2.96) for y in (0.0, 0.76)]
+    edges = [grid((0.0, 3.0), (0.0,), (z - 0.04, z), 0.01) for z in (0.7, 1.4)]
+    desk = np.concatenate(legs + edges + [grid((0.4, 1.2), (0.1,), (1.4, 1.6))])
+    assert len(_priors.loads(desk, 0.02, np.broadcast_to([1.5, -3.0, 1.2], desk.shape))[0]) == 0
+
+
+def test_loads_give_boxes_of_two_heights_side_by_side_each_its_own_top():
+    """Two boxes side by side on a rack's middle board, their tops 5 cm apart (within a band of
+    each other): each its own top, at its own height, over its own width."""
+    pair = [grid((0.2, 1.0), (0.1,), (1.4, 1.7)), grid((1.04, 1.8), (0.1,), (1.4, 1.75))]
+    posts = [grid((x, x + 0.04), (y,), (0.0, 2.4)) for x in (0.0, 2.96) for y in (0.0, 0.76)]
+    edges = [grid((0.0, 3.0), (0.0,), (z - 0.04, z), 0.01) for z in (0.7, 1.4, 2.1)]
+    pts = np.concatenate(posts + edges + pair)
+    out, _, parts = _priors.loads(pts, 0.02, np.broadcast_to([1.5, -3.0, 1.2], pts.shape))
+    assert len(np.unique(parts)) == 2
+    for x0, x1, top in ((0.2, 1.0, 1.7), (1.04, 1.8, 1.75)):
+        lid = out[(out[:, 0] > x0 + 0.05) & (out[:, 0] < x1 - 0.05)]
+        assert len(lid) and np.allclose(lid[:, 2], top, atol=0.021), top
 
 
 def test_lids_leave_a_crate_on_a_shelf_open_where_its_inside_shows():
