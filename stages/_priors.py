@@ -36,9 +36,9 @@ normals (m, 3), or None where the prior does not know them:
   them to every object;
 - `beams`: the hidden back and bottom of every raised box-section beam the scan shows on one
   face and its top (a conveyor's rails); the stage adds them to every object;
-- `loads`: the hidden top of every load on a rack's shelf under another that the scan shows only
-  in front (boxes above the scanners), back to the rack's far side or to what the scan shows
-  behind it; the stage adds them to every object.
+- `loads`: the hidden top of every load on a rack's shelf (under another, or on a rack's top
+  board) that the scan shows only in front (boxes above the scanners), back to the rack's far
+  side or to what the scan shows behind it; the stage adds them to every object.
 
 `levels`, `undersides`, `boards` and `loads` take the scanners' lowest height too, `facets` and
 `loads` each point's scanner, `lids` where the scanners' rays ended; they, `pipes` and `beams`
@@ -1580,11 +1580,11 @@ def loads(points: np.ndarray, spacing: float, origins: np.ndarray | None = None,
     to under the next board (or the rack's top), and ends there (nothing just over its top at
     its depth: a post runs on up). Columns each within `LID_BRIDGE` of the next whose fronts'
     tops step at most `LOAD_STEP` (or a gap) from one to the next and lie within a band of their
-    median, along `LOAD_WIDTH`, make a load. Its top, at that height, runs back from the front to the rack's
-    far side (what lies at the board's height and above), in each column only as far as the
-    first cell that holds returns inside it (its back seen from behind, a thing behind it, a
-    crate's inside) or on the board's top (the ray to it passed over a shorter load), less the
-    cells where something rises above it, as far as it joins the front. A column whose front's
+    median, along `LOAD_WIDTH`, make a load. Its top, at that height, runs back from the front
+    to the rack's far side (what lies at the board's height and above), in each column only as
+    far as the first cell that holds returns inside it (its back seen from behind, a thing
+    behind it, a crate's inside) or on the board's top (the ray to it passed over a shorter
+    load), less the cells where something rises above it, as far as it joins the front. A column whose front's
     top the scanner did not see over (`_clear_over`: a lip in front hid it) or that rises to the
     next board makes none. Where the tops of loads seen from either side overlap, the higher
     holds (a front's top seen lower than the box's is a shadow's edge). Each covers `LID_AREA`
@@ -1653,9 +1653,9 @@ def loads(points: np.ndarray, spacing: float, origins: np.ndarray | None = None,
                 standing = np.flatnonzero((foot <= floor + LOAD_FOOT) & (top >= floor + LOAD_RISE) & np.isfinite(depth)
                                           & (top < ceiling - g.gap - g.band) & seen_top)  # fmt: skip
             groups: list[list[int]] = []
-            for u in standing:
+            for u in standing:  # a step between two loads' tops ends one
                 if (groups and u - groups[-1][-1] <= bridge and abs(top[u] - top[groups[-1][-1]]) <= max(g.gap, LOAD_STEP)
-                        and abs(top[u] - np.median(top[groups[-1]])) <= g.band):  # a step between two loads ends one  # fmt: skip
+                        and abs(top[u] - np.median(top[groups[-1]])) <= g.band):  # fmt: skip
                     groups[-1].append(int(u))
                 else:
                     groups.append([int(u)])

@@ -33,8 +33,8 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   scanners, a robot's base; kept only where no scanner saw through `OPAQUE` of it); with
   `beams`, the hidden back and bottom of each raised box-section beam the scan shows on one face
   and its top (`_priors.beams`: a conveyor's side rails; kept likewise); with `loads`, the hidden
-  top of each load on a rack's shelf (its top board too) seen only in front, back to the rack's far side or what the
-  scan shows behind it (`_priors.loads`: boxes on shelves above the scanners; it needs the
+  top of each load on a rack's shelf (its top board too) seen only in front, back to the rack's
+  far side or what the scan shows behind it (`_priors.loads`: boxes on shelves above the scanners; it needs the
   scanners' positions; kept where no scanner saw through `SOLID` of it); boards, facets, lids,
   pipes, beams and loads only where they add `SMALL_FILL` of the observed points; all these
   `FINISH_ALL`, not with `select: none`.
