@@ -35,7 +35,8 @@ normals (m, 3), or None where the prior does not know them:
   rack's, above the scanners) or upright (a robot's base), closed all round; the stage adds
   them to every object;
 - `beams`: the hidden back and bottom of every raised box-section beam the scan shows on one
-  face and its top (a conveyor's rails); the stage adds them to every object;
+  face and its top (a conveyor's rails), and the same section, top too, for its twin across the
+  object seen only on its outer face (a conveyor's far rail); the stage adds them to every object;
 - `loads`: the hidden top of every load on a rack's shelf (under another, or on a rack's top
   board) that the scan shows only in front (boxes above the scanners), back to the rack's far
   side or to what the scan shows behind it; the stage adds them to every object.
@@ -1429,6 +1430,44 @@ def _beam_width(top: np.ndarray, at: tuple[int, int], inward: tuple[int, int], h
     return 0
 
 
+def _twin(g: _Levels, top: np.ndarray, low: np.ndarray, flat_normals: np.ndarray, a: int, sign: int,
+          at_line: float, lo: int, hi: int, w: int, height: float, bottom: float) -> float | None:  # fmt: skip
+    """The face line (grid units along axis `a`) of a beam's twin: the outer face of a rail like it
+    across the object (a conveyor's two rails), facing the other way (`sign`: +1 along the axis)
+    where the scan shows it without its top (met from far off, at a grazing angle; `beams` needs
+    the top's strip for a rail's width): on the line with the most cells, beyond at least twice
+    the beam's width `w` from its face line `at_line`, within its stretch [`lo`, `hi`] along, that
+    are the object's outside that way (nothing in the next cell) and hold face returns (normals
+    within `BEAM_FACING` of the axis), at least `LID_EDGE` of them, whose returns reach the
+    beam's `height` (95th percentile, within a band) and stop where its `bottom` does (5th, within
+    a band), with nothing below that in their cells. None where no line does."""
+    shape = tuple(g.shape)
+    facing = (np.abs(flat_normals[:, a]) > BEAM_FACING) & (g.nz < 0.3)
+    across, along = g.ij[:, a], g.ij[:, 1 - a]
+    occupied = np.isfinite(top)
+    step = np.zeros(2, int)
+    step[a] = sign
+    beyond = np.pad(~occupied, 1, constant_values=True)[1 + step[0] : 1 + step[0] + shape[0], 1 + step[1] : 1 + step[1] + shape[1]]
+    outside = beyond[g.ij[:, 0], g.ij[:, 1]] | beyond[np.clip(g.ij[:, 0] + step[0], 0, shape[0] - 1), np.clip(g.ij[:, 1] + step[1], 0, shape[1] - 1)]
+    far = (across - at_line) * sign >= 2 * w
+    mine = facing & outside & far & (along >= lo) & (along <= hi)
+    if mine.sum() < LID_EDGE:
+        return None
+    lines, counts = np.unique(across[mine], return_counts=True)
+    near = np.array([counts[np.abs(lines - q) <= 1].sum() for q in lines])
+    line = int(lines[np.argmax(near)])
+    on = mine & (np.abs(across - line) <= 1)
+    cells = np.unique(g.ij[on, 0] * shape[1] + g.ij[on, 1])
+    if len(np.unique(along[on])) < LID_EDGE:
+        return None
+    z = g.pts[on, 2]
+    if abs(np.quantile(z, 0.95) - height) > g.band or abs(np.quantile(z, 0.05) - bottom) > g.band:
+        return None
+    if np.mean(low.ravel()[cells] >= bottom - g.gap) < 0.9:  # it stops there: nothing below
+        return None
+    return float(np.median(g.local[on, a]))
+
+
 def beams(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points on the hidden back and bottom of each raised box-section beam the scan shows on
     one face and its top (a conveyor's side rails, a frame's rails), on the footprint grid of
@@ -1442,8 +1481,12 @@ def beams(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
     face line, each within `LID_BRIDGE` of the next, make a beam, along as far as the face runs
     on (its cells one within `LID_BRIDGE` of the next): its back is the face's returns there
     (between the face's median bottom and its median top) moved the strip's median width
-    inward, its bottom a spacing apart under the strip at that bottom. Normals point out of the
-    beam (inward, away from the face; down); the third array numbers each beam."""
+    inward, its bottom a spacing apart under the strip at that bottom. A rail's twin across the
+    object, whose outer face alone the scan shows (`_twin`: a conveyor's far rail, its top met
+    at a grazing angle or not at all), gets the rail's section mirrored across the mid-plane
+    between the two faces: its back, its bottom and its top's returns. Normals point out of the
+    beam (inward, away from the face; down; up on a twin's top); the third array numbers each
+    beam."""
     g = _Levels(points, spacing, np.inf)
     shape, z, everything = tuple(g.shape), g.pts[:, 2], np.ones(len(g.pts), bool)
     top, low = g.per_cell(everything, highest=True), g.per_cell(everything, highest=False)
@@ -1452,6 +1495,8 @@ def beams(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
     bridge = max(1, int(LID_BRIDGE / g.cell))
     k = max(1, round(g.cell / max(spacing, 1e-3)))
     out: list = []
+    made: list[tuple[tuple[int, int], float, int, int]] = []  # each beam's facing, face line and stretch along it
+    found: list[tuple] = []  # each beam's facing, face, stretch, width, top, bottom and what its scan shows
     for d in ((1, 0), (-1, 0), (0, 1), (0, -1)):
         a, sign = (0, d[0]) if d[0] else (1, d[1])  # the grid axis the face faces along, and which way
         facing = (np.abs(flat_normals[:, a]) > BEAM_FACING) & (g.nz < 0.3)  # normals face either way
@@ -1473,7 +1518,6 @@ def beams(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
             width[(width > step) & (low[under[:, 0], under[:, 1]] < height - 2 * g.band)] = 0
         across, along = at[:, a], at[:, 1 - a]
         sure = np.flatnonzero(width > 0)
-        made: list[tuple[float, int, int]] = []  # each beam's face line and its stretch along it
         for run in _runs_along(across[sure], along[sure], bridge):
             run = sure[run]
             if len(run) < LID_EDGE:
@@ -1481,9 +1525,9 @@ def beams(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
             at_line = float(np.median(across[run]))
             line = np.abs(across - at_line) <= 1  # the face runs on: so does the beam
             lo, hi = _reach(np.sort(along[line]), int(along[run].min()), int(along[run].max()), bridge)
-            if any(abs(m - at_line) <= 1 and lo <= h1 and h0 <= hi for m, h0, h1 in made):
+            if any(e == d and abs(m - at_line) <= 1 and lo <= h1 and h0 <= hi for e, m, h0, h1 in made):
                 continue  # another run on the same face line made this beam
-            made.append((at_line, lo, hi))
+            made.append((d, at_line, lo, hi))
             w, h = int(np.median(width[run])), float(np.median(height[run]))
             b = float(np.median(face_bottom[at[run, 0], at[run, 1]]))
             front = at_line + 0.5 + sign * 0.5  # the face's side of its cell, grid units
@@ -1503,6 +1547,25 @@ def beams(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
             out.append((face_pts, np.r_[inside, 0.0], beam))
             bottom = np.c_[(strip * g.cell - g.h) @ g.r.T + g.c, np.full(len(strip), b)]
             out.append((bottom, np.array([0.0, 0.0, -1.0]), beam))
+            # what the rail shows and implies, for its twin: its back, its bottom and its top's returns
+            cap = (g.ij[:, 1 - a] >= lo) & (g.ij[:, 1 - a] <= hi) & (np.abs(z - h) <= g.band) & (g.nz > 0.9)
+            cap &= (g.local[:, a] - front) * sign <= 0
+            cap &= (g.local[:, a] - (front - sign * w)) * sign >= 0
+            shown = [(moved, z[mine]), (strip, np.full(len(strip), b)), (g.local[cap], z[cap])]
+            found.append((d, float(np.median(g.local[mine, a])), lo, hi, w, h, b, shown))
+    for d, face, lo, hi, w, h, b, shown in found:  # a conveyor's other rail, its top unseen
+        a, sign = (0, d[0]) if d[0] else (1, d[1])
+        twin = _twin(g, top, low, flat_normals, a, -sign, face, lo, hi, w, h, b)
+        other = (-d[0], -d[1])
+        if twin is None or any(e == other and abs(m - twin) <= 1 and lo <= h1 and h0 <= hi for e, m, h0, h1 in made):
+            continue  # none, or a beam of its own
+        made.append((other, twin, lo, hi))
+        beam = len(made) - 1
+        for (plan, heights), normal in zip(shown, (np.r_[g.r @ np.array(d, float), 0.0], [0.0, 0.0, -1.0], [0.0, 0.0, 1.0]),
+                                           strict=True):  # fmt: skip
+            plan = plan.copy()
+            plan[:, a] = face + twin - plan[:, a]  # mirrored across the mid-plane between the two faces
+            out.append((np.c_[(plan * g.cell - g.h) @ g.r.T + g.c, heights], np.asarray(normal, float), beam))
     if not out:
         return _stack([])
     return (np.concatenate([p for p, _, _ in out]),

@@ -32,7 +32,8 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   of whose round the scan shows, closed all round (`_priors.pipes`: a pipe rack's above the
   scanners, a robot's base; kept only where no scanner saw through `OPAQUE` of it); with
   `beams`, the hidden back and bottom of each raised box-section beam the scan shows on one face
-  and its top (`_priors.beams`: a conveyor's side rails; kept likewise); with `loads`, the hidden
+  and its top, and its twin's section across the object where the scan shows only the twin's
+  outer face (`_priors.beams`: a conveyor's side rails; kept likewise); with `loads`, the hidden
   top of each load on a rack's shelf (its top board too) seen only in front, back to the rack's
   far side or what the scan shows behind it (`_priors.loads`: boxes on shelves above the scanners; it needs the
   scanners' positions; kept where no scanner saw through `SOLID` of it); boards, facets, lids,
@@ -78,7 +79,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 82
+VERSION = 91
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -183,7 +184,7 @@ class Config(StageConfig):
     )
     beams: bool = Field(
         True,
-        description="Close each raised box-section beam an object's scan shows on one face and its top (a conveyor's side rails) behind and under; not with select: none.",
+        description="Close each raised box-section beam an object's scan shows on one face and its top (a conveyor's side rails) behind and under, and its twin across the object seen only on its outer face; not with select: none.",
     )
     loads: bool = Field(
         True,

@@ -318,6 +318,29 @@ def test_beams_close_a_conveyors_rails_behind_and_under():
     assert len(np.unique(one[2])) == 1 and (one[0][:, 1] < 0.2).all()  # the far rail's face unseen: no beam
 
 
+def test_beams_give_a_conveyors_far_rail_seen_without_its_top_the_near_ones_section():
+    """The far rail's outer face seen from far off, its top not at all (a grazing angle): its
+    twin, the near rail's section mirrored across the mid-plane between the two faces, closes
+    its back (at 0.6 m, facing the deck), bottom (0.5 m) and top (0.9 m) along the rail. A far
+    side whose face runs down to the floor (a block beside the rail) gets none."""
+    near = [grid((0.0, 3.0), (0.0, 0.1), (0.9,)), grid((0.0, 3.0), (0.0,), (0.5, 0.9))]
+    deck = grid((0.0, 3.0), (0.12, 0.58), (0.85,))
+    legs = [grid((x, x + 0.06), (y,), (0.0, 0.48)) for x in (0.1, 2.84) for y in (0.02, 0.62)]
+    far_face = grid((0.0, 3.0), (0.7,), (0.5, 0.9), 0.04)  # sparser: farther from the scanner
+    pts, normals, parts = _priors.beams(np.concatenate([*near, far_face, deck, *legs]), 0.02)
+    assert len(np.unique(parts)) == 2
+    twin = pts[parts == parts[pts[:, 1].argmax()]]
+    tn = normals[parts == parts[pts[:, 1].argmax()]]
+    back, bottom, top = twin[tn[:, 1] < -0.9], twin[tn[:, 2] < -0.9], twin[tn[:, 2] > 0.9]
+    assert len(back) > 1000 and np.abs(back[:, 1] - 0.6).max() < 0.03  # the near rail's measure, 10-12 cm
+    assert back[:, 2].min() < 0.52 and back[:, 2].max() > 0.87 and np.ptp(back[:, 0]) > 2.8
+    assert len(bottom) and np.allclose(bottom[:, 2], 0.5, atol=0.02) and (bottom[:, 1] > 0.57).all()
+    assert len(top) and np.allclose(top[:, 2], 0.9, atol=0.02) and (top[:, 1] > 0.57).all() and (top[:, 1] < 0.71).all()
+    block = grid((0.0, 3.0), (0.7,), (0.0, 0.9), 0.04)  # the far side's face runs to the floor
+    pts, _, parts = _priors.beams(np.concatenate([*near, block, deck, *legs]), 0.02)
+    assert len(np.unique(parts)) == 1 and (pts[:, 1] < 0.2).all()
+
+
 def test_beams_leave_blocks_benches_and_boards_alone():
     """A block with a 10 cm step on its top (its front runs down to the floor), a bench whose
     top's edge is 4 cm thick, and a shelf board make no beam."""
