@@ -25,8 +25,8 @@ normals (m, 3), or None where the prior does not know them:
   upright edge, carried across the object (shelf boards above the scanners or at their height;
   the stage adds them to every object);
 - `facets`: every flat face of the scan over the hull of what it shows of it, where a scanner
-  met it at a grazing angle or a neighbour's shadow crosses it (the stage adds them to every
-  object);
+  met it at a grazing angle or a neighbour's shadow crosses it, and between two pieces of it in
+  line (a belt seen only at its ends; the stage adds them to every object);
 - `lids`: the top and the hidden sides of every solid block whose walls' upper edges the scan
   shows (a machine's body and the head on it, a cabinet, seen from below their tops; a box on
   a shelf board, seen in front and behind, its top under the next board); the stage adds them
@@ -80,6 +80,7 @@ FACET_BRIDGE = 0.12  # facets: m between a face's returns that still join them (
 FACET_AREA = 0.3  # facets: m^2 of hull a face must span to be filled
 FACET_COVER = 0.5  # facets: the share of its hull a face's bridged returns must cover
 FACET_BAY = 0.2  # facets: the share of its hull the largest stretch with no return near may take
+FACET_LINE = 0.8  # facets: the share of the narrower piece's width two pieces of a face in line share
 FACET_THIN = 0.5  # facets: points just off a face (1-3 fits, inside its rim) per point on it, at most
 LID_EDGE = 8  # lids: cells whose walls end at one height that make a rim
 LID_BRIDGE = 0.5  # lids: m between the cells of one rim, at most (corners return little)
@@ -798,6 +799,32 @@ def _facet_planes(pts: np.ndarray, normals: np.ndarray, fit: float, rng: np.rand
         left = left[~on]
 
 
+def _between(regions: list[np.ndarray]) -> list[np.ndarray]:
+    """The stretches (bool rasters) between pieces of one face that lie in line along it (their
+    hulls, rasters of the same face, whose first axis is the face's longest direction): for each
+    piece and the next along that axis, apart along it, whose extents across it overlap by
+    `FACET_LINE` of the narrower's, the hull of both, less each, between them (a belt that its
+    scanners met only at its ends). Pieces side by side across the face are not joined."""
+    from dtpipe.stages._planes import convex_hull, in_hull
+
+    out = []
+    spans = [(np.flatnonzero(r.any(1)), np.flatnonzero(r.any(0))) for r in regions]
+    order = np.argsort([a.min() for a, _ in spans])
+    for i, j in zip(order[:-1], order[1:], strict=True):
+        (ai, bi), (aj, bj) = spans[i], spans[j]
+        overlap = min(bi.max(), bj.max()) - max(bi.min(), bj.min()) + 1
+        if aj.min() <= ai.max() or overlap < FACET_LINE * min(len(bi), len(bj)):
+            continue
+        cells = np.argwhere(regions[i] | regions[j]) + 0.5
+        centres = np.indices(regions[i].shape).reshape(2, -1).T + 0.5
+        gap = in_hull(centres, convex_hull(cells)).reshape(regions[i].shape) & ~regions[i] & ~regions[j]
+        gap[: ai.max() + 1] = False
+        gap[aj.min() :] = False
+        if gap.any():
+            out.append(gap)
+    return out
+
+
 def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """Points on every flat face of the scan (a machine's side, a cabinet's top, a shelf board),
@@ -808,7 +835,8 @@ def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
     bridged returns cover `FACET_COVER` of it and leave no stretch of it larger than `FACET_BAY`
     uncovered (a concave outline's hull closes a bay: a robot link's side round its cut-out), and
     inside its rim at most `FACET_THIN` points per return lie just off it (a plane through clutter
-    is not a face).
+    is not a face). Two filled pieces of a face in line along it are joined (`_between`: the
+    stretch between them, as a piece of its own; a belt its scanners met only at its ends).
     Normals face the scanners that saw the face (`origins` (n, 3): each point's scanner,
     world), else away from the points' centre; the third array numbers each piece."""
     from dtpipe.stages import _o3d
@@ -851,6 +879,7 @@ def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
         labels, count = components(bridged)
         centres = np.indices(shape).reshape(2, -1).T + 0.5
         side = 1.0 if (toward[idx] @ plane[:3]).sum() >= 0 else -1.0
+        filled: list[np.ndarray] = []  # the hulls of this face's filled pieces (bool rasters)
         for k in range(count):
             mine = labels[ij[:, 0], ij[:, 1]] == k
             if mine.sum() < FACET_POINTS:
@@ -872,6 +901,11 @@ def facets(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
             hull = convex_hull(uv[mine])
             at = ((np.argwhere(region)[:, None, :] + sub[None]).reshape(-1, 2)) * cell + lo
             at = at[in_hull(at, hull)]
+            out.append((o + at[:, :1] * u + at[:, 1:] * v, side * plane[:3], part))
+            part += 1
+            filled.append(region)
+        for gap in _between(filled):  # one face's pieces in line, apart where it returned nothing
+            at = ((np.argwhere(gap)[:, None, :] + sub[None]).reshape(-1, 2)) * cell + lo
             out.append((o + at[:, :1] * u + at[:, 1:] * v, side * plane[:3], part))
             part += 1
     if not out:

@@ -22,8 +22,9 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   (`_priors.boards`: a shelf board above the scanners, or at their height; kept only where no
   scanner saw through `OPAQUE` of it, or, where the scan shows one face of it, cut back from
   what a scanner saw through, `TRIM`: a table's top running on into a notch); with
-  `facets`, each flat face filled over the hull of what the scan shows of it (`_priors.facets`:
-  a side met at a grazing angle returns a few points, a neighbour's shadow none); and, with
+  `facets`, each flat face filled over the hull of what the scan shows of it, and between two
+  pieces of it in line (`_priors.facets`: a side met at a grazing angle returns a few points, a
+  neighbour's shadow none, a belt's middle far from every scanner hardly any); and, with
   `lids`, unless a prior that closes the object itself was chosen (`CLOSED`), the hidden top and
   sides of each solid block its walls' upper edges outline (`_priors.lids`: a machine's body and
   the head on it; a box on a shelf board, its top alone; less the cells under it where a
@@ -79,7 +80,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 91
+VERSION = 94
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),

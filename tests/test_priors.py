@@ -372,6 +372,25 @@ def test_facets_fill_a_face_returned_sparsely_and_face_its_scanner():
     assert len(clutter) == 0
 
 
+def test_facets_join_a_belt_returned_only_at_its_ends_but_not_faces_out_of_line():
+    """A conveyor's belt, 4.2 x 0.45 m at 0.86 m, returned densely 1.2 m in from each end (its
+    stations stand there) and not at all between: the face is filled between its two pieces, as
+    wide as they are, as a part of its own (the stage keeps it where no scanner saw through). Two
+    boards side by side across their length, 30 cm apart, are not joined."""
+    belt = np.concatenate([grid((0.0, 1.2), (0.0, 0.45), (0.86,)), grid((3.0, 4.2), (0.0, 0.45), (0.86,))])
+    origins = np.broadcast_to([2.1, -3.0, 1.5], belt.shape)
+    out, normals, parts = _priors.facets(belt, 0.02, origins)
+    middle = (out[:, 0] > 1.3) & (out[:, 0] < 2.9)
+    assert middle.sum() * 0.02**2 > 0.9 * 1.6 * 0.45 / 4 * 4  # the 0.72 m^2 between, a spacing apart
+    assert np.allclose(out[middle, 2], 0.86) and (out[middle, 1] > -0.03).all() and (out[middle, 1] < 0.48).all()
+    ends = (out[:, 0] < 1.1) | (out[:, 0] > 3.1)
+    assert len(np.unique(parts[middle])) == 1 and not np.isin(parts[middle], parts[ends]).any()
+    np.testing.assert_allclose(normals[middle], np.tile([0, 0, 1.0], (middle.sum(), 1)), atol=1e-6)
+    halves = np.concatenate([grid((0.0, 2.4), (0.0, 0.45), (0.86,)), grid((0.0, 2.4), (0.75, 1.2), (0.86,))])
+    out, _, _ = _priors.facets(halves, 0.02, np.broadcast_to([1.2, -3.0, 1.5], halves.shape))
+    assert len(out) and not ((out[:, 1] > 0.5) & (out[:, 1] < 0.7)).any()
+
+
 def test_facets_leave_a_concave_outline_unfilled():
     """A 1.2 x 1.2 m plate with a 0.7 x 0.8 m cut-out from the middle of one side (a C, as a robot
     link's side shows), returned densely: the hull of its returns would close the cut-out, a
