@@ -27,6 +27,7 @@ stages:
     inputs: [segment, denoise]   # each object, and the whole cloud: what occludes it
   - type: mesh               # once per machine (Poisson) and per floor or wall (flat)
     depth: 8
+    max_depth: 10            # deeper for a long machine (a conveyor) whose cells would span > 2 spacings
   - type: decimate
     target_reduction: 0.8
   - type: export

@@ -4,7 +4,8 @@ A cloud that carries oriented normals (a completed object's) is meshed with them
 are estimated from `normal_neighbors` neighbours within `normal_radius` and turned towards the
 scanner that saw each point when the cloud knows its scanners (one tenth of a second on a million
 points), otherwise made consistent over a `orient_neighbors`-nearest-neighbour graph (slow on big
-clouds). Poisson (Kazhdan and Hoppe 2013) at octree `depth` closes every surface, so two trims follow:
+clouds). Poisson (Kazhdan and Hoppe 2013) at octree `depth` (raised, with `max_depth`, for a long
+cloud whose finest cells would span more than 2 point spacings) closes every surface, so two trims follow:
 vertices whose Poisson density is in the lowest `density_trim` quantile go (the "bubbles" spanning
 holes), then vertices farther than `max_distance` from every input point. Poisson loses parts
 thinner than its cells, where the normals of both sides cancel (posts, shelves, arms, thin tops):
@@ -37,7 +38,8 @@ from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig
 from dtpipe.stages import _o3d
 
-VERSION = 9
+VERSION = 10
+CELL_SPACINGS = 2.0  # max_depth: the widest finest cell, in point spacings
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = Mesh
 
@@ -47,6 +49,12 @@ log = logging.getLogger(__name__)
 class Config(StageConfig):
     depth: int = Field(
         9, ge=4, le=13, description="Poisson octree depth; each step up is about 4x the triangles and time."
+    )
+    max_depth: int | None = Field(
+        None,
+        ge=4,
+        le=13,
+        description="Raise the octree depth from depth, a step at a time up to this, while Poisson's finest cell spans more than 2 point spacings (a 9 m conveyor at depth 8: 3.9 cm cells for 1.3 cm spacing); null: depth for every cloud.",
     )
     normal_radius: float = Field(0.1, gt=0, description="Neighbourhood radius for normal estimation, metres.")
     normal_neighbors: int = Field(30, ge=3, description="At most this many neighbours for normal estimation.")
@@ -177,17 +185,18 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
         return _mesh_of(cloud, v, f)
     pc = _o3d.cloud(pts, cloud.normals)
     how = _orient(o3d, pc, cloud, pts, config)
-    progress.report(0.2, f"Poisson depth {config.depth}")
+    spacing = float(np.median(np.asarray(pc.compute_nearest_neighbor_distance())))
+    depth = _depth(float(np.ptp(pts, axis=0).max()), spacing, config)
+    progress.report(0.2, f"Poisson depth {depth}")
     with _o3d.native_stderr() as said:
         mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-            pc, depth=config.depth, n_threads=config.threads
+            pc, depth=depth, n_threads=config.threads
         )
     if said[0].strip():
         log.debug("%s: PoissonRecon said: %s", cloud.name, " ".join(said[0].split())[:500])
     progress.report(0.85, "trimming")
     n_raw = len(mesh.triangles)
-    spacing = float(np.median(np.asarray(pc.compute_nearest_neighbor_distance())))
-    cell = 1.1 * float(np.ptp(pts, axis=0).max()) / 2**config.depth  # Poisson's cube: scale 1.1
+    cell = 1.1 * float(np.ptp(pts, axis=0).max()) / 2**depth  # Poisson's cube: scale 1.1
     limit = _trim(o3d, mesh, np.asarray(density), pc, spacing, cell, config)
     pivoted = 0
     if config.gap_fill is not None and spacing > 0:
@@ -203,7 +212,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
         "%d of them ball-pivoted",
         cloud.name,
         how,
-        config.depth,
+        depth,
         n_raw,
         len(f),
         config.density_trim,
@@ -211,6 +220,18 @@ def run(inputs: tuple[PointCloud], config: Config) -> Mesh:
         pivoted,
     )
     return _mesh_of(cloud, v, f)
+
+
+def _depth(extent: float, spacing: float, config: Config) -> int:
+    """The octree depth for points `spacing` apart spanning `extent` (m): `depth`, raised a step
+    at a time up to `max_depth` while the finest cell (Poisson's cube is 1.1 x the extent) spans
+    more than `CELL_SPACINGS` spacings. A coarser cell rounds a rail's corners and merges a 2 cm
+    slot between a belt and its rails; a finer one than about 2 x 2 returns on a surface follows
+    a sparse scan's gaps (a rack's boards at depth 9: 1 point less of its surface within 5 cm)."""
+    depth = config.depth
+    while config.max_depth is not None and depth < config.max_depth and 1.1 * extent / 2**depth > CELL_SPACINGS * spacing > 0:
+        depth += 1
+    return depth
 
 
 def _check_meshable(cloud: PointCloud, pts: np.ndarray) -> None:

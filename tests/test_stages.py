@@ -220,6 +220,36 @@ def test_mesh_ball_pivots_a_part_thinner_than_the_poisson_cells():
     )  # but its root, within 1.5 cells of the cube
 
 
+def test_mesh_max_depth_raises_the_depth_of_a_long_cloud_until_its_cells_span_two_spacings(caplog):
+    """A 4 m rail of 10 cm square section, 16,000 returns at random (4.7 mm apart at the median):
+    at depth 6 its Poisson cells are 6.9 cm wide and round the section off; `max_depth` raises
+    the depth to 9 (8.6 mm cells, within 2 spacings; depth 8's are 1.7 cm) and the mesh follows
+    the rail. A 0.5 m cube as densely returned stays at 6 (8.6 mm cells)."""
+    import trimesh
+
+    from dtpipe.synth.visibility import distance, raycaster
+
+    rail = trimesh.creation.box((4.0, 0.1, 0.1))
+    pts, tri = trimesh.sample.sample_surface(rail, 16000, seed=0)[:2]
+    cloud = PointCloud(points=pts, normals=rail.face_normals[tri].astype(np.float32), name="rail")
+    truth = raycaster([(np.asarray(rail.vertices), np.asarray(rail.faces))])
+
+    def off(m):  # the mesh's 95th-percentile distance from the rail, m
+        return float(np.quantile(distance(trimesh.Trimesh(m.vertices, m.faces).sample(20000, seed=1), truth), 0.95))
+
+    with caplog.at_level(logging.INFO, logger="dtpipe.stages.mesh"):
+        coarse, raised = call("mesh", cloud, depth=6, gap_fill=None), call("mesh", cloud, depth=6, max_depth=9, gap_fill=None)
+    assert "Poisson depth 6 " in caplog.messages[0] and "Poisson depth 9 " in caplog.messages[1]
+    assert off(coarse) > 0.01 and off(raised) < 0.5 * off(coarse)
+    cube = trimesh.creation.box((0.5, 0.5, 0.5))
+    pts, tri = trimesh.sample.sample_surface(cube, 15000, seed=0)[:2]
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="dtpipe.stages.mesh"):
+        call("mesh", PointCloud(points=pts, normals=cube.face_normals[tri].astype(np.float32), name="cube"),
+             depth=6, max_depth=9, gap_fill=None)  # fmt: skip
+    assert "Poisson depth 6 " in caplog.messages[0]
+
+
 def test_mesh_hulls_a_cloud_of_fewer_than_min_points_and_rejects_three():
     import trimesh
 
