@@ -802,9 +802,10 @@ def _facet_planes(pts: np.ndarray, normals: np.ndarray, fit: float, rng: np.rand
 def _between(regions: list[np.ndarray]) -> list[np.ndarray]:
     """The stretches (bool rasters) between pieces of one face that lie in line along it (their
     hulls, rasters of the same face, whose first axis is the face's longest direction): for each
-    piece and the next along that axis, apart along it, whose extents across it overlap by
-    `FACET_LINE` of the narrower's, the hull of both, less each, between them (a belt that its
-    scanners met only at its ends). Pieces side by side across the face are not joined."""
+    piece and the next along that axis, apart along it, each longer along it than across, whose
+    extents across it overlap by `FACET_LINE` of the narrower's, the hull of both, less each,
+    between them (a belt that its scanners met only at its ends). Pieces side by side across the
+    face, or wider than long (a machine's side either side of a recess), are not joined."""
     from dtpipe.stages._planes import convex_hull, in_hull
 
     out = []
@@ -814,6 +815,8 @@ def _between(regions: list[np.ndarray]) -> list[np.ndarray]:
         (ai, bi), (aj, bj) = spans[i], spans[j]
         overlap = min(bi.max(), bj.max()) - max(bi.min(), bj.min()) + 1
         if aj.min() <= ai.max() or overlap < FACET_LINE * min(len(bi), len(bj)):
+            continue
+        if len(ai) <= len(bi) or len(aj) <= len(bj):  # the face runs on along it in both
             continue
         cells = np.argwhere(regions[i] | regions[j]) + 0.5
         centres = np.indices(regions[i].shape).reshape(2, -1).T + 0.5

@@ -376,7 +376,8 @@ def test_facets_join_a_belt_returned_only_at_its_ends_but_not_faces_out_of_line(
     """A conveyor's belt, 4.2 x 0.45 m at 0.86 m, returned densely 1.2 m in from each end (its
     stations stand there) and not at all between: the face is filled between its two pieces, as
     wide as they are, as a part of its own (the stage keeps it where no scanner saw through). Two
-    boards side by side across their length, 30 cm apart, are not joined."""
+    boards side by side across their length, 30 cm apart, are not joined, nor a machine's side either
+    side of a 40 cm recess (each piece taller than wide)."""
     belt = np.concatenate([grid((0.0, 1.2), (0.0, 0.45), (0.86,)), grid((3.0, 4.2), (0.0, 0.45), (0.86,))])
     origins = np.broadcast_to([2.1, -3.0, 1.5], belt.shape)
     out, normals, parts = _priors.facets(belt, 0.02, origins)
@@ -389,6 +390,9 @@ def test_facets_join_a_belt_returned_only_at_its_ends_but_not_faces_out_of_line(
     halves = np.concatenate([grid((0.0, 2.4), (0.0, 0.45), (0.86,)), grid((0.0, 2.4), (0.75, 1.2), (0.86,))])
     out, _, _ = _priors.facets(halves, 0.02, np.broadcast_to([1.2, -3.0, 1.5], halves.shape))
     assert len(out) and not ((out[:, 1] > 0.5) & (out[:, 1] < 0.7)).any()
+    recess = np.concatenate([grid((0.0, 0.6), (0.0,), (0.0, 1.2)), grid((1.0, 1.6), (0.0,), (0.0, 1.2))])
+    out, _, _ = _priors.facets(recess, 0.02, np.broadcast_to([0.8, -3.0, 1.5], recess.shape))
+    assert len(out) and not ((out[:, 0] > 0.65) & (out[:, 0] < 0.95)).any()  # each piece wider than long
 
 
 def test_facets_leave_a_concave_outline_unfilled():
