@@ -25,6 +25,7 @@ stages:
     inputs: [segment, denoise]   # each object, and the whole cloud: what occludes it
   - type: mesh              # once per machine and per floor or wall
     depth: 8
+    max_depth: 10           # deeper for a long machine whose cells would span > 2 spacings (none here)
     normal_radius: 0.15
   - type: decimate
     target_reduction: 0.7
