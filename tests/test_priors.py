@@ -382,7 +382,7 @@ def test_facets_join_a_belt_returned_only_at_its_ends_but_not_faces_out_of_line(
     origins = np.broadcast_to([2.1, -3.0, 1.5], belt.shape)
     out, normals, parts = _priors.facets(belt, 0.02, origins)
     middle = (out[:, 0] > 1.3) & (out[:, 0] < 2.9)
-    assert middle.sum() * 0.02**2 > 0.9 * 1.6 * 0.45 / 4 * 4  # the 0.72 m^2 between, a spacing apart
+    assert middle.sum() * 0.02**2 > 0.9 * 1.6 * 0.45  # the 0.72 m^2 between, points a spacing apart
     assert np.allclose(out[middle, 2], 0.86) and (out[middle, 1] > -0.03).all() and (out[middle, 1] < 0.48).all()
     ends = (out[:, 0] < 1.1) | (out[:, 0] > 3.1)
     assert len(np.unique(parts[middle])) == 1 and not np.isin(parts[middle], parts[ends]).any()
