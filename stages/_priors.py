@@ -808,9 +808,12 @@ def _between(regions: list[np.ndarray]) -> list[np.ndarray]:
     face, or wider than long (a machine's side either side of a recess), are not joined."""
     from dtpipe.stages._planes import convex_hull, in_hull
 
-    out = []
+    out: list[np.ndarray] = []
+    if len(regions) < 2:
+        return out
     spans = [(np.flatnonzero(r.any(1)), np.flatnonzero(r.any(0))) for r in regions]
     order = np.argsort([a.min() for a, _ in spans])
+    centres = np.indices(regions[0].shape).reshape(2, -1).T + 0.5
     for i, j in zip(order[:-1], order[1:], strict=True):
         (ai, bi), (aj, bj) = spans[i], spans[j]
         overlap = min(bi.max(), bj.max()) - max(bi.min(), bj.min()) + 1
@@ -819,7 +822,6 @@ def _between(regions: list[np.ndarray]) -> list[np.ndarray]:
         if len(ai) <= len(bi) or len(aj) <= len(bj):  # the face runs on along it in both
             continue
         cells = np.argwhere(regions[i] | regions[j]) + 0.5
-        centres = np.indices(regions[i].shape).reshape(2, -1).T + 0.5
         gap = in_hull(centres, convex_hull(cells)).reshape(regions[i].shape) & ~regions[i] & ~regions[j]
         gap[: ai.max() + 1] = False
         gap[aj.min() :] = False
@@ -1467,25 +1469,32 @@ def _beam_width(top: np.ndarray, at: tuple[int, int], inward: tuple[int, int], h
     return 0
 
 
-def _twin(g: _Levels, top: np.ndarray, low: np.ndarray, flat_normals: np.ndarray, a: int, sign: int,
+def _open_beyond(top: np.ndarray, d: tuple[int, int]) -> np.ndarray:
+    """The cells (bool grid) whose neighbour a grid step `d` away holds nothing (`top`: each cell's
+    highest point, -inf where empty), or lies off the grid."""
+    beyond = np.pad(np.isinf(top), 1, constant_values=True)
+    return beyond[1 + d[0] : 1 + d[0] + top.shape[0], 1 + d[1] : 1 + d[1] + top.shape[1]]
+
+
+def _twin(g: _Levels, top: np.ndarray, low: np.ndarray, facing: np.ndarray, a: int, sign: int,
           at_line: float, lo: int, hi: int, w: int, height: float, bottom: float) -> float | None:  # fmt: skip
     """The face line (grid units along axis `a`) of a beam's twin: the outer face of a rail like it
     across the object (a conveyor's two rails), facing the other way (`sign`: +1 along the axis)
     where the scan shows it without its top (met from far off, at a grazing angle; `beams` needs
     the top's strip for a rail's width): on the line with the most cells, beyond at least twice
     the beam's width `w` from its face line `at_line`, within its stretch [`lo`, `hi`] along, that
-    are the object's outside that way (nothing in the next cell) and hold face returns (normals
-    within `BEAM_FACING` of the axis), at least `LID_EDGE` of them, whose returns reach the
+    are the object's outside that way (nothing in the next cell, or in the one after: a face
+    astride two cells) and hold face returns (`facing` (n,): normals within `BEAM_FACING` of the
+    axis), at least `LID_EDGE` of them, whose returns reach the
     beam's `height` (95th percentile, within a band) and stop where its `bottom` does (5th, within
     a band), with nothing below that in their cells. None where no line does."""
     shape = tuple(g.shape)
-    facing = (np.abs(flat_normals[:, a]) > BEAM_FACING) & (g.nz < 0.3)
     across, along = g.ij[:, a], g.ij[:, 1 - a]
-    occupied = np.isfinite(top)
     step = np.zeros(2, int)
     step[a] = sign
-    beyond = np.pad(~occupied, 1, constant_values=True)[1 + step[0] : 1 + step[0] + shape[0], 1 + step[1] : 1 + step[1] + shape[1]]
-    outside = beyond[g.ij[:, 0], g.ij[:, 1]] | beyond[np.clip(g.ij[:, 0] + step[0], 0, shape[0] - 1), np.clip(g.ij[:, 1] + step[1], 0, shape[1] - 1)]
+    beyond = _open_beyond(top, tuple(step))
+    ahead = np.clip(g.ij + step, 0, np.array(shape) - 1)
+    outside = beyond[g.ij[:, 0], g.ij[:, 1]] | beyond[ahead[:, 0], ahead[:, 1]]
     far = (across - at_line) * sign >= 2 * w
     mine = facing & outside & far & (along >= lo) & (along <= hi)
     if mine.sum() < LID_EDGE:
@@ -1534,12 +1543,13 @@ def beams(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
     out: list = []
     made: list[tuple[tuple[int, int], float, int, int]] = []  # each beam's facing, face line and stretch along it
     found: list[tuple] = []  # each beam's facing, face, stretch, width, top, bottom and what its scan shows
+    # the returns facing along each grid axis, either way
+    facings = [(np.abs(flat_normals[:, a]) > BEAM_FACING) & (g.nz < 0.3) for a in (0, 1)]
     for d in ((1, 0), (-1, 0), (0, 1), (0, -1)):
         a, sign = (0, d[0]) if d[0] else (1, d[1])  # the grid axis the face faces along, and which way
-        facing = (np.abs(flat_normals[:, a]) > BEAM_FACING) & (g.nz < 0.3)  # normals face either way
+        facing = facings[a]
         face_top, face_bottom = g.per_cell(facing, highest=True), g.per_cell(facing, highest=False)
-        beyond = np.pad(np.isinf(top), 1, constant_values=True)  # nothing in the cell it faces
-        beyond = beyond[1 + d[0] : 1 + d[0] + shape[0], 1 + d[1] : 1 + d[1] + shape[1]]
+        beyond = _open_beyond(top, d)  # nothing in the cell it faces
         with np.errstate(invalid="ignore"):
             face = ((face_top - face_bottom >= LID_DEPTH) & (face_bottom >= g.z0 + LID_DEPTH / 2) & beyond
                     & (np.abs(top - face_top) <= g.band) & (low >= face_bottom - g.gap))  # fmt: skip
@@ -1580,7 +1590,7 @@ def beams(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
             strip[:, 1 - a] = np.repeat(ts, w * k)
             strip[:, a] = np.tile(front - sign * (np.arange(w * k) + 0.5) / k, len(ts))
             inside = -(g.r @ np.array(d, float))
-            beam = len(out) // 2
+            beam = len(made) - 1
             out.append((face_pts, np.r_[inside, 0.0], beam))
             bottom = np.c_[(strip * g.cell - g.h) @ g.r.T + g.c, np.full(len(strip), b)]
             out.append((bottom, np.array([0.0, 0.0, -1.0]), beam))
@@ -1592,7 +1602,7 @@ def beams(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
             found.append((d, float(np.median(g.local[mine, a])), lo, hi, w, h, b, shown))
     for d, face, lo, hi, w, h, b, shown in found:  # a conveyor's other rail, its top unseen
         a, sign = (0, d[0]) if d[0] else (1, d[1])
-        twin = _twin(g, top, low, flat_normals, a, -sign, face, lo, hi, w, h, b)
+        twin = _twin(g, top, low, facings[a], a, -sign, face, lo, hi, w, h, b)
         other = (-d[0], -d[1])
         if twin is None or any(e == other and abs(m - twin) <= 1 and lo <= h1 and h0 <= hi for e, m, h0, h1 in made):
             continue  # none, or a beam of its own
