@@ -7,7 +7,10 @@ fraction of the other points on one side. The fraction counts the whole scene, f
 before included, so a big flat machine side fails it and stays with the equipment. What is left is
 clustered with DBSCAN (`cluster_eps`, `cluster_min_points`), and clusters that come within
 `merge_gap` of each other in plan view are joined (a machine's head above its body, the arcs of a
-tank seen from different stations, split where grazing angles gave no returns); clusters smaller
+tank seen from different stations, split where grazing angles gave no returns), and with
+`join_round` so are clusters that lie on one upright circle in plan (a tank's arcs seen from
+opposite sides, farther apart than that: completed apart, the smaller arc's cylinder would be
+fitted to a sliver); clusters smaller
 than `min_object_points` (dust, mixed pixels, stray returns) are dropped, unless they span
 `min_object_size` (a small machine far from the scanners). Every dropped cluster is logged with its
 size, place and reason, and listed in the collection's meta["dropped"]. Planes are searched and
@@ -38,7 +41,11 @@ from dtpipe.stages._boxes import upright_box
 from dtpipe.stages._classes import SHIPPED, Classifier
 from dtpipe.stages._grid import voxel_index
 
-VERSION = 5
+VERSION = 6
+ROUND_FIT = 0.9  # join_round: the share of a cluster's voxels on its plan circle that makes it round ...
+ROUND_ARC = 60.0  # ... the degrees of that circle they span, at least ...
+ROUND_RADIUS = (0.15, 3.0)  # ... and its radius, metres (a tank's, not a wall's)
+ROUND_HEIGHT = 0.5  # join_round: the share of the lower cluster's height range the two must share
 MAX_LISTED = 50  # dropped clusters listed in the collection's meta, largest first
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = Collection[PointCloud]
@@ -78,6 +85,10 @@ class Config(StageConfig):
     )
     merge_gap: float | None = Field(
         0.4, ge=0, description="Join clusters that come closer than this in plan view, metres (null: never)."
+    )
+    join_round: bool = Field(
+        True,
+        description="Join a cluster whose voxels lie on a round cluster's circle in plan (a tank's arcs seen from opposite sides), however far apart.",
     )
     min_object_points: int = Field(200, ge=1, description="Drop clusters with fewer points than this.")
     min_object_size: float | None = Field(
@@ -200,6 +211,46 @@ def _join_near(clusters: list[np.ndarray], pts: np.ndarray, gap: float) -> list[
     return [np.sort(np.concatenate([clusters[k] for k in ks])) for ks in groups.values()]
 
 
+def _join_round(clusters: list[np.ndarray], pts: np.ndarray, reach: float) -> list[np.ndarray]:
+    """Union clusters (index arrays into `pts`, (n, 3)) with a round one when `ROUND_FIT` of their
+    points lie within `reach` of its circle in plan and their height ranges overlap by
+    `ROUND_HEIGHT` of the lower's. A cluster is round where `ROUND_FIT` of its points lie within
+    `reach` of their least-squares circle (`ROUND_RADIUS`), over `ROUND_ARC` degrees of it."""
+    from dtpipe.stages._priors import _arc, circle
+
+    def off(k: int, centre: np.ndarray, r: float) -> np.ndarray:
+        return np.abs(np.linalg.norm(pts[clusters[k], :2] - centre, axis=1) - r)
+
+    round_ = {}
+    for k, c in enumerate(clusters):
+        if len(c) < 8:
+            continue
+        centre, r = circle(pts[c, :2])
+        span, _ = _arc(np.arctan2(*(pts[c, :2] - centre).T[::-1]))
+        on = (off(k, centre, r) <= reach).mean()
+        if ROUND_RADIUS[0] <= r <= ROUND_RADIUS[1] and span >= ROUND_ARC and on >= ROUND_FIT:
+            round_[k] = (centre, r)
+    parent = list(range(len(clusters)))
+
+    def root(k: int) -> int:
+        while parent[k] != k:
+            k = parent[k]
+        return k
+
+    z = [(float(pts[c, 2].min()), float(pts[c, 2].max())) for c in clusters]
+    for k, (centre, r) in round_.items():
+        for j in range(len(clusters)):
+            shared = min(z[k][1], z[j][1]) - max(z[k][0], z[j][0])
+            lower = min(z[k][1] - z[k][0], z[j][1] - z[j][0])
+            if j != k and root(j) != root(k) and shared >= ROUND_HEIGHT * lower \
+                    and (off(j, centre, r) <= reach).mean() >= ROUND_FIT:  # fmt: skip
+                parent[root(j)] = root(k)
+    groups: dict[int, list[int]] = {}
+    for k in range(len(clusters)):
+        groups.setdefault(root(k), []).append(k)
+    return [np.sort(np.concatenate([clusters[k] for k in ks])) for ks in groups.values()]
+
+
 PER_POINT = 130  # bytes a point costs while segment runs (measured: 124 on 3M points)
 
 
@@ -306,6 +357,8 @@ def _voxel_clusters(
     ]
     if config.merge_gap is not None and len(big) > 1:
         big = _join_near(big, grid, config.merge_gap)
+    if config.join_round and len(big) > 1:
+        big = _join_round(big, grid, max(1.5 * config.voxel, 0.03))
     return big, dropped
 
 

@@ -159,6 +159,30 @@ def test_parts_that_stack_or_nearly_touch_join_and_apart_objects_do_not():
     assert [len(j) for j in joined] == [500, 900]
 
 
+def test_a_tanks_arcs_seen_from_opposite_sides_join_however_far_apart_and_neighbours_do_not():
+    from dtpipe.stages.segment import _join_round
+
+    rng = np.random.default_rng(3)
+
+    def arc(centre, r, a0, a1, n, noise=0.005):  # an upright cylinder's arc, 1.3 m high
+        t = rng.uniform(np.radians(a0), np.radians(a1), n)
+        rr = r + rng.normal(0, noise, n)
+        return np.c_[centre[0] + rr * np.cos(t), centre[1] + rr * np.sin(t), rng.uniform(0, 1.3, n)]
+
+    near = arc((0, 0), 1.0, 200, 340, 800)  # seen from -y, 150 degrees
+    far = arc((0, 0), 1.0, 40, 120, 200)  # from +y: over 1 m from the near arc's ends
+    other = arc((3.2, 0), 1.0, 150, 210, 300)  # another tank 1.2 m away, facing the first
+    box = rng.uniform([-0.4, 1.3, 0], [0.4, 1.6, 1.0], (300, 3))  # a cabinet beside it
+    pts = np.concatenate([near, far, other, box])
+    parts = [np.arange(0, 800), np.arange(800, 1000), np.arange(1000, 1300), np.arange(1300, 1600)]
+    joined = sorted(_join_round(parts, pts, reach=0.075), key=len)
+    assert [len(j) for j in joined] == [300, 300, 1000]
+    assert set(joined[-1]) == set(range(1000))
+    high = pts.copy()
+    high[800:1000, 2] += 1.5  # the far arc 1.5 m higher: a pipe on a support, not the tank
+    assert len(_join_round(parts, high, reach=0.075)) == 4
+
+
 def test_a_small_far_machine_stays_and_every_dropped_cluster_is_listed_with_its_reason():
     from dtpipe.artifacts import Collection
 
