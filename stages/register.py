@@ -5,7 +5,8 @@
 - `none`: the poses the scans carry (recorded in the files, such as a PCD VIEWPOINT or an E57 scan
   pose, or identity), each replaced by `poses[name]` where the pipeline gives one.
 - `icp`: start from those poses and refine each scan by point-to-plane ICP onto the scans before it
-  (the first one stays put), then, with `refine`, once more onto all the others.
+  (the first one stays put; a scan that fits them too little waits until the others are placed: it
+  may overlap a later one more), then, with `refine`, once more onto all the others.
 - `tls`, for static multi-station scans with no usable poses: every pair of scans is registered
   globally, on grids built from the returns that have company (another return within the
   `fine_voxel` cube, where the scan is that dense): lone strays, which a scan thinned while read
@@ -59,7 +60,7 @@ from dtpipe.stages.registration.methods import icp, kiss, tls
 from dtpipe.stages.registration.scans import Scan
 from dtpipe.stages.registration.shared import Registration
 
-VERSION = 5
+VERSION = 6
 TAKES = (In(Collection[PointCloud], "scans"),)
 GIVES = PointCloud
 

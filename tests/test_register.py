@@ -226,6 +226,33 @@ def test_icp_refines_perturbed_poses_to_a_centimetre(workshop):
     assert notes and notes[-1][0] == 1.0
 
 
+def test_icp_places_a_scan_that_overlaps_a_later_one_more_than_those_before_it():
+    """An 18 m hall walked in three stations: a (x 0-10 m) and b (x 8-18 m) share 2 m, a fifth
+    of b, below min_fitness; c (x 4-14 m) overlaps both. Given in the order a, b, c, b waits
+    until c is placed, then goes onto both."""
+    rng = np.random.default_rng(4)
+    g = np.stack(np.meshgrid(np.arange(0, 18, 0.05), np.arange(0, 3, 0.05)), -1).reshape(-1, 2)
+    hall = [np.c_[g[:, 0], g[:, 1] + 0.5, np.zeros(len(g))]]  # floor
+    hall += [np.c_[g[:, 0], np.full(len(g), y), g[:, 1]] for y in (0.5, 3.5)]  # walls
+    for x0 in np.arange(0.5, 17.0, 1.5):  # machines along the hall
+        size = rng.uniform(0.3, 0.9, 3)
+        box = rng.uniform(0, 1, (800, 3)) * size
+        box[np.arange(800), rng.integers(0, 3, 800)] = 0.0  # on its faces
+        hall.append(box + [x0, rng.uniform(0.8, 2.5), 0.0])
+    world = np.concatenate(hall)
+    crops = {"a": (0, 10), "b": (8, 18), "c": (4, 14)}
+    truth_b = pose(math.radians(0.5), t=(0.03, -0.02, 0.0))  # b's file pose is 3 cm off
+    scans = []
+    for name, (lo, hi) in crops.items():
+        pts = world[(world[:, 0] >= lo) & (world[:, 0] <= hi)]
+        T = truth_b if name == "b" else np.eye(4)
+        scans.append(cloud(pts, name, pose=T, source="file"))
+    merged = register(scans, method="icp", refine=False)
+    assert sorted(merged.meta["registration"]["poses"]) == ["a", "b", "c"]
+    angle, shift = error(estimated(merged, "b"), np.eye(4))
+    assert angle < 0.1 and shift < 0.01, f"{angle:.3f} deg, {shift * 1000:.1f} mm"
+
+
 def test_icp_fails_on_a_scan_it_cannot_align_and_on_degenerate_geometry(workshop):
     _, _, scans = workshop
     far = scans[1].replace(pose=pose(t=(80.0, 0.0, 0.0)), pose_source="file")
