@@ -72,6 +72,7 @@ END_WITHIN = 0.8  # ... and the share of it that must lie within a board that sp
 BOARD_REACH = 0.15  # boards: m inside its carried extent within which a board's face returns end where it does (posts round it stick out)
 RAIL = 0.12  # boards: m across the object a face's returns must run (90th percentile along it) to be a board's, not a rail's
 BOARD_SOLID = 0.05  # boards: the share of a board's inner cells with returns between its faces, at most
+MIRROR_NEW = 0.5  # mirror: the share of each copy that may land off the scan, at most
 FACETS = 16  # facets: planes looked for in an object's scan, at most
 FACET_POINTS = 30  # facets: returns that make a face
 FACET_TRIES = 256  # facets: plane hypotheses per face
@@ -103,6 +104,7 @@ PIPE_ARC = 75.0  # pipes: degrees of its section its returns must fill in one st
 PIPE_LENGTH = 4.0  # pipes: radii a pipe must run, at least (and 0.3 m)
 PIPE_GAP = 0.3  # pipes: m along its axis between a pipe's returns that still join them (a support in front)
 PIPE_INNER = 0.02  # pipes: returns inside its section per return on it, at most (a pipe is closed)
+PIPE_OUTER = 0.15  # pipes: the returns just outside its round (to 1.5 radii, along its arc) per return on it, at most
 PIPE_RISE = 0.2  # pipes: m an upright one must run, at least ...
 UPRIGHT_ARC = 150.0  # pipes: ... and the degrees of its section it must fill (every height adds to the same circle)
 UPRIGHT_OUTER = 0.05  # pipes: ... and the returns just outside its round (to 1.5 radii, along its arc) per return on it, at most
@@ -764,7 +766,14 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
 def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:
     """`points` joined to others (`_joined`: a stray off an edge, reflected, stands where a
     scanner saw empty) reflected across both vertical mid-planes of their footprint box and turned
-    half a turn about its vertical axis (three copies)."""
+    half a turn about its vertical axis (three copies); none unless at most `MIRROR_NEW` of each
+    copy lands farther than `freespace.FILL` spacings from the scan: the object was seen all
+    round, and the scan bears each reflection out where it overlaps. A copy that lands mostly
+    where nothing was seen (a console seen from behind, its back turned to its front) is a
+    guess the scan cannot check, and the copies that it can check say nothing of it."""
+    from dtpipe.completion.freespace import FILL
+    from dtpipe.stages.complete import _nearest
+
     points = _joined(points)
     c, r, _, _, _ = footprint(points, square=True)
     local = (points[:, :2] - c) @ r  # box frame
@@ -772,6 +781,8 @@ def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:
     for flip in ((-1, 1), (1, -1), (-1, -1)):
         xy = (local * np.array(flip)) @ r.T + c
         out.append(np.c_[xy, points[:, 2]])
+        if (_nearest(out[-1], points)[1] > FILL * spacing).mean() > MIRROR_NEW:
+            return np.zeros((0, 3)), None
     return np.concatenate(out), None
 
 
@@ -1391,10 +1402,12 @@ def pipes(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
     break off (`PIPE_GAP`). A pipe is a stretch of at least `PIPE_POINTS` returns that runs
     `PIPE_LENGTH` radii, fills `PIPE_ARC` of its section in one stretch and holds nothing
     inside it (`PIPE_INNER`): a board's rounded lip fills less of a circle, a box's corner
-    and a curved panel have what is behind them inside. An upright one may be short and wide
-    (a robot's base): it runs `PIPE_RISE` and fills `UPRIGHT_ARC` instead, and has next to no
-    returns just outside its round (`UPRIGHT_OUTER`: a square post read as its inscribed round
-    has its faces' returns there, out to its corners)."""
+    and a curved panel have what is behind them inside. Few returns lie just outside its round
+    along its arc (out to 1.5 radii, `PIPE_OUTER`: a console's folded front, which a circle
+    touches, runs on past it there). An upright one may be short and wide (a robot's base): it
+    runs `PIPE_RISE` and fills `UPRIGHT_ARC` instead, and has next to no returns just outside
+    its round (`UPRIGHT_OUTER`: a square post read as its inscribed round has its faces'
+    returns there, out to its corners)."""
     pts = _joined(points.astype(np.float64))
     normals = _normals(pts)
     _, r, *_ = footprint(pts, square=True, normals=normals)
@@ -1430,11 +1443,12 @@ def pipes(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
                 length, need = (PIPE_RISE, UPRIGHT_ARC) if upright else (max(0.3, PIPE_LENGTH * radius), PIPE_ARC)
                 if len(run) < PIPE_POINTS or hi - lo < length or arc < need or inside.sum() > PIPE_INNER * len(run):
                     continue
-                if upright:  # a square post's faces run on out to its corners, past its inscribed round
-                    turn = (np.arctan2(q[:, 1] - centre[1], q[:, 0] - centre[0]) - first) % (2 * np.pi)
-                    outer = span & (dist > radius + 2 * fit) & (dist < 1.5 * radius) & (turn <= np.radians(arc))
-                    if outer.sum() > UPRIGHT_OUTER * len(run):
-                        continue
+                # a square post's faces run on out to its corners, past its inscribed round; a
+                # panel's folds that a circle touches run on past it
+                turn = (np.arctan2(q[:, 1] - centre[1], q[:, 0] - centre[0]) - first) % (2 * np.pi)
+                outer = span & (dist > radius + 2 * fit) & (dist < 1.5 * radius) & (turn <= np.radians(arc))
+                if outer.sum() > (UPRIGHT_OUTER if upright else PIPE_OUTER) * len(run):
+                    continue
                 around = max(8, int(np.ceil(2 * np.pi * radius / spacing)))
                 steps = np.linspace(lo, hi, int(np.ceil((hi - lo) / spacing)) + 1)
                 t, th = (m.ravel() for m in np.meshgrid(steps, np.arange(around) * 2 * np.pi / around))

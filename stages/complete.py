@@ -12,7 +12,8 @@ candidates (`candidates`) each infer the object's whole surface from its observe
 - `fmpnet_adapted`: the same after `adapt_steps` self-supervised steps on the object's own scan
   (test-time adaptation; slow on a CPU);
 - `box`, `cylinder`, `mirror`: the shape priors of `_priors` (upright box, vertical surface of
-  revolution with the scanned profile, reflections across the footprint's mid-planes). A
+  revolution with the scanned profile, reflections across the footprint's mid-planes, each
+  only where the scan bears it out: `_priors.MIRROR_NEW`). A
   mirrored object also gets its levels (`_priors.levels`, `FINISHED`): the horizontal surfaces
   its scan shows below the scanners, its top too where it is below them, carried across it,
   each dropped where a scanner saw through; no reflection restores a top that no side shows.
@@ -80,7 +81,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 95
+VERSION = 98
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),

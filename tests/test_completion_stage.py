@@ -284,11 +284,15 @@ def test_the_whole_scene_occludes_and_a_grazing_surface_is_not_seen_through():
     assert whole.hidden(free, 0.02, normal)[0]
 
 
-def test_a_level_that_stands_where_the_scanner_saw_through_is_dropped(model_file):
+def test_a_level_that_stands_where_the_scanner_saw_through_is_dropped(model_file, monkeypatch):
     # a low plinth with a post at its near corner, 2 m before a scanner 1.6 m up: the top of the
     # post is the object's top, and the level there, which the stage adds to a mirrored object,
     # would span the plinth's footprint, in the air the scanner saw the wall through (at 70
-    # degrees: a steeper plane could not be ruled out), but for the post's shadow
+    # degrees: a steeper plane could not be ruled out), but for the post's shadow. The mirror is
+    # made to reflect a scan seen from one side (which its own check declines: MIRROR_NEW)
+    from dtpipe.stages import _priors
+
+    monkeypatch.setattr(_priors, "MIRROR_NEW", 1.0)
     parts = [((0.8, 0.8, 0.3), (2.0, 0.0, 0.15)), ((0.1, 0.1, 0.6), (1.65, 0.15, 0.6))]
     obj, scene, _ = scanned(parts, res=0.3)
     out = run(obj, scene, model=model_file, select="mirror")
@@ -301,8 +305,6 @@ def test_a_level_that_stands_where_the_scanner_saw_through_is_dropped(model_file
     gap = np.abs(high[:, None, :2] - posts[None]).max(2).min(1)
     # on the posts (5 cm half-width): no level across the plinth (in the post's shadow, 46 points)
     assert len(high) and gap.max() < 0.07
-    from dtpipe.stages import _priors
-
     world = obj.points.astype(np.float64)
     pts, _, _ = _priors.levels(world, 0.02)
     top = pts[pts[:, 2] > 0.8]

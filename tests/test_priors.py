@@ -475,6 +475,23 @@ def test_pipes_leave_beams_boxes_and_tanks_alone():
         assert len(_priors.pipes(pts + rng.normal(0, 0.002, pts.shape), spacing)[0]) == 0
 
 
+def test_pipes_leave_a_panel_folded_round_a_circle_alone():
+    """A console's hood: a 110 degree arc of 0.2 m radius, 1.2 m long and hollow, reads as a pipe
+    (nothing inside it). With a bezel along it, a flat plate across the arc's middle standing
+    2.5-6 cm proud, returns lie just outside the round along its arc (`PIPE_OUTER`): a panel's
+    folds, no pipe."""
+    rng = np.random.default_rng(0)
+    x, t = (m.ravel() for m in np.meshgrid(np.arange(0.0, 1.2, 0.02), np.radians(np.arange(150, 260, 1.0))))
+    hood = np.c_[x, 0.2 * np.cos(t), 1.8 + 0.2 * np.sin(t)]
+    ends = 0.26 * np.array([[np.cos(a), np.sin(a)] for a in np.radians([175, 235])])
+    x, u = (m.ravel() for m in np.meshgrid(np.arange(0.0, 1.2, 0.02), np.linspace(0, 1, 30)))
+    yz = ends[0] + u[:, None] * (ends[1] - ends[0])
+    bezel = np.c_[x, yz[:, 0], 1.8 + yz[:, 1]]
+    for pts, found in ((hood, 1), (np.concatenate([hood, bezel]), 0)):
+        _, _, parts = _priors.pipes(pts + rng.normal(0, 0.002, pts.shape), 0.02)
+        assert len(np.unique(parts)) == found
+
+
 def machine(rng: np.random.Generator) -> np.ndarray:
     """A 2 x 1.2 x 1.3 m body with a 0.8 x 0.6 x 0.5 m head on the middle of its top, scanned from
     the front and both ends at eye height 1.5 m: no top is seen, nor the body's back or the head's."""
@@ -713,18 +730,36 @@ def test_lids_leave_open_and_thin_things_open():
 
 
 def test_strays_off_an_edge_neither_widen_the_mirror_nor_raise_a_top():
-    """A 1.2 x 0.8 m table top at 0.75 m seen on its front half, with 8 mixed pixels trailing up
-    to 30 cm off its right end (5 spacings and more) and 2-4 cm above it, each on its own ray: the reflection stays on
-    the table and its level at its top."""
-    top = grid((0.0, 1.2), (0.0, 0.4), (0.75,))
-    front = grid((0.0, 1.2), (0.0,), (0.0, 0.75))
+    """A 1.2 x 0.8 m table top at 0.75 m seen whole with its front and back, with 8 mixed pixels
+    trailing up to 30 cm off its right end (5 spacings and more) and 2-4 cm above it, each on its
+    own ray: the reflection stays on the table and its level at its top."""
+    top = grid((0.0, 1.2), (0.0, 0.8), (0.75,))
+    sides = [grid((0.0, 1.2), (y,), (0.0, 0.75)) for y in (0.0, 0.8)]
     off = np.array([0.1, 0.2, 0.12, 0.25, 0.14, 0.18, 0.3, 0.16])
     strays = np.c_[1.2 + off, np.linspace(0.0, 0.4, 8), 0.77 + 0.02 * (off > 0.15)]
-    pts = np.concatenate([top, front, strays])
+    pts = np.concatenate([top, *sides, strays])
     reflected, _ = _priors.mirror(pts, 0.02)
-    assert reflected[:, 0].min() > -0.02 and reflected[:, 0].max() < 1.22
+    assert len(reflected) and reflected[:, 0].min() > -0.02 and reflected[:, 0].max() < 1.22
     levels, normals, _ = _priors.levels(pts, 0.02, eye=1.5)
     assert np.abs(levels[normals[:, 2] > 0, 2] - 0.75).max() < 0.01
+
+
+def test_the_mirror_reflects_what_the_scan_bears_out_and_guesses_nothing():
+    """A 1.6 x 0.8 m console 1.4 m tall whose front (+y) steps back to a desk at 0.9 m, seen
+    all round: each reflection lands on the scan (but for the desk), and the mirror gives all
+    three. Seen only from behind and its ends, its back turned to its front lands where
+    nothing was seen (`MIRROR_NEW`): no reflection."""
+    back = grid((0.0, 1.6), (0.0,), (0.0, 1.4))
+    ends = [grid((x,), (0.0, 0.8), (0.0, 0.9)) for x in (0.0, 1.6)]
+    ends += [grid((x,), (0.0, 0.4), (0.9, 1.4)) for x in (0.0, 1.6)]
+    front = [grid((0.0, 1.6), (0.8,), (0.0, 0.9)), grid((0.0, 1.6), (0.4, 0.8), (0.9,)),
+             grid((0.0, 1.6), (0.4,), (0.9, 1.4))]  # fmt: skip
+    top = grid((0.0, 1.6), (0.0, 0.4), (1.4,))
+    whole = np.concatenate([back, *ends, *front, top])
+    reflected, _ = _priors.mirror(whole, 0.02)
+    assert len(reflected) == 3 * len(whole)
+    behind = np.concatenate([back, *ends[:2]])
+    assert len(_priors.mirror(behind, 0.02)[0]) == 0
 
 
 @pytest.mark.parametrize("name", sorted(_priors.PRIORS))
