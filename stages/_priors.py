@@ -772,7 +772,7 @@ def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:
     where nothing was seen (a console seen from behind, its back turned to its front) is a
     guess the scan cannot check, and the copies that it can check say nothing of it."""
     from dtpipe.completion.freespace import FILL
-    from dtpipe.stages.complete import _nearest
+    from dtpipe.stages import _o3d
 
     points = _joined(points)
     c, r, _, _, _ = footprint(points, square=True)
@@ -781,7 +781,8 @@ def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:
     for flip in ((-1, 1), (1, -1), (-1, -1)):
         xy = (local * np.array(flip)) @ r.T + c
         out.append(np.c_[xy, points[:, 2]])
-        if (_nearest(out[-1], points)[1] > FILL * spacing).mean() > MIRROR_NEW:
+        off = np.linalg.norm(out[-1] - points[_o3d.nearest(points, out[-1])], axis=1)
+        if (off > FILL * spacing).mean() > MIRROR_NEW:
             return np.zeros((0, 3)), None
     return np.concatenate(out), None
 

@@ -45,7 +45,7 @@ VERSION = 6
 ROUND_FIT = 0.9  # join_round: the share of a cluster's voxels on its plan circle that makes it round ...
 ROUND_ARC = 60.0  # ... the degrees of that circle they span, at least ...
 ROUND_RADIUS = (0.15, 3.0)  # ... and its radius, metres (a tank's, not a wall's)
-ROUND_HEIGHT = 0.5  # join_round: the share of the lower cluster's height range the two must share
+ROUND_HEIGHT = 0.5  # join_round: the share of the shorter cluster's height range the two must share
 MAX_LISTED = 50  # dropped clusters listed in the collection's meta, largest first
 TAKES = (In(PointCloud, "cloud"),)
 GIVES = Collection[PointCloud]
@@ -214,7 +214,7 @@ def _join_near(clusters: list[np.ndarray], pts: np.ndarray, gap: float) -> list[
 def _join_round(clusters: list[np.ndarray], pts: np.ndarray, reach: float) -> list[np.ndarray]:
     """Union clusters (index arrays into `pts`, (n, 3)) with a round one when `ROUND_FIT` of their
     points lie within `reach` of its circle in plan and their height ranges overlap by
-    `ROUND_HEIGHT` of the lower's. A cluster is round where `ROUND_FIT` of its points lie within
+    `ROUND_HEIGHT` of the shorter's. A cluster is round where `ROUND_FIT` of its points lie within
     `reach` of their least-squares circle (`ROUND_RADIUS`), over `ROUND_ARC` degrees of it."""
     from dtpipe.stages._priors import _arc, circle
 
@@ -241,8 +241,8 @@ def _join_round(clusters: list[np.ndarray], pts: np.ndarray, reach: float) -> li
     for k, (centre, r) in round_.items():
         for j in range(len(clusters)):
             shared = min(z[k][1], z[j][1]) - max(z[k][0], z[j][0])
-            lower = min(z[k][1] - z[k][0], z[j][1] - z[j][0])
-            if j != k and root(j) != root(k) and shared >= ROUND_HEIGHT * lower \
+            shorter = min(z[k][1] - z[k][0], z[j][1] - z[j][0])
+            if j != k and root(j) != root(k) and shared >= ROUND_HEIGHT * shorter \
                     and (off(j, centre, r) <= reach).mean() >= ROUND_FIT:  # fmt: skip
                 parent[root(j)] = root(k)
     groups: dict[int, list[int]] = {}
