@@ -47,7 +47,7 @@ UNSEEN = {
     # seed 1's meshes in other layouts: run once, then fixed where they failed (a tank split in
     # two, a console mirrored front to back, a console's folds read as a pipe)
     **{seed: ["kuka_kr6r900sixx", "aws_shelf_d", "gz_control_console"] for seed in range(10, 15)},
-    # run once, after those fixes, with nothing changed for them
+    # run after those fixes; seed 16 then failed to register (fixed), nothing else changed for them
     15: ["ur10e", "aws_pallet_jack_b", "gz_control_console"],
     16: ["fanuc_m20ia", "ariac_conveyor", "gz_cabinet"],
     17: ["abb_irb2400", "ifra_conveyor", "aws_shelf_d"],
