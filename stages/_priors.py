@@ -1327,7 +1327,7 @@ def _circle_fit(p: np.ndarray, centre: np.ndarray, radius: float, steps: int = 1
     return x[:2], float(x[2])
 
 
-def _arc(angles: np.ndarray, step: float = 10.0) -> tuple[float, float]:
+def longest_arc(angles: np.ndarray, step: float = 10.0) -> tuple[float, float]:
     """The longest stretch of a circle's `step`-degree sectors that angles (k,) (radians) each
     fill -> its degrees and its first angle (radians)."""
     bins = int(round(360 / step))
@@ -1438,7 +1438,7 @@ def pipes(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, n
             cuts = np.flatnonzero(np.diff(a) > PIPE_GAP)
             for lo, hi in zip(a[np.r_[0, cuts + 1]], a[np.r_[cuts, len(a) - 1]], strict=True):
                 run = mine[(along[mine] >= lo) & (along[mine] <= hi)]
-                arc, first = _arc(np.arctan2(*(q[run] - centre).T[::-1]))
+                arc, first = longest_arc(np.arctan2(*(q[run] - centre).T[::-1]))
                 span, dist = (along >= lo) & (along <= hi), np.linalg.norm(q - centre, axis=1)
                 inside = span & (dist < radius - 2 * fit)
                 length, need = (PIPE_RISE, UPRIGHT_ARC) if upright else (max(0.3, PIPE_LENGTH * radius), PIPE_ARC)

@@ -216,7 +216,7 @@ def _join_round(clusters: list[np.ndarray], pts: np.ndarray, reach: float) -> li
     points lie within `reach` of its circle in plan and their height ranges overlap by
     `ROUND_HEIGHT` of the shorter's. A cluster is round where `ROUND_FIT` of its points lie within
     `reach` of their least-squares circle (`ROUND_RADIUS`), over `ROUND_ARC` degrees of it."""
-    from dtpipe.stages._priors import _arc, circle
+    from dtpipe.stages._priors import circle, longest_arc
 
     def off(k: int, centre: np.ndarray, r: float) -> np.ndarray:
         return np.abs(np.linalg.norm(pts[clusters[k], :2] - centre, axis=1) - r)
@@ -226,7 +226,7 @@ def _join_round(clusters: list[np.ndarray], pts: np.ndarray, reach: float) -> li
         if len(c) < 8:
             continue
         centre, r = circle(pts[c, :2])
-        span, _ = _arc(np.arctan2(*(pts[c, :2] - centre).T[::-1]))
+        span, _ = longest_arc(np.arctan2(*(pts[c, :2] - centre).T[::-1]))
         on = (off(k, centre, r) <= reach).mean()
         if ROUND_RADIUS[0] <= r <= ROUND_RADIUS[1] and span >= ROUND_ARC and on >= ROUND_FIT:
             round_[k] = (centre, r)
