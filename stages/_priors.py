@@ -777,14 +777,12 @@ def mirror(points: np.ndarray, spacing: float) -> tuple[np.ndarray, None]:
     points = _joined(points)
     c, r, _, _, _ = footprint(points, square=True)
     local = (points[:, :2] - c) @ r  # box frame
-    out = []
-    for flip in ((-1, 1), (1, -1), (-1, -1)):
-        xy = (local * np.array(flip)) @ r.T + c
-        out.append(np.c_[xy, points[:, 2]])
-        off = np.linalg.norm(out[-1] - points[_o3d.nearest(points, out[-1])], axis=1)
-        if (off > FILL * spacing).mean() > MIRROR_NEW:
-            return np.zeros((0, 3)), None
-    return np.concatenate(out), None
+    flips = np.array([(-1, 1), (1, -1), (-1, -1)], float)
+    copies = np.concatenate([np.c_[(local * flip) @ r.T + c, points[:, 2]] for flip in flips])
+    off = np.linalg.norm(copies - points[_o3d.nearest(points, copies)], axis=1)
+    if ((off > FILL * spacing).reshape(len(flips), -1).mean(1) > MIRROR_NEW).any():
+        return np.zeros((0, 3)), None
+    return copies, None
 
 
 def _facet_planes(pts: np.ndarray, normals: np.ndarray, fit: float, rng: np.random.Generator):
