@@ -23,6 +23,7 @@ normals (m, 3), or None where the prior does not know them:
   them (the stage adds them to every object);
 - `boards`: both faces of every board the scan shows from above, from below or only at its
   upright edge, carried across the object (shelf boards above the scanners or at their height;
+  a rack's decks seen from afar, at pieces of their front edges only, back to the rack's back;
   the stage adds them to every object);
 - `facets`: every flat face of the scan over the hull of what it shows of it, where a scanner
   met it at a grazing angle or a neighbour's shadow crosses it, and between two pieces of it in
@@ -67,6 +68,9 @@ SLAB = 0.2  # levels: a level whose rim's walls stop within this below it tops a
 EDGE_CLEAR = 0.1  # boards: m of nothing above and below a board's edge, seen alone (and below it, beside it)
 EDGE_UPRIGHT = 0.1  # boards: the vertical share of an edge's normals, at most (within 6 degrees of level)
 BOARD_SPAN = 0.3  # boards: the share of the object's longer side a board's face or edge must show along
+FRONT_RIM = 0.05  # boards: m from the footprint's long side within which a board's front edge seen from afar lies ...
+FRONT_RUN = 2 / 3  # ... from end to end: over this share of the side, first to last
+FRONT_DENSE = 0.25  # ... back to the farthest line of cells along it with this share of the median line's points
 BOARD_END = 0.15  # boards: m from the object's end within which a board's edge seen only there lies (the rack seen end on) ...
 END_WITHIN = 0.8  # ... and the share of it that must lie within a board that spans the object
 BOARD_REACH = 0.15  # boards: m inside its carried extent within which a board's face returns end where it does (posts round it stick out)
@@ -539,6 +543,29 @@ class _Levels:
         """The cells that cover `metres`, at least."""
         return int(np.ceil(metres / self.cell))
 
+    def front(self, cells: np.ndarray) -> np.ndarray | None:
+        """The cells (bool grid) from the footprint's long side back to the object's back, over
+        the length that the cells (k, 2) of an edge run along that side (those within
+        `FRONT_RIM` of it, at least `LID_EDGE`), where they run from end to end (`FRONT_RUN` of
+        it, first to last); else None. The back: the farthest line of cells along the side that
+        holds `FRONT_DENSE` of the median line's points (strays behind a rack, the mixed pixels
+        between it and the wall, are sparse)."""
+        a = int(np.argmax(self.shape))
+        depth, rim = self.shape[1 - a], self.cells(FRONT_RIM)
+        near = np.median(cells[:, 1 - a]) < depth / 2  # the front is the low side
+        side = cells[:, 1 - a] if near else depth - 1 - cells[:, 1 - a]
+        along = cells[side < rim, a]
+        if len(along) < LID_EDGE or along.max() - along.min() + 1 < FRONT_RUN * self.shape[a]:
+            return None
+        lines = np.bincount(self.ij[:, 1 - a], minlength=depth)
+        dense = np.flatnonzero(lines >= FRONT_DENSE * np.median(lines[lines > 0]))
+        run = [slice(None), slice(None)]
+        run[a] = slice(int(along.min()), int(along.max()) + 1)
+        run[1 - a] = slice(0, int(dense.max()) + 1) if near else slice(int(dense.min()), depth)
+        out = np.zeros(tuple(self.shape), bool)
+        out[tuple(run)] = True
+        return out
+
     def span(self, cells: np.ndarray, shorter: bool = False) -> float:
         """The share of the footprint's longer side (or `shorter` one) along which the cells (k, 2) lie."""
         a = int(np.argmin(self.shape) if shorter else np.argmax(self.shape))
@@ -678,7 +705,10 @@ def boards(
     edge (`_Levels.edges`) down from it, its underside where that edge stops; seen from below
     above them with an edge up from it, its top likewise; or seen only at its edge (a board at the
     scanners' height). A board's face or lone edge runs along `BOARD_SPAN` of the object (a box
-    on a shelf is no board), or, seen only along its end (a rack seen end on: an edge within
+    on a shelf is no board); an edge seen in pieces too few for that (a rack's deck seen from
+    afar, at grazing angles, its boxes hiding the rest) is one where they lie along the
+    object's front and run from end to end (`_Levels.front`), and spans the object from there
+    back to its back; or, seen only along its end (a rack seen end on: an edge within
     `BOARD_END` of it, along `BOARD_SPAN` of the shorter side, as thick as the widest board and
     `END_WITHIN` over it), takes the widest board's extent; a face with no such edge is none
     either (a cabinet's top, pipes' bottoms seen from below: their sides curve); nor is a slab whose inside holds returns away
@@ -719,6 +749,9 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
     edges = g.edges()  # a face's edge shows its thickness; an edge seen alone must span the object too
     lone = [((lo, hi), "edge") for lo, hi, at in edges if g.span(at) >= BOARD_SPAN
             and not any(lo - band <= h <= hi + band for h, _ in faces)]  # fmt: skip
+    # a board seen from afar at its front edge alone: few returns, but along the front from end to end
+    fronts = [((lo, hi), "edge", over) for lo, hi, at in edges if g.span(at) < BOARD_SPAN
+              and not any(lo - band <= h <= hi + band for h, _ in faces) and (over := g.front(at)) is not None]  # fmt: skip
     # a board seen only at the rack's end: an edge there along its shorter side, as thick as one that spans it
     ends = [(lo, hi, at) for lo, hi, at in edges if g.span(at) < BOARD_SPAN and g.span(at, shorter=True) >= BOARD_SPAN
             and not any(lo - band <= h <= hi + band for h, _ in faces)]  # fmt: skip
@@ -752,6 +785,7 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
     faces = [(h, seen) for h, seen in faces
              if seen == "top" or g.deep(ij[flat & (np.abs(pts[:, 2] - h) <= band)]) > RAIL]  # fmt: skip
     boards_found = [b for b in (board(h, seen) for h, seen in faces + lone) if b]
+    boards_found += [b for b in (board(h, seen, over=over) for h, seen, over in fronts) if b]
     if boards_found and ends:  # the widest board found: what a board seen at the rack's end spans too
         (top, _, widest), (bottom, _, _) = max(boards_found, key=lambda b: b[0][2].sum())
         widest, a = dilate(widest), int(np.argmax(g.shape))

@@ -20,7 +20,8 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   Every object, whatever was chosen, gets the undersides of the slabs its scan shows from above
   (`_priors.undersides`): no scanner above a table sees under its top; with `boards`, both faces
   of each board its scan shows from above, from below or only at its edge, carried across it
-  (`_priors.boards`: a shelf board above the scanners, or at their height; kept only where no
+  (`_priors.boards`: a shelf board above the scanners, or at their height, a rack's deck seen
+  from afar at pieces of its front edge; kept only where no
   scanner saw through `OPAQUE` of it, or, where the scan shows one face of it, cut back from
   what a scanner saw through, `TRIM`: a table's top running on into a notch); with
   `facets`, each flat face filled over the hull of what the scan shows of it, and between two
@@ -81,7 +82,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 99
+VERSION = 100
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),

@@ -248,6 +248,35 @@ def test_boards_end_where_their_faces_do_not_at_the_posts_standing_proud_of_them
     assert pts[:, 1].max() > 0.57 and pts[:, 0].min() < 0.1 and pts[:, 0].max() > 2.9
 
 
+def far_rack(pieces: tuple[float, float] = (0.0, 3.9), inset: float = 0.0) -> np.ndarray:
+    """A 3.9 x 0.9 m rack seen from afar in front (y < 0) and at its end (x = 0): 5 cm decks at
+    0.74, 1.38 and 2.0 m of which the scan shows only pieces of the front edge 6 cm long every 50 cm
+    between x = `pieces` (`inset` behind the front), boxes set back 20 cm on them (their fronts),
+    the end frame across its depth, and sparse strays 2-25 cm behind it (mixed pixels off the wall)."""
+    rng = np.random.default_rng(3)
+    posts = [grid((x, x + 0.04), (y,), (0.0, 2.6)) for x in (0.0, 3.86) for y in (0.0, 0.9)]
+    frame = [grid((0.0,), (0.0, 0.9), (0.0, 2.6))]
+    edges = [grid((x, x + 0.06), (inset,), (z - 0.05, z), 0.01) for z in (0.74, 1.38, 2.0)
+             for x in np.arange(pieces[0] + 0.1, pieces[1] - 0.1, 0.5)]  # fmt: skip
+    boxes = [grid((x, x + 0.6), (0.2,), (z, z + 0.4)) for z in (0.74, 1.38, 2.0) for x in (0.2, 1.1, 2.0, 2.9)]
+    strays = np.c_[rng.uniform(0.0, 3.9, 150), rng.uniform(0.92, 1.15, 150), rng.uniform(0.3, 2.6, 150)]
+    return np.concatenate(posts + frame + edges + boxes + [strays])
+
+
+def test_boards_carry_a_board_seen_from_afar_only_at_pieces_of_its_front_edge_back_to_the_rack():
+    pts, normals, parts = _priors.boards(far_rack(), 0.02, eye=1.5)
+    assert len(np.unique(parts)) == 3
+    for lo, hi in ((0.69, 0.74), (1.33, 1.38), (1.95, 2.0)):
+        for z, up in ((hi, True), (lo, False)):
+            face = pts[((normals[:, 2] > 0) == up) & (np.abs(pts[:, 2] - z) < 0.011)]
+            assert len(face) > 0.6 * 3.9 * 0.9 / 0.02**2, (z, up)  # 8,800 a spacing apart
+            assert face[:, 1].min() > -0.03 and face[:, 1].max() > 0.85  # to the back ...
+            assert face[:, 1].max() < 0.96  # ... not into the strays behind it
+    # pieces along half its length only, or a line of them 20 cm behind the front: no board
+    for rack in (far_rack(pieces=(0.0, 1.9)), far_rack(inset=0.2)):
+        assert len(_priors.boards(rack, 0.02, eye=1.5)[0]) == 0
+
+
 def test_boards_take_a_rail_seen_from_below_for_none():
     """A rack's 4 cm top rail along its front at 2.3 m, seen from below (its underside and front
     face): no board, where a board seen from below on its front 20 cm is one."""
