@@ -704,8 +704,9 @@ def boards(
     height): seen from above below the scanners (`eye`: the lowest one's height) with an upright
     edge (`_Levels.edges`) down from it, its underside where that edge stops; seen from below
     above them with an edge up from it, its top likewise; or seen only at its edge (a board at the
-    scanners' height). A board's face or lone edge runs along `BOARD_SPAN` of the object (a box
-    on a shelf is no board); an edge seen in pieces too few for that (a rack's deck seen from
+    scanners' height). A board's face, with its edge (a neighbour hides some of its face, the
+    angle some of its edge), or its lone edge runs along `BOARD_SPAN` of the object (a box on
+    a shelf is no board); an edge seen in pieces too few for that (a rack's deck seen from
     afar, at grazing angles, its boxes hiding the rest) is one where they lie along the
     object's front and run from end to end (`_Levels.front`), and spans the object from there
     back to its back; or, seen only along its end (a rack seen end on: an edge within
@@ -745,8 +746,13 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
     flat = g.nz > 0.9
     faces: list = [(h, "top" if h < eye else "under") for h in _heights(pts[flat, 2], g.z0, g.gap,
              LEVEL_AREA / max(spacing, 1e-3) ** 2 / 2)]  # fmt: skip
-    faces = [(h, seen) for h, seen in faces if g.span(ij[flat & (np.abs(pts[:, 2] - h) <= band)]) >= BOARD_SPAN]  # fmt: skip
     edges = g.edges()  # a face's edge shows its thickness; an edge seen alone must span the object too
+
+    def shown(h: float, seen: str) -> np.ndarray:  # the cells of a face and of its edge
+        edge = [at for lo, hi, at in edges if abs((hi if seen == "top" else lo) - h) <= band][:1]
+        return np.concatenate([ij[flat & (np.abs(pts[:, 2] - h) <= band)], *edge])
+
+    faces = [(h, seen) for h, seen in faces if g.span(shown(h, seen)) >= BOARD_SPAN]
     lone = [((lo, hi), "edge") for lo, hi, at in edges if g.span(at) >= BOARD_SPAN
             and not any(lo - band <= h <= hi + band for h, _ in faces)]  # fmt: skip
     # a board seen from afar at its front edge alone: few returns, but along the front from end to end

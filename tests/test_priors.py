@@ -248,6 +248,25 @@ def test_boards_end_where_their_faces_do_not_at_the_posts_standing_proud_of_them
     assert pts[:, 1].max() > 0.57 and pts[:, 0].min() < 0.1 and pts[:, 0].max() > 2.9
 
 
+def test_boards_count_a_boards_edge_with_its_face_along_the_object():
+    """A 3 x 0.6 m shelf's 4 cm board at 1.9 m, above the scanner: seen from below on its first
+    0.7 m (a neighbour hides the rest) and at its front edge over 0.8 m further on; each shows it
+    along less than `BOARD_SPAN` of the shelf, together along more, so it is a board, carried to
+    the back. Face and edge along the same 0.7 m are none."""
+    posts = [grid((x, x + 0.04), (y,), (0.0, 2.2)) for x in (0.0, 2.96) for y in (0.0, 0.6)]
+    under = grid((0.04, 0.7), (0.0, 0.3), (1.9,))
+
+    def board_of(*edges: tuple[float, float]) -> np.ndarray:
+        pts, normals, _ = _priors.boards(np.concatenate(posts + [under] + [grid(e, (0.0,), (1.9, 1.94), 0.01)
+                                                                            for e in edges]), 0.02, eye=1.5)  # fmt: skip
+        return pts[np.abs(pts[:, 2] - 1.92) < 0.03]
+
+    board = board_of((1.5, 2.3))
+    assert len(board) > 0.8 * 2 * 2.9 * 0.6 / 0.02**2  # both faces, 8,700 each a spacing apart
+    assert board[:, 1].max() > 0.55 and board[:, 0].min() < 0.1 and board[:, 0].max() > 2.9
+    assert len(board_of((0.04, 0.7))) == 0
+
+
 def far_rack(pieces: tuple[float, float] = (0.0, 3.9), inset: float = 0.0) -> np.ndarray:
     """A 3.9 x 0.9 m rack seen from afar in front (y < 0) and at its end (x = 0): 5 cm decks at
     0.74, 1.38 and 2.0 m of which the scan shows only pieces of the front edge 6 cm long every 50 cm
