@@ -543,6 +543,13 @@ class _Levels:
         """The cells that cover `metres`, at least."""
         return int(np.ceil(metres / self.cell))
 
+    def front_cells(self, cells: np.ndarray) -> np.ndarray:
+        """The cells (k, 2) within `FRONT_RIM` of the footprint's long side that most of them lie nearer to."""
+        a = int(np.argmax(self.shape))
+        depth = self.shape[1 - a]
+        side = cells[:, 1 - a] if np.median(cells[:, 1 - a]) < depth / 2 else depth - 1 - cells[:, 1 - a]
+        return cells[side < self.cells(FRONT_RIM)]
+
     def front(self, cells: np.ndarray) -> np.ndarray | None:
         """The cells (bool grid) from the footprint's long side back to the object's back, over
         the length that the cells (k, 2) of an edge run along that side (those within
@@ -711,7 +718,9 @@ def boards(
     object's front and run from end to end (`_Levels.front`), and spans the object from there
     back to its back; or, seen only along its end (a rack seen end on: an edge within
     `BOARD_END` of it, along `BOARD_SPAN` of the shorter side, as thick as the widest board and
-    `END_WITHIN` over it), takes the widest board's extent; a face with no such edge is none
+    `END_WITHIN` over it), takes the widest board's extent; one along its front too short for
+    a board of its own, as thick as boards found, its front cells `END_WITHIN` over what they
+    all cover (a rack's middle deck seen between the boxes on it), takes that; a face with no such edge is none
     either (a cabinet's top, pipes' bottoms seen from below: their sides curve); nor is a slab whose inside holds returns away
     from its rim (`_Levels.hollow` over `BOARD_SOLID`: a row of pipes seen from below and in
     front, a frame), nor an underside whose returns run less than `RAIL` across (a top rail's).
@@ -758,6 +767,9 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
     # a board seen from afar at its front edge alone: few returns, but along the front from end to end
     fronts = [((lo, hi), "edge", over) for lo, hi, at in edges if g.span(at) < BOARD_SPAN
               and not any(lo - band <= h <= hi + band for h, _ in faces) and (over := g.front(at)) is not None]  # fmt: skip
+    # an edge along the front too short for a board of its own: as thick as boards that span the rack, another
+    inline = [(lo, hi, at) for lo, hi, at in edges if g.span(at) < BOARD_SPAN
+              and not any(lo - band <= h <= hi + band for h, _ in faces)]  # fmt: skip
     # a board seen only at the rack's end: an edge there along its shorter side, as thick as one that spans it
     ends = [(lo, hi, at) for lo, hi, at in edges if g.span(at) < BOARD_SPAN and g.span(at, shorter=True) >= BOARD_SPAN
             and not any(lo - band <= h <= hi + band for h, _ in faces)]  # fmt: skip
@@ -800,6 +812,16 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
             if (min(along, g.shape[a] * g.cell - along) <= BOARD_END and abs((hi - lo) - (top - bottom)) <= g.gap
                     and widest[at[:, 0], at[:, 1]].mean() >= END_WITHIN):  # fmt: skip
                 boards_found += [b for b in [board((lo, hi), "edge", over=widest)] if b]
+    # ... over what those boards all cover (one board's overreach, a top frame's, carries it no farther)
+    for lo, hi, at in inline:
+        alike = [top[2] & under[2] for top, under in boards_found if abs((top[0] - under[0]) - (hi - lo)) <= g.gap]
+        rim = g.front_cells(at)
+        if not alike or len(rim) < LID_EDGE or any(abs(b[0][0] - hi) <= band or abs(b[1][0] - lo) <= band
+                                                   for b in boards_found):  # fmt: skip
+            continue
+        common = np.logical_and.reduce(alike)
+        if dilate(common)[rim[:, 0], rim[:, 1]].mean() >= END_WITHIN:
+            boards_found += [b for b in [board((lo, hi), "edge", over=common)] if b]
     return boards_found
 
 

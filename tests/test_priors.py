@@ -234,6 +234,26 @@ def test_boards_carry_a_board_seen_only_at_the_racks_end_across_the_board_that_s
     assert len(np.unique(parts)) == 1 and not (pts[:, 2] > 0.6).any()
 
 
+def test_boards_take_an_edge_along_the_front_as_thick_as_the_racks_board_for_another():
+    """A 3 x 0.6 m rack: its 4 cm bottom board seen from above all over, and a board at the
+    scanners' height seen only at its front edge along 0.7 m (under `BOARD_SPAN`): as thick as
+    the bottom board and along the front within it, it spans the rack as that board does. An
+    edge there twice as thick, or as thick but 30 cm back from the front, is none."""
+    posts = [grid((x, x + 0.04), (y,), (0.0, 2.0)) for x in (0.0, 2.96) for y in (0.0, 0.56)]
+    bottom = [grid((0.0, 3.0), (0.0, 0.6), (0.5,)), grid((0.0, 3.0), (0.0,), (0.46, 0.5), 0.01)]
+
+    def boards_at_1_4(lo: float, y: float) -> np.ndarray:
+        edge = grid((0.5, 1.2), (y,), (lo, 1.4), 0.01)
+        pts, normals, _ = _priors.boards(np.concatenate(posts + bottom + [edge]), 0.02, eye=1.45)
+        return pts[(pts[:, 2] > 1.2) & (pts[:, 2] < 1.5)]
+
+    board = boards_at_1_4(1.36, 0.0)
+    assert len(board) > 0.8 * 2 * 3.0 * 0.6 / 0.02**2  # both faces, 4,500 each a spacing apart
+    assert board[:, 0].min() < 0.1 and board[:, 0].max() > 2.9 and np.ptp(board[:, 1]) > 0.55
+    assert np.isin(np.round(board[:, 2], 3), [1.36, 1.4]).all()
+    assert len(boards_at_1_4(1.3, 0.0)) == 0 and len(boards_at_1_4(1.36, 0.3)) == 0
+
+
 def test_boards_end_where_their_faces_do_not_at_the_posts_standing_proud_of_them():
     """A 3 x 0.6 m shelf whose four posts stand 8 cm proud of its boards in front and behind,
     its boards at 0.4 and 0.9 m seen from above all over: each board's faces end within a
