@@ -558,10 +558,9 @@ class _Levels:
         holds `FRONT_DENSE` of the median line's points (strays behind a rack, the mixed pixels
         between it and the wall, are sparse)."""
         a = int(np.argmax(self.shape))
-        depth, rim = self.shape[1 - a], self.cells(FRONT_RIM)
+        depth = self.shape[1 - a]
         near = np.median(cells[:, 1 - a]) < depth / 2  # the front is the low side
-        side = cells[:, 1 - a] if near else depth - 1 - cells[:, 1 - a]
-        along = cells[side < rim, a]
+        along = self.front_cells(cells)[:, a]
         if len(along) < LID_EDGE or along.max() - along.min() + 1 < FRONT_RUN * self.shape[a]:
             return None
         lines = np.bincount(self.ij[:, 1 - a], minlength=depth)
@@ -762,17 +761,13 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
         return np.concatenate([ij[flat & (np.abs(pts[:, 2] - h) <= band)], *edge])
 
     faces = [(h, seen) for h, seen in faces if g.span(shown(h, seen)) >= BOARD_SPAN]
-    lone = [((lo, hi), "edge") for lo, hi, at in edges if g.span(at) >= BOARD_SPAN
-            and not any(lo - band <= h <= hi + band for h, _ in faces)]  # fmt: skip
-    # a board seen from afar at its front edge alone: few returns, but along the front from end to end
-    fronts = [((lo, hi), "edge", over) for lo, hi, at in edges if g.span(at) < BOARD_SPAN
-              and not any(lo - band <= h <= hi + band for h, _ in faces) and (over := g.front(at)) is not None]  # fmt: skip
-    # an edge along the front too short for a board of its own: as thick as boards that span the rack, another
-    inline = [(lo, hi, at) for lo, hi, at in edges if g.span(at) < BOARD_SPAN
-              and not any(lo - band <= h <= hi + band for h, _ in faces)]  # fmt: skip
+    alone = [(lo, hi, at) for lo, hi, at in edges if not any(lo - band <= h <= hi + band for h, _ in faces)]
+    lone = [((lo, hi), "edge") for lo, hi, at in alone if g.span(at) >= BOARD_SPAN]
+    short = [(lo, hi, at) for lo, hi, at in alone if g.span(at) < BOARD_SPAN]  # too little for a board of its own ...
+    # ... but a board seen from afar at its front edge alone: few returns, along the front from end to end
+    fronts = [((lo, hi), "edge", over) for lo, hi, at in short if (over := g.front(at)) is not None]
     # a board seen only at the rack's end: an edge there along its shorter side, as thick as one that spans it
-    ends = [(lo, hi, at) for lo, hi, at in edges if g.span(at) < BOARD_SPAN and g.span(at, shorter=True) >= BOARD_SPAN
-            and not any(lo - band <= h <= hi + band for h, _ in faces)]  # fmt: skip
+    ends = [(lo, hi, at) for lo, hi, at in short if g.span(at, shorter=True) >= BOARD_SPAN]
 
     def edge_of(h: float, seen: str) -> tuple[float, float] | None:  # the edge of a face seen from above or below
         return next(((lo, hi) for lo, hi, _ in edges if abs((hi if seen == "top" else lo) - h) <= band), None)
@@ -812,8 +807,9 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
             if (min(along, g.shape[a] * g.cell - along) <= BOARD_END and abs((hi - lo) - (top - bottom)) <= g.gap
                     and widest[at[:, 0], at[:, 1]].mean() >= END_WITHIN):  # fmt: skip
                 boards_found += [b for b in [board((lo, hi), "edge", over=widest)] if b]
-    # ... over what those boards all cover (one board's overreach, a top frame's, carries it no farther)
-    for lo, hi, at in inline:
+    # an edge along the front as thick as boards found: another, over what they all cover (one
+    # board's overreach, a top frame's seen from below, carries it no farther)
+    for lo, hi, at in short:
         alike = [top[2] & under[2] for top, under in boards_found if abs((top[0] - under[0]) - (hi - lo)) <= g.gap]
         rim = g.front_cells(at)
         if not alike or len(rim) < LID_EDGE or any(abs(b[0][0] - hi) <= band or abs(b[1][0] - lo) <= band
