@@ -756,9 +756,12 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
              LEVEL_AREA / max(spacing, 1e-3) ** 2 / 2)]  # fmt: skip
     edges = g.edges()  # a face's edge shows its thickness; an edge seen alone must span the object too
 
+    def edge_of(h: float, seen: str) -> tuple[float, float, np.ndarray] | None:  # of a face seen from above or below
+        return next((e for e in edges if abs((e[1] if seen == "top" else e[0]) - h) <= band), None)
+
     def shown(h: float, seen: str) -> np.ndarray:  # the cells of a face and of its edge
-        edge = [at for lo, hi, at in edges if abs((hi if seen == "top" else lo) - h) <= band][:1]
-        return np.concatenate([ij[flat & (np.abs(pts[:, 2] - h) <= band)], *edge])
+        edge = edge_of(h, seen)
+        return np.concatenate([ij[flat & (np.abs(pts[:, 2] - h) <= band)], *([] if edge is None else [edge[2]])])
 
     faces = [(h, seen) for h, seen in faces if g.span(shown(h, seen)) >= BOARD_SPAN]
     alone = [(lo, hi, at) for lo, hi, at in edges if not any(lo - band <= h <= hi + band for h, _ in faces)]
@@ -768,9 +771,6 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
     fronts = [((lo, hi), "edge", over) for lo, hi, at in short if (over := g.front(at)) is not None]
     # a board seen only at the rack's end: an edge there along its shorter side, as thick as one that spans it
     ends = [(lo, hi, at) for lo, hi, at in short if g.span(at, shorter=True) >= BOARD_SPAN]
-
-    def edge_of(h: float, seen: str) -> tuple[float, float] | None:  # the edge of a face seen from above or below
-        return next(((lo, hi) for lo, hi, _ in edges if abs((hi if seen == "top" else lo) - h) <= band), None)
 
     def board(h, seen: str, over: np.ndarray | None = None) -> list[tuple[float, float, np.ndarray]]:
         """Both faces of the board at face height `h` (or edge (lo, hi)): (height, normal z, region) each."""

@@ -205,9 +205,14 @@ def _join_near(clusters: list[np.ndarray], pts: np.ndarray, gap: float) -> list[
     of = np.concatenate([np.full(len(c), k) for k, c in enumerate(clusters)])
     plan = np.c_[pts[members, :2], np.zeros(len(members))]
     linked = np.asarray(_o3d.cloud(plan).cluster_dbscan(gap, 1))  # min_points 1: pure connectivity
+    return _grouped(clusters, [int(linked[of == k][0]) for k in range(len(clusters))])
+
+
+def _grouped(clusters: list[np.ndarray], labels: list[int]) -> list[np.ndarray]:
+    """The clusters (index arrays) of each label (one per cluster) joined, in the order labels first appear."""
     groups: dict[int, list[int]] = {}
-    for k in range(len(clusters)):
-        groups.setdefault(int(linked[of == k][0]), []).append(k)
+    for k, label in enumerate(labels):
+        groups.setdefault(label, []).append(k)
     return [np.sort(np.concatenate([clusters[k] for k in ks])) for ks in groups.values()]
 
 
@@ -245,10 +250,7 @@ def _join_round(clusters: list[np.ndarray], pts: np.ndarray, reach: float) -> li
             if j != k and root(j) != root(k) and shared >= ROUND_HEIGHT * shorter \
                     and (off(j, centre, r) <= reach).mean() >= ROUND_FIT:  # fmt: skip
                 parent[root(j)] = root(k)
-    groups: dict[int, list[int]] = {}
-    for k in range(len(clusters)):
-        groups.setdefault(root(k), []).append(k)
-    return [np.sort(np.concatenate([clusters[k] for k in ks])) for ks in groups.values()]
+    return _grouped(clusters, [root(k) for k in range(len(clusters))])
 
 
 PER_POINT = 130  # bytes a point costs while segment runs (measured: 124 on 3M points)

@@ -291,14 +291,16 @@ def far_rack(pieces: tuple[float, float] = (0.0, 3.9), inset: float = 0.0) -> np
     """A 3.9 x 0.9 m rack seen from afar in front (y < 0) and at its end (x = 0): 5 cm decks at
     0.74, 1.38 and 2.0 m of which the scan shows only pieces of the front edge 6 cm long every 50 cm
     between x = `pieces` (`inset` behind the front), boxes set back 20 cm on them (their fronts),
-    the end frame across its depth, and sparse strays 2-25 cm behind it (mixed pixels off the wall)."""
+    the end frame across its depth, and sparse streaks of strays 2-25 cm behind it (mixed pixels
+    between it and the wall, each streak 4 returns a centimetre apart, so none is a lone stray)."""
     rng = np.random.default_rng(3)
     posts = [grid((x, x + 0.04), (y,), (0.0, 2.6)) for x in (0.0, 3.86) for y in (0.0, 0.9)]
     frame = [grid((0.0,), (0.0, 0.9), (0.0, 2.6))]
     edges = [grid((x, x + 0.06), (inset,), (z - 0.05, z), 0.01) for z in (0.74, 1.38, 2.0)
              for x in np.arange(pieces[0] + 0.1, pieces[1] - 0.1, 0.5)]  # fmt: skip
     boxes = [grid((x, x + 0.6), (0.2,), (z, z + 0.4)) for z in (0.74, 1.38, 2.0) for x in (0.2, 1.1, 2.0, 2.9)]
-    strays = np.c_[rng.uniform(0.0, 3.9, 150), rng.uniform(0.92, 1.15, 150), rng.uniform(0.3, 2.6, 150)]
+    start = np.c_[rng.uniform(0.0, 3.9, 60), rng.uniform(0.92, 1.15, 60), rng.uniform(0.3, 2.5, 60)]
+    strays = (start[:, None, :] + np.arange(4)[None, :, None] * np.array([0.0, 0.0, 0.01])).reshape(-1, 3)
     return np.concatenate(posts + frame + edges + boxes + [strays])
 
 
