@@ -1216,7 +1216,7 @@ def _facing(g: _Levels, wall: np.ndarray, height: float,
 
 
 def _block(g: _Levels, wall: np.ndarray, height: float, at: np.ndarray, region: np.ndarray,
-           stand: float | None, bottom: np.ndarray) -> tuple[np.ndarray, bool] | None:  # fmt: skip
+           stand: float | None, bottom: np.ndarray, roof: bool = False) -> tuple[np.ndarray, bool] | None:  # fmt: skip
     """The lid at `height` that the rim cells `at` (k, 2) of the walls `wall` (n,) bool of `g`
     make over the cells `region` (bool grid): those cells and whether it is solid; None
     where it makes none (see `lids`). It stands on `stand`, where its walls begin (a shelf
@@ -1224,7 +1224,8 @@ def _block(g: _Levels, wall: np.ndarray, height: float, at: np.ndarray, region: 
     solid where at most `LID_HIDDEN` of its inner cells show points down to there (a box on a
     shelf hides what is behind it), else none; otherwise (or with `stand` None) it stands on the
     object's bottom and is solid where at most `LID_OPEN` of its inner cells show points below
-    it (`bottom`: each cell's lowest point)."""
+    it (`bottom`: each cell's lowest point). A block that is not solid gets its lid alone where its
+    rim runs round `LID_CLOSED` of its edge, or where it is a `roof` (see `lids`)."""
     from dtpipe.stages._planes import dilate, erode
 
     ring = np.zeros(tuple(g.shape), bool)
@@ -1243,7 +1244,7 @@ def _block(g: _Levels, wall: np.ndarray, height: float, at: np.ndarray, region: 
     solid = (inner & below).sum() <= (LID_OPEN if floor is None else LID_HIDDEN) * inner.sum()
     edge_cells = region & ~erode(region)
     closed = (edge_cells & dilate(dilate(ring))).sum() >= LID_CLOSED * edge_cells.sum()
-    if not (solid or (closed and floor is None)):
+    if not (solid or ((closed or roof) and floor is None)):
         return None  # it shows what is below its top, and its rim does not go round: no block
     return region, solid
 
@@ -1298,8 +1299,8 @@ def _unseen(g: _Levels, region: np.ndarray, at: np.ndarray, height: float, low: 
     return np.isin(labels, joined[joined >= 0]), seen_cells
 
 
-def lids(points: np.ndarray, spacing: float, through: Callable[[np.ndarray], np.ndarray] | None = None
-         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+def lids(points: np.ndarray, spacing: float, through: Callable[[np.ndarray], np.ndarray] | None = None,
+         eye: float = np.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """Points on the hidden tops and sides of the solid blocks of `points` (a machine's body and
     the head on it, a cabinet), on the footprint grid of `_Levels` squared with the walls.
 
@@ -1314,7 +1315,9 @@ def lids(points: np.ndarray, spacing: float, through: Callable[[np.ndarray], np.
     box on a rack's top board). Where more than `LID_OPEN` of its inner cells (two in from its
     edge) show points below it (`LID_HIDDEN` down to a board it stands on), it is no solid (a
     bin, a shelf): it gets the lid alone where its rim runs round `LID_CLOSED` of its edge (a
-    cabinet open in front), else nothing. A solid's lid gets its sides (`_sides`) down to what
+    cabinet open in front) or is a roof: the object's top (no more than `LID_EDGE` cells hold
+    anything over it) over `eye`, the lowest scanner's height (a console's canopy over its desk:
+    what a scanner sees under a top from below says nothing of it), else nothing. A solid's lid gets its sides (`_sides`) down to what
     it stands on, but none facing what a scanner saw into. Normals point out of the block (up,
     or across at a side); the third array numbers each lid, its sides with it (a solid's sides
     are as hidden as its top), for the stage to judge as one.
@@ -1340,7 +1343,8 @@ def lids(points: np.ndarray, spacing: float, through: Callable[[np.ndarray], np.
         if not (on_board and min(stand - g.z0, height - stand) >= LID_DEPTH / 2):
             stand = None  # ... on a board its walls begin at (a box on a shelf with nothing over it)
         free, seen = _unseen(g, free, at, height, g.z0 if stand is None else stand, through)
-        block = _block(g, wall, height, at, free, stand, bottom)
+        roof = height > eye and (top > height + g.band).sum() < LID_EDGE
+        block = _block(g, wall, height, at, free, stand, bottom, roof)
         if block is not None:
             held[block[0]] = height
             found.append((height, *block, False, seen, stand))

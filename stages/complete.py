@@ -82,7 +82,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 103
+VERSION = 104
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -381,12 +381,12 @@ class _Completer:
         if name.startswith("fmpnet"):
             points, normals, parts = self.fmpnet(world, name), None, []
         else:
-            needs_eye = name in ("levels", "undersides", "boards", "loads")  # they need the scanners' height
+            needs_eye = name in ("levels", "undersides", "boards", "loads", "lids")  # they need the scanners' height
             extra: dict = {"eye": self.eye} if needs_eye else {}
             if name in ("facets", "loads") and self.origins is not None and len(self.origins) == len(world):
                 extra["origins"] = self.origins  # and these where each point's scanner stood
             if name == "lids" and self.views is not None:  # where the rays through a block's inside ended
-                extra = {"through": self._through}
+                extra["through"] = self._through
             points, normals, *parts = _priors.PRIORS[name](world, self.spacing, **extra)
         oriented = normals is not None
         if normals is None and len(points):

@@ -791,12 +791,41 @@ def test_lids_leave_open_and_thin_things_open():
     floor = grid((0.05, 0.95), (0.05, 0.75), (0.03,))
     pts, normals, _ = _priors.lids(np.concatenate(walls + [floor]), 0.02)
     assert len(pts) and (normals[:, 2] == 1).all() and np.allclose(pts[:, 2], 0.6, atol=0.01)
-    pts, _, _ = _priors.lids(np.concatenate(walls[:3] + [floor]), 0.02)
-    assert len(pts) == 0  # one side unseen: its rim does not go round
+    for eye in (np.inf, 1.5):  # under the scanners
+        pts, _, _ = _priors.lids(np.concatenate(walls[:3] + [floor]), 0.02, eye=eye)
+        assert len(pts) == 0  # one side unseen: its rim does not go round
     edges = [grid((0.0, 1.6), (y,), (0.69, 0.75)) for y in (0.0, 0.8)]
     edges += [grid((x,), (0.0, 0.8), (0.69, 0.75)) for x in (0.0, 1.6)]
     legs = [grid((x, x + 0.06), (y,), (0.0, 0.69)) for x in (0.05, 1.49) for y in (0.05, 0.75)]
     assert len(_priors.lids(np.concatenate(edges + legs), 0.02)[0]) == 0
+
+
+def console() -> np.ndarray:
+    """A 1.8 x 1.0 x 2.6 m console seen from its front (y < 0) and its left end (x < 0): the
+    front's top, 2.0-2.6 m, stands flush with the end; under it the desk (0.9 m) runs back to a
+    panel 0.5 m in, up to 2.0 m, where a slope returns to the front. Its back and right end
+    stand unseen, so the rim at 2.6 m runs along two of its four sides."""
+    faces = [grid((0.0, 1.8), (0.0,), (2.0, 2.6)), grid((0.0,), (0.0, 1.0), (0.0, 2.6)),
+             grid((0.0, 1.8), (0.0,), (0.0, 0.9)), grid((0.02, 1.8), (0.0, 0.5), (0.9,)),
+             grid((0.02, 1.8), (0.5,), (0.9, 1.6)), grid((0.02, 1.8), (0.1, 0.5), (1.9,))]  # fmt: skip
+    pts = np.concatenate(faces)
+    slope = pts[:, 2] == 1.9  # the slope from the panel's top back out to the front's foot
+    pts[slope, 2] = 1.6 + 0.4 * (0.5 - pts[slope, 1]) / 0.4
+    return pts + np.random.default_rng(0).normal(0, 0.002, pts.shape)
+
+
+def test_lids_close_a_top_over_the_scanners_whose_rim_they_see_on_two_sides():
+    """Scanners at 1.5 m see the console's desk and panel under its top: no solid, and its rim
+    goes round only half of it; the object's top over the scanners is closed all the same (the
+    stage keeps it where no scanner saw through it), alone. Seen from over it (or from where
+    nobody knows), or under a beam over it, it is closed by nothing."""
+    pts, normals, _ = _priors.lids(console(), 0.02, eye=1.5)
+    assert len(pts) and (normals[:, 2] > 0.99).all() and np.abs(pts[:, 2] - 2.6).max() < 0.02
+    assert pts[:, 0].min() < 0.05 and pts[:, 0].max() > 1.75 and pts[:, 1].min() < 0.05 and pts[:, 1].max() > 0.95
+    for eye in (3.0, np.inf):
+        assert len(_priors.lids(console(), 0.02, eye=eye)[0]) == 0
+    beam = grid((0.8, 1.0), (0.2, 0.9), (2.9,))  # a beam over it (a rack's top board's): no roof
+    assert not (_priors.lids(np.concatenate([console(), beam]), 0.02, eye=1.5)[0][:, 2] < 2.7).any()
 
 
 def test_strays_off_an_edge_neither_widen_the_mirror_nor_raise_a_top():
