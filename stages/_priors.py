@@ -331,13 +331,18 @@ def _head(at: np.ndarray, r_at: np.ndarray) -> tuple[float, float, float] | None
     return best[1], full, best[2]
 
 
-def _heights(z: np.ndarray, z0: float, step: float, need: float) -> list[float]:
+def _heights(z: np.ndarray, z0: float, step: float, need: float, cells: np.ndarray | None = None,
+             need_cells: float = np.inf) -> list[float]:
     """Heights of the horizontal surfaces among the heights z (k,) of horizontal points: runs of
-    bins `step` high from z0 with at least `need` points each, the median of each run."""
+    bins `step` high from z0 with at least `need` points each, or with points in `need_cells`
+    distinct cells (`cells` (k,): each point's cell number), the median of each run."""
     if not len(z):
         return []
     b = np.floor((z - z0) / step).astype(int)
-    full = np.flatnonzero(np.bincount(b) >= need)
+    full = np.bincount(b) >= need
+    if cells is not None:
+        full |= np.bincount(np.unique(np.c_[b, cells], axis=0)[:, 0], minlength=len(full)) >= need_cells
+    full = np.flatnonzero(full)
     runs = np.split(full, np.flatnonzero(np.diff(full) > 1) + 1) if len(full) else []
     return [float(np.median(z[(b >= r[0]) & (b <= r[-1])])) for r in runs]
 
@@ -710,7 +715,8 @@ def boards(
     height): seen from above below the scanners (`eye`: the lowest one's height) with an upright
     edge (`_Levels.edges`) down from it, its underside where that edge stops; seen from below
     above them with an edge up from it, its top likewise; or seen only at its edge (a board at the
-    scanners' height). A board's face, with its edge (a neighbour hides some of its face, the
+    scanners' height). A face shows `LEVEL_AREA` of returns a spacing apart, or of cells (a
+    sparse scan's lines far apart; then over more than `RAIL` across). A board's face, with its edge (a neighbour hides some of its face, the
     angle some of its edge), or its lone edge runs along `BOARD_SPAN` of the object (a box on
     a shelf is no board); an edge seen in pieces too few for that (a rack's deck seen from
     afar, at grazing angles, its boxes hiding the rest) is one where they lie along the
@@ -752,8 +758,14 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
 
     pts, ij, band = g.pts, g.ij, g.band
     flat = g.nz > 0.9
-    faces: list = [(h, "top" if h < eye else "under") for h in _heights(pts[flat, 2], g.z0, g.gap,
-             LEVEL_AREA / max(spacing, 1e-3) ** 2 / 2)]  # fmt: skip
+    need = LEVEL_AREA / max(spacing, 1e-3) ** 2 / 2
+    dense = _heights(pts[flat, 2], g.z0, g.gap, need)
+    # a face a sparse scan returns in lines far apart: too few points, but over `LEVEL_AREA` of
+    # cells and across more than a rail's width (a rail's underside seen from below is none)
+    sparse = [h for h in _heights(pts[flat, 2], g.z0, g.gap, need, ij[flat, 0] * g.shape[1] + ij[flat, 1],
+                                  LEVEL_AREA / g.cell**2)
+              if all(abs(h - d) > band for d in dense) and g.deep(ij[flat & (np.abs(pts[:, 2] - h) <= band)]) > RAIL]
+    faces: list = [(h, "top" if h < eye else "under") for h in sorted(dense + sparse)]
     edges = g.edges()  # a face's edge shows its thickness; an edge seen alone must span the object too
 
     def edge_of(h: float, seen: str) -> tuple[float, float, np.ndarray] | None:  # of a face seen from above or below
