@@ -715,24 +715,25 @@ def boards(
     height): seen from above below the scanners (`eye`: the lowest one's height) with an upright
     edge (`_Levels.edges`) down from it, its underside where that edge stops; seen from below
     above them with an edge up from it, its top likewise; or seen only at its edge (a board at the
-    scanners' height). A face shows `LEVEL_AREA` of returns a spacing apart, or of cells (a
-    sparse scan's lines far apart; then over more than `RAIL` across). A board's face, with its edge (a neighbour hides some of its face, the
-    angle some of its edge), or its lone edge runs along `BOARD_SPAN` of the object (a box on
-    a shelf is no board); an edge seen in pieces too few for that (a rack's deck seen from
-    afar, at grazing angles, its boxes hiding the rest) is one where they lie along the
-    object's front and run from end to end (`_Levels.front`), and spans the object from there
-    back to its back; or, seen only along its end (a rack seen end on: an edge within
-    `BOARD_END` of it, along `BOARD_SPAN` of the shorter side, as thick as the widest board and
-    `END_WITHIN` over it), takes the widest board's extent; one along its front too short for
-    a board of its own, as thick as boards found, its front cells `END_WITHIN` over what they
-    all cover (a rack's middle deck seen between the boxes on it), takes that; a face with no such edge is none
-    either (a cabinet's top, pipes' bottoms seen from below: their sides curve); nor is a slab whose inside holds returns away
-    from its rim (`_Levels.hollow` over `BOARD_SOLID`: a row of pipes seen from below and in
-    front, a frame), nor an underside whose returns run less than `RAIL` across (a top rail's).
-    A board whose faces' returns run `RAIL` across ends a spacing past them on each side where
-    they reach within `BOARD_REACH` of its carried extent (the posts round it stand proud of it).
-    Normals point out of the board (up at a top, down at an underside); the third array numbers
-    each board, both faces with it, for the stage to judge as one."""
+    scanners' height). A face shows `LEVEL_AREA` of returns a spacing apart, or of cells (a sparse
+    scan's lines far apart; then over more than `RAIL` across). A board's face, with its edge (a
+    neighbour hides some of its face, the angle some of its edge), or its lone edge runs along
+    `BOARD_SPAN` of the object (a box on a shelf is no board); an edge seen in pieces too few for
+    that (a rack's deck seen from afar, at grazing angles, its boxes hiding the rest) is one where
+    they lie along the object's front and run from end to end (`_Levels.front`), and spans the
+    object from there back to its back; or, seen only along its end (a rack seen end on: an edge
+    within `BOARD_END` of it, along `BOARD_SPAN` of the shorter side, as thick as the widest board
+    and `END_WITHIN` over it), takes the widest board's extent; one along its front too short for a
+    board of its own, as thick as boards found, its front cells `END_WITHIN` over what they all
+    cover (a rack's middle deck seen between the boxes on it), takes that; a face with no such edge
+    is none either (a cabinet's top, pipes' bottoms seen from below: their sides curve); nor is a
+    slab whose inside holds returns away from its rim (`_Levels.hollow` over `BOARD_SOLID`: a row
+    of pipes seen from below and in front, a frame), nor an underside whose returns run less than
+    `RAIL` across (a top rail's). A board whose faces' returns run `RAIL` across ends a spacing
+    past them on each side where they reach within `BOARD_REACH` of its carried extent (the posts
+    round it stand proud of it). Normals point out of the board (up at a top, down at an
+    underside); the third array numbers each board, both faces with it, for the stage to judge as
+    one."""
     g = _Levels(points, spacing, np.inf)
     surfaces = []
     for part, b in enumerate(_boards(g, spacing, eye)):
@@ -1329,10 +1330,10 @@ def lids(points: np.ndarray, spacing: float, through: Callable[[np.ndarray], np.
     bin, a shelf): it gets the lid alone where its rim runs round `LID_CLOSED` of its edge (a
     cabinet open in front) or is a roof: the object's top (no more than `LID_EDGE` cells hold
     anything over it) over `eye`, the lowest scanner's height (a console's canopy over its desk:
-    what a scanner sees under a top from below says nothing of it), else nothing. A solid's lid gets its sides (`_sides`) down to what
-    it stands on, but none facing what a scanner saw into. Normals point out of the block (up,
-    or across at a side); the third array numbers each lid, its sides with it (a solid's sides
-    are as hidden as its top), for the stage to judge as one.
+    what a scanner sees under a top from below says nothing of it), else nothing. A solid's lid
+    gets its sides (`_sides`) down to what it stands on, but none facing what a scanner saw into.
+    Normals point out of the block (up, or across at a side); the third array numbers each lid, its
+    sides with it (a solid's sides are as hidden as its top), for the stage to judge as one.
 
     A block under something higher (`_shelved`: a box on a shelf board, the board over it) is a
     layer of its own: its rim also joins the rim it faces (`_facing`: the box's back), its lid
