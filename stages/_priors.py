@@ -548,11 +548,15 @@ class _Levels:
         """The cells that cover `metres`, at least."""
         return int(np.ceil(metres / self.cell))
 
+    def front_low(self, cells: np.ndarray) -> bool:
+        """Whether most of the cells (k, 2) lie nearer the footprint's low long side than its high one."""
+        a = int(np.argmax(self.shape))
+        return bool(np.median(cells[:, 1 - a]) < self.shape[1 - a] / 2)
+
     def front_cells(self, cells: np.ndarray) -> np.ndarray:
         """The cells (k, 2) within `FRONT_RIM` of the footprint's long side that most of them lie nearer to."""
         a = int(np.argmax(self.shape))
-        depth = self.shape[1 - a]
-        side = cells[:, 1 - a] if np.median(cells[:, 1 - a]) < depth / 2 else depth - 1 - cells[:, 1 - a]
+        side = cells[:, 1 - a] if self.front_low(cells) else self.shape[1 - a] - 1 - cells[:, 1 - a]
         return cells[side < self.cells(FRONT_RIM)]
 
     def front(self, cells: np.ndarray) -> np.ndarray | None:
@@ -563,8 +567,7 @@ class _Levels:
         holds `FRONT_DENSE` of the median line's points (strays behind a rack, the mixed pixels
         between it and the wall, are sparse)."""
         a = int(np.argmax(self.shape))
-        depth = self.shape[1 - a]
-        near = np.median(cells[:, 1 - a]) < depth / 2  # the front is the low side
+        depth, near = self.shape[1 - a], self.front_low(cells)  # near: the front is the low side
         along = self.front_cells(cells)[:, a]
         if len(along) < LID_EDGE or along.max() - along.min() + 1 < FRONT_RUN * self.shape[a]:
             return None

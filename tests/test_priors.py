@@ -318,21 +318,24 @@ def test_boards_carry_a_board_seen_from_afar_only_at_pieces_of_its_front_edge_ba
         assert len(_priors.boards(rack, 0.02, eye=1.5)[0]) == 0
 
 
-def sparse_shelf(deep: float) -> np.ndarray:
-    """A 1.7 x 0.7 m shelf, its 3 cm top board at 2.0 m seen from below in five scan lines 30 cm
-    apart, a return every 4 cm `deep` back from its front (45 returns where 0.32 m deep, fewer
-    than 0.04 m^2 of returns 2 cm apart hold), and at its front edge on 0.3 m only."""
+def sparse_shelf(underside: np.ndarray) -> np.ndarray:
+    """A 1.7 x 0.7 m shelf whose 3 cm top board at 2.0 m is seen from below at the returns
+    `underside` (m, 3) and at its front edge on 0.3 m only."""
     posts = [grid((x, x + 0.04), (y,), (0.0, 2.03)) for x in (0.0, 1.66) for y in (0.0, 0.7)]
-    lines = [grid((x,), (0.0, deep), (2.0,), 0.04) for x in (0.2, 0.5, 0.8, 1.1, 1.4)]
     edge = grid((0.6, 0.9), (0.0,), (2.0, 2.03), 0.01)
-    return np.concatenate(posts + lines + [edge])
+    return np.concatenate(posts + [underside, edge])
 
 
 def test_boards_find_a_board_a_sparse_scan_returns_in_lines_far_apart():
-    pts, normals, _ = _priors.boards(sparse_shelf(0.32), 0.02, eye=1.4)
+    """Five scan lines 30 cm apart, a return every 4 cm 0.32 m back from the front: 45 returns,
+    fewer than 0.04 m^2 of returns 2 cm apart hold, make a board across the shelf. Two lines along
+    its front 10 cm apart (42 returns) are a rail's underside: none."""
+    lines = np.concatenate([grid((x,), (0.0, 0.32), (2.0,), 0.04) for x in (0.2, 0.5, 0.8, 1.1, 1.4)])
+    pts, normals, _ = _priors.boards(sparse_shelf(lines), 0.02, eye=1.4)
     under = pts[(normals[:, 2] < 0) & (np.abs(pts[:, 2] - 2.0) < 0.02)]
     assert len(under) and under[:, 0].min() < 0.1 and under[:, 0].max() > 1.6 and under[:, 1].max() > 0.65
-    assert len(_priors.boards(sparse_shelf(0.08), 0.02, eye=1.4)[0]) == 0  # a rail's width: none
+    rail = np.array([(x, y, 2.0) for x in np.arange(0.1, 1.6, 0.07) for y in (0.0, 0.1)])
+    assert len(_priors.boards(sparse_shelf(rail), 0.02, eye=1.4)[0]) == 0
 
 
 def test_boards_take_a_rail_seen_from_below_for_none():
