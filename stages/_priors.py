@@ -74,6 +74,8 @@ FRONT_DENSE = 0.25  # ... back to the farthest line of cells along it with this 
 BOARD_END = 0.15  # boards: m from the object's end within which a board's edge seen only there lies (the rack seen end on) ...
 END_WITHIN = 0.8  # ... and the share of it that must lie within a board that spans the object
 BOARD_REACH = 0.15  # boards: m inside its carried extent within which a board's face returns end where it does (posts round it stick out)
+SKIRT_DEPTH = 0.3  # boards: m under a board within which its skirt's walls are looked for ...
+SKIRT_SHARE = 0.4  # ... in this share of its columns, at one line in as many of those
 RAIL = 0.12  # boards: m across the object a face's returns must run (90th percentile along it) to be a board's, not a rail's
 BOARD_SOLID = 0.05  # boards: the share of a board's inner cells with returns between its faces, at most
 MIRROR_NEW = 0.5  # mirror: the share of each copy that may land off the scan, at most
@@ -734,7 +736,9 @@ def boards(
     of pipes seen from below and in front, a frame), nor an underside whose returns run less than
     `RAIL` across (a top rail's). A board whose faces' returns run `RAIL` across ends a spacing
     past them on each side where they reach within `BOARD_REACH` of its carried extent (the posts
-    round it stand proud of it). Normals point out of the board (up at a top, down at an
+    round it stand proud of it), and at a skirt hanging from it along a long side (`_skirted`: a
+    conveyor's frame; brackets sticking out past it do not carry its belt out along its whole
+    length). Normals point out of the board (up at a top, down at an
     underside); the third array numbers each board, both faces with it, for the stage to judge as
     one."""
     g = _Levels(points, spacing, np.inf)
@@ -743,7 +747,7 @@ def boards(
         (top, _, _), (bottom, _, _) = b
         own = (g.nz > 0.9) & (g.pts[:, 2] >= bottom - g.band) & (g.pts[:, 2] <= top + g.band)
         for z0, up, r in b:
-            pts = g.surface(r, z0)
+            pts = g.surface(_skirted(g, r, bottom, top, own), z0)
             if own.sum() >= 8 and g.deep(g.ij[own]) > RAIL:  # its faces show where it ends
                 at = (pts[:, :2] - g.c) @ g.r + g.h  # metres in the footprint frame
                 seen = g.local[own] * g.cell
@@ -753,6 +757,66 @@ def boards(
                 pts = pts[np.all((at >= lo) & (at <= hi), axis=1)]
             surfaces.append((pts, up, part))
     return _stack(surfaces)
+
+
+def _skirted(g: _Levels, region: np.ndarray, bottom: float, top: float, own: np.ndarray) -> np.ndarray:
+    """The cells (bool grid) of the board `region` of `g` (faces at `bottom` and `top`) less what
+    lies more than a cell past a skirt along either long side: walls in its outer half (returns
+    whose normals lie across it, each column's outermost) down to `SKIRT_DEPTH` under it, in
+    `SKIRT_SHARE` of its columns, at one line (within a cell in 1 - `SKIRT_SHARE` of them),
+    hanging from it (its highest returns a band under it at most) and with nothing as high as
+    the board past it (in 1 - `SKIRT_SHARE` of the columns where both show). A conveyor's frame
+    is one: brackets sticking out past it at the belt's height do not carry the belt out along
+    its whole length. Boxes standing under a deck are none: their tops stop short of it, or its
+    front edge runs on past them. Cells within a cell of the board's own returns (`own` (n,)
+    bool: a bracket's top, a table's top seen over its overhang past the apron) stay."""
+    from dtpipe.stages._planes import dilate
+
+    a = int(np.argmax(g.shape))
+    b = 1 - a
+    z = g.pts[:, 2]
+    cols = np.flatnonzero(region.any(axis=b))
+    span = np.flatnonzero(region.any(axis=a))
+    if not len(cols):
+        return region
+    half = (span[0] + span[-1] + 1) / 2
+    across = np.abs((g.normals[:, :2] @ g.r)[:, b]) > 0.9  # walls facing across the board
+    mine = np.isin(g.ij[:, a], cols)
+    at_edge = mine & (z >= bottom - g.band / 4) & (z <= top + g.band / 4)  # anything as high as the board
+    below = mine & (g.nz < 0.3) & (z < bottom) & (z > bottom - SKIRT_DEPTH)
+    cut = np.zeros(tuple(g.shape), bool)
+    for sign in (-1.0, 1.0):
+        outer = sign * (g.local[:, b] - half) > 0
+        lines = []
+        for mask in (at_edge & outer, below & outer & across):  # each column's outermost returns
+            line = np.full(g.shape[a], np.nan)
+            at = g.ij[mask, a]
+            order = np.argsort(at, kind="stable")
+            col, first = np.unique(at[order], return_index=True)
+            if len(col):
+                line[col] = [np.quantile(part, 0.9 if sign > 0 else 0.1)
+                             for part in np.split(g.local[mask, b][order], first[1:])]  # fmt: skip
+            lines.append(line)
+        skirt, both = np.isfinite(lines[1]), np.isfinite(lines[0]) & np.isfinite(lines[1])
+        if skirt.sum() < SKIRT_SHARE * len(cols) or both.sum() < LID_EDGE:
+            continue
+        mid = float(np.median(lines[1][skirt]))
+        hang = below & outer & across & (np.abs(g.local[:, b] - mid) <= 1)
+        if (np.abs(lines[1][skirt] - mid) <= 1).mean() < 1 - SKIRT_SHARE or \
+                np.quantile(z[hang], 0.95) < bottom - g.band or \
+                (sign * (lines[0][both] - lines[1][both]) <= 1).mean() < 1 - SKIRT_SHARE:  # fmt: skip
+            continue  # no line, or the board (its edge, a deck's front) runs on past it
+        centres = np.arange(g.shape[b]) + 0.5
+        beyond = sign * (centres - mid) > 1  # cells whose middles lie more than a cell outside it
+        cut |= beyond[None, :] if b == 1 else beyond[:, None]
+    return region & ~(cut & ~dilate(_cells(g, own)))
+
+
+def _cells(g: _Levels, mask: np.ndarray) -> np.ndarray:
+    """The cells (bool grid) of `g` that hold the points `mask` (n,) bool."""
+    cells = np.zeros(tuple(g.shape), bool)
+    cells[g.ij[mask, 0], g.ij[mask, 1]] = True
+    return cells
 
 
 def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, float, np.ndarray]]]:

@@ -338,6 +338,40 @@ def test_boards_find_a_board_a_sparse_scan_returns_in_lines_far_apart():
     assert len(_priors.boards(sparse_shelf(rail), 0.02, eye=1.4)[0]) == 0
 
 
+def belt(skirt_top: float) -> np.ndarray:
+    """A 4 m belt 0.7 m wide, its top at 0.88 m seen from above and its 3 cm edges in front and
+    behind; a rail in front from 0.5 to 0.6 m and a frame behind from 0.5 m up to `skirt_top`;
+    three brackets 12 cm deep sticking out behind, their tops as high as the belt's."""
+    top = grid((0.0, 4.0), (0.0, 0.7), (0.88,))
+    edges = [grid((0.0, 4.0), (y,), (0.85, 0.88), 0.01) for y in (0.0, 0.7)]
+    frame = [grid((0.0, 4.0), (0.0,), (0.5, 0.6)), grid((0.0, 4.0), (0.7,), (0.5, skirt_top))]
+    brackets = []
+    for x in (0.3, 2.0, 3.4):
+        brackets += [grid((x, x + 0.3), (0.7, 0.82), (0.88,)), grid((x, x + 0.3), (0.82,), (0.7, 0.88)),
+                     grid((x,), (0.7, 0.82), (0.7, 0.88)), grid((x + 0.3,), (0.7, 0.82), (0.7, 0.88))]  # fmt: skip
+    return np.concatenate([top, *edges, *frame, *brackets])
+
+
+def test_boards_end_at_a_skirt_hanging_from_them_not_at_what_sticks_out_past_it():
+    """A belt carried to its convex hull would run out to the brackets behind it along its whole
+    length (12 cm past its frame). The frame hanging from it along that side ends it there, but
+    over the brackets; a frame whose top lies 13 cm under the belt (boxes standing under a deck)
+    ends nothing, and nor do the fronts of boxes reaching up to a shelf's deck seen only at its
+    front edge, which runs on past them."""
+    far = lambda pts: pts[(pts[:, 1] > 0.76) & (np.abs(pts[:, 2] - 0.88) < 0.02)]  # noqa: E731
+    pts, _, _ = _priors.boards(belt(skirt_top=0.8), 0.02, eye=1.5)
+    assert len(pts) and pts[:, 0].max() > 3.9 and pts[:, 1].max() > 0.8  # the belt, and over the brackets
+    out = far(pts)
+    assert len(out) and all(any(x - 0.1 <= p <= x + 0.4 for x in (0.3, 2.0, 3.4)) for p in out[:, 0])
+    pts, _, _ = _priors.boards(belt(skirt_top=0.72), 0.02, eye=1.5)
+    out = far(pts)
+    assert (out[:, 0] > 0.8).any() and ((out[:, 0] > 1.0) & (out[:, 0] < 1.8)).any()  # carried past it
+    boxes = grid((0.1, 2.9), (0.1,), (0.54, 1.39))  # fronts 10 cm back, tops 1 cm under the deck over them
+    pts, _, _ = _priors.boards(np.concatenate([shelf(), boxes]), 0.02, eye=1.45)
+    deck = pts[np.abs(pts[:, 2] - 1.44) < 0.021]
+    assert len(deck) and deck[:, 1].min() < 0.02  # its front edge runs on past them, and the deck with it
+
+
 def test_boards_take_a_rail_seen_from_below_for_none():
     """A rack's 4 cm top rail along its front at 2.3 m, seen from below (its underside and front
     face): no board, where a board seen from below on its front 20 cm is one."""
