@@ -9,7 +9,7 @@ surface within 5 cm of the twin, and over the scene the equipment surface within
 (floor and walls) within 5 cm, the twin's 95th-percentile distance to the truth, the objects
 found as their own segment and which candidate the `complete` stage's self-check chose for each.
 
-Options: --seeds 1 2 3 (4 to 19: `UNSEEN`), --meshes DIR, --keep DIR (keep the scenes
+Options: --seeds 1 2 3 (4 to 21: `UNSEEN`), --meshes DIR, --keep DIR (keep the scenes
 and runs there), --json FILE.
 Prints Markdown tables (docs/completion.md, the issue's closing note).
 """
@@ -54,6 +54,9 @@ UNSEEN = {
     # run once on the lids' roofs; 19's shelving then gave the sparse faces of `boards`
     18: ["kuka_kr120r2500pro", "ariac_kit_tray_table", "gz_control_console"],
     19: ["fanuc_lrmate200ic", "ariac_parts_bin", "aws_pallet_jack_b"],
+    # run once, on the skirts of `boards`
+    20: ["ur10e", "robotiq_2f85", "ifra_conveyor"],
+    21: ["abb_irb2400", "aws_desk_c", "gz_cabinet"],
 }
 
 

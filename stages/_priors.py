@@ -75,7 +75,7 @@ BOARD_END = 0.15  # boards: m from the object's end within which a board's edge 
 END_WITHIN = 0.8  # ... and the share of it that must lie within a board that spans the object
 BOARD_REACH = 0.15  # boards: m inside its carried extent within which a board's face returns end where it does (posts round it stick out)
 SKIRT_DEPTH = 0.3  # boards: m under a board within which its skirt's walls are looked for ...
-SKIRT_SHARE = 0.4  # ... in this share of its columns, at one line in as many of those
+SKIRT_SHARE = 0.4  # ... in this share of its columns, at one line in 1 - this share of those
 RAIL = 0.12  # boards: m across the object a face's returns must run (90th percentile along it) to be a board's, not a rail's
 BOARD_SOLID = 0.05  # boards: the share of a board's inner cells with returns between its faces, at most
 MIRROR_NEW = 0.5  # mirror: the share of each copy that may land off the scan, at most
@@ -803,7 +803,7 @@ def _skirted(g: _Levels, region: np.ndarray, bottom: float, top: float, own: np.
         mid = float(np.median(lines[1][skirt]))
         hang = below & outer & across & (np.abs(g.local[:, b] - mid) <= 1)
         if (np.abs(lines[1][skirt] - mid) <= 1).mean() < 1 - SKIRT_SHARE or \
-                np.quantile(z[hang], 0.95) < bottom - g.band or \
+                not hang.any() or np.quantile(z[hang], 0.95) < bottom - g.band or \
                 (sign * (lines[0][both] - lines[1][both]) <= 1).mean() < 1 - SKIRT_SHARE:  # fmt: skip
             continue  # no line, or the board (its edge, a deck's front) runs on past it
         centres = np.arange(g.shape[b]) + 0.5
