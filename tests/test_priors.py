@@ -358,7 +358,10 @@ def test_boards_end_at_a_skirt_hanging_from_them_not_at_what_sticks_out_past_it(
     over the brackets; a frame whose top lies 13 cm under the belt (boxes standing under a deck)
     ends nothing, and nor do the fronts of boxes reaching up to a shelf's deck seen only at its
     front edge, which runs on past them."""
-    far = lambda pts: pts[(pts[:, 1] > 0.76) & (np.abs(pts[:, 2] - 0.88) < 0.02)]  # noqa: E731
+
+    def far(pts: np.ndarray) -> np.ndarray:  # the belt's top more than 6 cm past its frame
+        return pts[(pts[:, 1] > 0.76) & (np.abs(pts[:, 2] - 0.88) < 0.02)]
+
     pts, _, _ = _priors.boards(belt(skirt_top=0.8), 0.02, eye=1.5)
     assert len(pts) and pts[:, 0].max() > 3.9 and pts[:, 1].max() > 0.8  # the belt, and over the brackets
     out = far(pts)
