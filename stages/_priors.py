@@ -809,14 +809,7 @@ def _skirted(g: _Levels, region: np.ndarray, bottom: float, top: float, own: np.
         centres = np.arange(g.shape[b]) + 0.5
         beyond = sign * (centres - mid) > 1  # cells whose middles lie more than a cell outside it
         cut |= beyond[None, :] if b == 1 else beyond[:, None]
-    return region & ~(cut & ~dilate(_cells(g, own)))
-
-
-def _cells(g: _Levels, mask: np.ndarray) -> np.ndarray:
-    """The cells (bool grid) of `g` that hold the points `mask` (n,) bool."""
-    cells = np.zeros(tuple(g.shape), bool)
-    cells[g.ij[mask, 0], g.ij[mask, 1]] = True
-    return cells
+    return region & ~(cut & ~dilate(np.isfinite(g.per_cell(own, highest=True))))
 
 
 def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, float, np.ndarray]]]:
