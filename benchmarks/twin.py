@@ -9,7 +9,7 @@ surface within 5 cm of the twin, and over the scene the equipment surface within
 (floor and walls) within 5 cm, the twin's 95th-percentile distance to the truth, the objects
 found as their own segment and which candidate the `complete` stage's self-check chose for each.
 
-Options: --seeds 1 2 3 (4 to 21: `UNSEEN`), --meshes DIR, --keep DIR (keep the scenes
+Options: --seeds 1 2 3 (4 to 23: `UNSEEN`), --meshes DIR, --keep DIR (keep the scenes
 and runs there), --json FILE.
 Prints Markdown tables (docs/completion.md, the issue's closing note).
 """
@@ -57,6 +57,8 @@ UNSEEN = {
     # run once, on the skirts of `boards`
     20: ["ur10e", "robotiq_2f85", "ifra_conveyor"],
     21: ["abb_irb2400", "aws_desk_c", "gz_cabinet"],
+    22: ["fanuc_lrmate200ic", "ariac_parts_bin", "aws_pallet_jack_b"],
+    23: ["kuka_kr6r900sixx", "gz_cabinet", "ifra_conveyor"],
 }
 
 

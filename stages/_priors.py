@@ -437,7 +437,7 @@ class _Levels:
         bottom = float(np.quantile(stops, 0.25))  # a cell's lowest point lies a little above the edge's
         return bottom if height - bottom >= gap / 2 else None
 
-    def edges(self) -> list[tuple[float, float, np.ndarray]]:
+    def edges(self, thin: bool = False) -> list[tuple[float, float, np.ndarray]]:
         """The slabs the scan shows only at their edge (a shelf board at the scanners' height, its
         top met at grazing angles, its underside turned away): heights where at least `LID_EDGE`
         cells each hold a run of points (each within `gap` of the next), at most `SLAB` tall, with
@@ -446,7 +446,14 @@ class _Levels:
         (`_open_below`: a thin board's edge, whose normals turn every way between its face and the
         grazing returns off its top). A console's sloping panel, a robot's link or a pipe's side is
         none: its normals tilt and it goes on down beside the cell. Each is its (bottom, top): the
-        medians over those cells, and those cells (k, 2)."""
+        medians over those cells, and those cells (k, 2).
+
+        With `thin`, the edges of runs too short for that (fewer than 3 points, or under half a
+        `gap` tall: a 3 cm board's edge seen from afar, one or two returns high), on the
+        footprint's rim alone (`FRONT_RIM`; inside it a face's returns are no edge), with nothing
+        within `EDGE_CLEAR` below them in the cells round them either (a sparse wall's returns
+        have): their heights' spread (10th to 90th percentile, at least half a `gap`) shows the
+        board's thickness (a rail's underside, at one height, shows none)."""
         z, cells = self.pts[:, 2], self.ij[:, 0] * self.shape[1] + self.ij[:, 1]
         order = np.lexsort((z, cells))
         zs, cs, upright = z[order], cells[order], (self.nz < EDGE_UPRIGHT)[order]
@@ -459,17 +466,33 @@ class _Levels:
         below = np.where(same_below, lo - np.r_[-np.inf, hi[:-1]], np.inf)
         above = np.where(same_above, np.r_[lo[1:], np.inf] - hi, np.inf)
         count = np.bincount(run, minlength=len(first))
-        ok = ((hi - lo <= SLAB) & (hi - lo >= self.gap / 2) & (below >= EDGE_CLEAR) & (above >= EDGE_CLEAR)
-              & (count >= 3))  # fmt: skip
-        standing = np.bincount(run, upright, len(first)) >= count / 2  # most of a run's normals level
-        ok &= standing | self._open_below(zs, cs, lo, cs[first], ok & ~standing)
+        tall = (hi - lo >= self.gap / 2) & (count >= 3)
+        ok = (hi - lo <= SLAB) & (below >= EDGE_CLEAR) & (above >= EDGE_CLEAR)
+        if thin:
+            ok &= ~tall & self._rim(cs[first])
+            ok[ok] = ~self.any_within(cs[first[ok]], lo[ok] - EDGE_CLEAR, lo[ok] - self.gap / 2,
+                                      self.cells(EDGE_CLEAR), (zs, cs))  # fmt: skip
+        else:
+            ok &= tall
+            standing = np.bincount(run, upright, len(first)) >= count / 2  # most of a run's normals level
+            ok &= standing | self._open_below(zs, cs, lo, cs[first], ok & ~standing)
         out = []
         for top in _heights(hi[ok], self.z0, self.band, LID_EDGE):
             near = ok & (np.abs(hi - top) <= self.band)
             at = np.unique(cs[first[near]])
-            out.append((float(np.median(lo[near])), float(np.median(hi[near])),
-                        np.c_[at // self.shape[1], at % self.shape[1]]))  # fmt: skip
+            if thin:  # their heights' spread shows the board's thickness
+                low, high = np.quantile(lo[near], 0.1), np.quantile(hi[near], 0.9)
+            else:
+                low, high = np.median(lo[near]), np.median(hi[near])
+            if high - low >= self.gap / 2 or not thin:
+                out.append((float(low), float(high), np.c_[at // self.shape[1], at % self.shape[1]]))
         return out
+
+    def _rim(self, cells: np.ndarray) -> np.ndarray:
+        """Whether each flat cell number (k,) lies within `FRONT_RIM` (or a cell) of a side of the footprint."""
+        at = (np.c_[cells // self.shape[1], cells % self.shape[1]] + 0.5) * self.cell
+        reach = max(FRONT_RIM, self.cell)
+        return np.any((at <= reach) | (at >= self.shape * self.cell - reach), axis=1)
 
     def _open_below(
         self, zs: np.ndarray, cs: np.ndarray, lo: np.ndarray, at: np.ndarray, ask: np.ndarray
@@ -720,8 +743,10 @@ def boards(
     height): seen from above below the scanners (`eye`: the lowest one's height) with an upright
     edge (`_Levels.edges`) down from it, its underside where that edge stops; seen from below
     above them with an edge up from it, its top likewise; or seen only at its edge (a board at the
-    scanners' height). A face shows `LEVEL_AREA` of returns a spacing apart, or of cells (a sparse
-    scan's lines far apart; then over more than `RAIL` across). A board's face, with its edge (a
+    scanners' height). Where no edge shows at a height, a thin board's seen from afar, one or two
+    returns high along the footprint's rim, stands in (`_Levels.edges` with `thin`). A face shows
+    `LEVEL_AREA` of returns a spacing apart, or of cells (a sparse scan's lines far apart; then
+    over more than `RAIL` across). A board's face, with its edge (a
     neighbour hides some of its face, the angle some of its edge), or its lone edge runs along
     `BOARD_SPAN` of the object (a box on a shelf is no board); an edge seen in pieces too few for
     that (a rack's deck seen from afar, at grazing angles, its boxes hiding the rest) is one where
@@ -828,6 +853,8 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
               if all(abs(h - d) > band for d in dense) and g.deep(ij[flat & (np.abs(pts[:, 2] - h) <= band)]) > RAIL]
     faces: list = [(h, "top" if h < eye else "under") for h in sorted(dense + sparse)]
     edges = g.edges()  # a face's edge shows its thickness; an edge seen alone must span the object too
+    # then those of thin boards seen from afar, one or two returns high, where no edge is found
+    edges += [e for e in g.edges(thin=True) if not any(abs(e[1] - hi) <= band for _, hi, _ in edges)]
 
     def edge_of(h: float, seen: str) -> tuple[float, float, np.ndarray] | None:  # of a face seen from above or below
         return next((e for e in edges if abs((e[1] if seen == "top" else e[0]) - h) <= band), None)

@@ -338,6 +338,44 @@ def test_boards_find_a_board_a_sparse_scan_returns_in_lines_far_apart():
     assert len(_priors.boards(sparse_shelf(rail), 0.02, eye=1.4)[0]) == 0
 
 
+def far_shelving(front: np.ndarray) -> np.ndarray:
+    """A 1.6 x 0.6 m shelving unit on four 5 cm posts to 1.8 m, scanned from afar in front (y < 0):
+    the returns `front` (m, 3) along its front, the top of a board at 0.4 m seen from above."""
+    posts = [grid((x, x + 0.05), (y, y + 0.05), (0.0, 1.8)) for x in (0.0, 1.55) for y in (0.0, 0.55)]
+    return np.concatenate([*posts, grid((0.05, 1.55), (0.0, 0.5), (0.4,), 0.04), front])
+
+
+def one_high(z: float, rng: np.random.Generator) -> np.ndarray:
+    """A 3 cm board's front edge at `z` (its top) seen from afar: one return every 3 cm along the
+    front, each at its own height on the edge."""
+    x = np.arange(0.08, 1.5, 0.03)
+    return np.c_[x, np.zeros_like(x), z - 0.03 * rng.uniform(0.0, 1.0, len(x))]
+
+
+def test_boards_find_a_thin_board_seen_from_afar_at_its_edge_one_return_high():
+    """Boards at 1.2 and 1.75 m that the scan shows only at their 3 cm front edges, one return
+    high (too few for an edge's run, `_Levels.edges`), get both faces across the shelving, each
+    within a centimetre of the edge's top and bottom. A wall in front returned as sparsely, one
+    return every 4 cm at every height, shows no board, nor do such returns 30 cm inside the
+    footprint (a sloping panel's)."""
+    rng = np.random.default_rng(3)
+    pts, normals, parts = _priors.boards(far_shelving(np.concatenate([one_high(1.22, rng), one_high(1.77, rng)])),
+                                         0.02, eye=1.45)  # fmt: skip
+    assert len(np.unique(parts)) == 2
+    for bottom, top in ((1.19, 1.22), (1.74, 1.77)):
+        for z, up in ((top, True), (bottom, False)):
+            face = pts[((normals[:, 2] > 0) == up) & (np.abs(pts[:, 2] - z) < 0.01)]
+            assert len(face) > 0.8 * 1.5 * 0.5 / 0.02**2, (z, up)  # 1,875 a spacing apart
+            assert face[:, 1].max() > 0.5 and face[:, 0].min() < 0.1 and face[:, 0].max() > 1.45  # to the back
+    assert not (np.abs(pts[:, 2] - 0.4) < 0.1).any()  # the board seen from above shows no edge
+    x, z = np.meshgrid(np.arange(0.08, 1.5, 0.04), np.arange(0.5, 1.8, 0.2))
+    wall = np.c_[x.ravel(), np.zeros(x.size), z.ravel() + rng.uniform(-0.1, 0.1, x.size)]
+    assert len(_priors.boards(far_shelving(wall), 0.02, eye=1.45)[0]) == 0
+    x = np.arange(0.08, 1.5, 0.03)  # a panel sloping 3 cm across, inside the footprint, returned as sparsely
+    panel = np.c_[x, np.full_like(x, 0.3), 1.19 + 0.03 * np.random.default_rng(3).uniform(0.0, 1.0, len(x))]
+    assert len(_priors.boards(far_shelving(panel), 0.02, eye=1.45)[0]) == 0
+
+
 def belt(skirt_top: float) -> np.ndarray:
     """A 4 m belt 0.7 m wide, its top at 0.88 m seen from above and its 3 cm edges in front and
     behind; a rail in front from 0.5 to 0.6 m and a frame behind from 0.5 m up to `skirt_top`;
