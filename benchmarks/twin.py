@@ -57,6 +57,7 @@ UNSEEN = {
     # run once, on the skirts of `boards`
     20: ["ur10e", "robotiq_2f85", "ifra_conveyor"],
     21: ["abb_irb2400", "aws_desk_c", "gz_cabinet"],
+    # run once, before the thin boards' edges (which change none of their priors)
     22: ["fanuc_lrmate200ic", "ariac_parts_bin", "aws_pallet_jack_b"],
     23: ["kuka_kr6r900sixx", "gz_cabinet", "ifra_conveyor"],
 }
