@@ -610,6 +610,14 @@ class _Levels:
         a = int(np.argmin(self.shape) if shorter else np.argmax(self.shape))
         return float(len(np.unique(cells[:, a])) / self.shape[a])
 
+    def bracketed(self, cells: np.ndarray) -> bool:
+        """Whether the cells (k, 2) run across `BOARD_SPAN` of the footprint's shorter side within
+        `BOARD_END` of each end of its longer one."""
+        a = int(np.argmax(self.shape))
+        along = (cells[:, a] + 0.5) * self.cell
+        return all(len(np.unique(cells[end, 1 - a])) >= BOARD_SPAN * self.shape[1 - a]
+                   for end in (along <= BOARD_END, along >= self.shape[a] * self.cell - BOARD_END))  # fmt: skip
+
     def deep(self, cells: np.ndarray) -> float:
         """How far across the footprint's shorter side the cells (k, 2) run in a line along its
         longer one (from the first to the last, m), the 90th percentile over the lines."""
@@ -744,7 +752,9 @@ def boards(
     edge (`_Levels.edges`) down from it, its underside where that edge stops; seen from below
     above them with an edge up from it, its top likewise; or seen only at its edge (a board at the
     scanners' height). Where no edge shows at a height, a thin board's seen from afar, one or two
-    returns high along the footprint's rim, stands in (`_Levels.edges` with `thin`). A face shows
+    returns high along the footprint's rim, stands in (`_Levels.edges` with `thin`); an edge too
+    short for a board of its own across both ends of the object (`_Levels.bracketed`: a table's
+    top seen from afar at its ends alone) spans it where no board is found at its height. A face shows
     `LEVEL_AREA` of returns a spacing apart, or of cells (a sparse scan's lines far apart; then
     over more than `RAIL` across). A board's face, with its edge (a
     neighbour hides some of its face, the angle some of its edge), or its lone edge runs along
@@ -918,6 +928,11 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
         common = np.logical_and.reduce(alike)
         if dilate(common)[rim[:, 0], rim[:, 1]].mean() >= END_WITHIN:
             boards_found += [b for b in [board((lo, hi), "edge", over=common)] if b]
+    # an edge across both ends of the object (a table's top seen from afar at its ends alone): a
+    # board between them, where none is found at its height
+    for lo, hi, at in short:
+        if g.bracketed(at) and not any(abs(b[0][0] - hi) <= band for b in boards_found):
+            boards_found += [b for b in [board((lo, hi), "edge")] if b]
     return boards_found
 
 

@@ -82,7 +82,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 107
+VERSION = 108
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),

@@ -376,6 +376,21 @@ def test_boards_find_a_thin_board_seen_from_afar_at_its_edge_one_return_high():
     assert len(_priors.boards(far_shelving(panel), 0.02, eye=1.45)[0]) == 0
 
 
+def test_boards_span_a_top_seen_only_at_both_its_ends():
+    """A 2 x 0.8 m table far from the scanners: its 6 cm top returned only at its edges across
+    both ends (too short along the table for a board of its own), its legs below. The top gets
+    both faces from end to end; seen at one end alone, none."""
+    legs = [grid((x, x + 0.06), (y,), (0.0, 0.9)) for x in (0.05, 1.89) for y in (0.05, 0.69)]
+    ends = [grid((x,), (0.0, 0.8), (0.9, 0.96), 0.01) for x in (0.0, 2.0)]
+    pts, normals, parts = _priors.boards(np.concatenate(legs + ends), 0.02, eye=1.5)
+    assert len(np.unique(parts)) == 1
+    for z, up in ((0.96, True), (0.9, False)):
+        face = pts[((normals[:, 2] > 0) == up) & (np.abs(pts[:, 2] - z) < 0.011)]
+        assert len(face) > 0.8 * 2.0 * 0.8 / 0.02**2, (z, up)  # 4,000 a spacing apart
+        assert face[:, 0].min() < 0.05 and face[:, 0].max() > 1.95 and np.ptp(face[:, 1]) > 0.75
+    assert len(_priors.boards(np.concatenate(legs + ends[:1]), 0.02, eye=1.5)[0]) == 0
+
+
 def belt(skirt_top: float) -> np.ndarray:
     """A 4 m belt 0.7 m wide, its top at 0.88 m seen from above and its 3 cm edges in front and
     behind; a rail in front from 0.5 to 0.6 m and a frame behind from 0.5 m up to `skirt_top`;
