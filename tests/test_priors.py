@@ -379,7 +379,7 @@ def test_boards_find_a_thin_board_seen_from_afar_at_its_edge_one_return_high():
 def test_boards_span_a_top_seen_only_at_both_its_ends():
     """A 2 x 0.8 m table far from the scanners: its 6 cm top returned only at its edges across
     both ends (too short along the table for a board of its own), its legs below. The top gets
-    both faces from end to end; seen at one end alone, none."""
+    both faces from end to end; seen at one end alone, none; over a shelf seen from above, once."""
     legs = [grid((x, x + 0.06), (y,), (0.0, 0.9)) for x in (0.05, 1.89) for y in (0.05, 0.69)]
     ends = [grid((x,), (0.0, 0.8), (0.9, 0.96), 0.01) for x in (0.0, 2.0)]
     pts, normals, parts = _priors.boards(np.concatenate(legs + ends), 0.02, eye=1.5)
@@ -389,6 +389,11 @@ def test_boards_span_a_top_seen_only_at_both_its_ends():
         assert len(face) > 0.8 * 2.0 * 0.8 / 0.02**2, (z, up)  # 4,000 a spacing apart
         assert face[:, 0].min() < 0.05 and face[:, 0].max() > 1.95 and np.ptp(face[:, 1]) > 0.75
     assert len(_priors.boards(np.concatenate(legs + ends[:1]), 0.02, eye=1.5)[0]) == 0
+    # with a shelf under it seen from above, the top, seen mostly at one end, is one board, not two
+    shelf = [grid((0.0, 2.0), (0.0, 0.8), (0.3,)), grid((0.0, 2.0), (0.0,), (0.26, 0.3), 0.01)]
+    ends[1] = grid((2.0,), (0.0, 0.3), (0.9, 0.96), 0.01)
+    pts, _, parts = _priors.boards(np.concatenate(legs + ends + shelf), 0.02, eye=1.5)
+    assert len(np.unique(parts)) == 2 and len(np.unique(np.round(pts, 4), axis=0)) == len(pts)
 
 
 def belt(skirt_top: float) -> np.ndarray:
