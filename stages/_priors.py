@@ -40,14 +40,18 @@ normals (m, 3), or None where the prior does not know them:
   object seen only on its outer face (a conveyor's far rail); the stage adds them to every object;
 - `loads`: the hidden top of every load on a rack's shelf (under another, or on a rack's top
   board) that the scan shows only in front (boxes above the scanners), back to the rack's far
-  side or to what the scan shows behind it; the stage adds them to every object.
+  side or to what the scan shows behind it; the stage adds them to every object;
+- `posts`: the hidden faces of every upright box-section post the scan shows on two adjacent
+  faces, each from outside alone (a table's legs, a rack's uprights, a pipe rack's posts; an
+  angle's flange is seen from both sides), as wide as the faces across them show; the stage adds
+  them to objects no other prior closes.
 
-`levels`, `undersides`, `boards` and `loads` take the scanners' lowest height too, `facets` and
-`loads` each point's scanner, `lids` where the scanners' rays ended; they, `pipes` and `beams`
-return, third, each point's level, board, face, block, pipe, beam or load: the stage judges each
-on its own and drops those that stand where a scanner saw through. Strays trailing off an edge
-(`_joined`: mixed pixels, each on its own ray) are left out of the box, the reflections and the
-levels, undersides, boards, lids, pipes, beams and loads.
+`levels`, `undersides`, `boards` and `loads` take the scanners' lowest height too, `facets`,
+`loads` and `posts` each point's scanner, `lids` where the scanners' rays ended; they, `pipes`, `beams` and
+`posts` return, third, each point's level, board, face, block, pipe, beam, load or post: the
+stage judges each on its own and drops those that stand where a scanner saw through. Strays
+trailing off an edge (`_joined`: mixed pixels, each on its own ray) are left out of the box, the
+reflections and the levels, undersides, boards, lids, pipes, beams, loads and posts.
 """
 
 from __future__ import annotations
@@ -124,6 +128,16 @@ LOAD_FOOT = 0.1  # loads: ... from within this of the board's top (what stands o
 LOAD_WIDTH = 0.15  # loads: m along the rack a load's front must run, at least
 LOAD_STEP = 0.04  # loads: m a front's top may step from one column to the next of the same load (two boxes side by side step more)
 RACK_BOARDS = 3  # loads: boards that make a rack, whose top board carries loads too
+POST_WIDTH = 0.2  # posts: m a post's section spans at most along each side (a table's leg, a rack's upright)
+POST_HEIGHT = 0.3  # posts: m a post's seen faces stand, at least
+POST_FILL = 0.3  # posts: the share of the height bands over that a post's cells hold returns in, at least
+POST_FACING = 0.9  # posts: a face's returns' normals' share along a grid axis, at least ...
+POST_SQUARE = 0.8  # posts: ... for this share of a post's returns at least (a round column's turn between)
+POST_RETURNS = 10  # posts: returns that make one of a post's faces
+POST_INSIDE = 0.1  # posts: the share of a face's returns seen from the post's inside, at most (a flange's)
+POST_ENDS = 0.98  # posts: the quantile of a face's returns across a post where it ends (a stray runs past)
+POST_CLEAR = 0.1  # posts: m past a post's seen face where ...
+POST_LINE = 0.2  # posts: ... that face may run on in at most this share of its height (a wall's corner runs on)
 
 
 def _grid(extent_u: float, extent_v: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -1996,6 +2010,133 @@ def loads(points: np.ndarray, spacing: float, origins: np.ndarray | None = None,
     return _stack(out)
 
 
+
+def _runs_on(g: _Levels, at: np.ndarray, facing: np.ndarray, u: float, axis: int, span: tuple[float, float],
+             ends: np.ndarray) -> bool:  # fmt: skip
+    """Whether the face at `u` along grid `axis` (the points' places `at` and normals `facing` in the
+    grid's frame, (n, 2)) runs on within `POST_CLEAR` past either end of its `span` across it (a
+    gap off it) in more than `POST_LINE` of the height bands between `ends` (a rack's boards' edges,
+    flush with its uprights, hold a few)."""
+    z = g.pts[:, 2]
+    on = (g.nz < 0.3) & (np.abs(facing[:, axis]) > POST_FACING) & (np.abs(at[:, axis] - u) <= g.gap) \
+        & (z >= ends[0]) & (z <= ends[1])  # fmt: skip
+    v = at[on, 1 - axis]
+    bands = max(1, int((ends[1] - ends[0]) / g.band) + 1)
+    for past in ((v < span[0] - g.gap) & (v > span[0] - POST_CLEAR), (v > span[1] + g.gap) & (v < span[1] + POST_CLEAR)):
+        if len(np.unique(np.floor((z[on][past] - ends[0]) / g.band))) > POST_LINE * bands:
+            return True
+    return False
+
+
+def posts(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Points on the hidden faces of every upright box-section post the scan shows on two
+    adjacent faces at least (a table's leg, a rack's upright, a pipe rack's post: the scanners
+    see the faces towards them, and nothing of the two behind). A post: cells of the footprint
+    grid of `_Levels` whose returns with horizontal normals hold `POST_FILL` of the height bands
+    over at least `POST_HEIGHT`, joined, within `POST_WIDTH` along each grid axis; of its
+    returns `POST_SQUARE` face along a grid axis (normals within `POST_FACING` of it: a round
+    column's turn between) and on each of two adjacent sides `POST_RETURNS` at least, flat
+    (within a `gap` of their median), neither running on past the post (`_runs_on`: a wall's
+    corner seen only where it is tall). A side not seen (returns down less than `POST_FILL` of
+    its height) lies where its few returns do, else where the faces across it end (the
+    `POST_ENDS` quantile of their returns in the post's cells); its face, as wide as the post and
+    as tall as the seen faces (to the object's bottom where they reach it), is what is returned,
+    with normals out of the post. A face more than `POST_INSIDE` of whose returns were seen from the
+    post's side of it (`origins` (n, 3): each point's scanner; none without them) is a flange
+    seen from both sides, an angle's or a channel's: no post. The third array numbers each post."""
+    from dtpipe.stages._planes import components, dilate
+
+    if origins is None or len(origins) != len(points):
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
+    g = _Levels(points, spacing, np.inf, origins)
+    z, at = g.pts[:, 2], g.local * g.cell  # heights, and where in the grid's frame (n, 2, metres)
+    facing = g.normals[:, :2] @ g.r  # the normals in the grid's frame (n, 2)
+    seen_at = (g.origins[:, :2] - g.c) @ g.r + g.h  # where each point's scanner stood, likewise
+    wall = np.flatnonzero(g.nz < 0.3)
+    cell = g.ij[wall, 0] * g.shape[1] + g.ij[wall, 1]
+    band = np.floor((z[wall] - g.z0) / g.band).astype(int)
+    pairs = np.unique(np.c_[cell, band], axis=0)
+    keys, first, count = np.unique(pairs[:, 0], return_index=True, return_counts=True)
+    low, high = pairs[first, 1], pairs[first + count - 1, 1]
+    tall = ((high - low + 1) * g.band >= POST_HEIGHT) & (count >= POST_FILL * (high - low + 1))
+    grid = np.zeros(int(g.shape.prod()), bool)
+    grid[keys[tall]] = True
+    labels, n = components(dilate(grid.reshape(tuple(g.shape))))
+    widest = int(POST_WIDTH / g.cell) + 2  # cells, the dilation's one either side
+    out: list[tuple[np.ndarray, np.ndarray, int]] = []  # each hidden face's points, normals and post
+    found = 0
+    for k in range(n):
+        cells = np.argwhere(labels == k)
+        if np.any(cells.max(0) - cells.min(0) + 1 > widest):
+            continue  # a wall's, a cabinet's side
+        mine = wall[labels[g.ij[wall, 0], g.ij[wall, 1]] == k]
+        square = np.abs(facing[mine]) > POST_FACING  # (m, 2): along grid axis 0, 1
+        if square.any(1).mean() < POST_SQUARE:
+            continue
+        faces = {}  # (axis, sign) -> its position along the axis and its returns
+        groups = {}  # axis -> the flat, tall groups of returns facing along it
+        for axis in (0, 1):
+            on = mine[square[:, axis]]
+            on = on[np.argsort(at[on, axis])]
+            cut = np.flatnonzero(np.diff(at[on, axis]) > 2 * g.gap) + 1
+            groups[axis] = [(float(np.median(at[q, axis])), q) for q in np.split(on, cut)
+                            if len(q) >= POST_RETURNS and np.ptp(z[q]) >= POST_HEIGHT
+                            and np.quantile(np.abs(at[q, axis] - np.median(at[q, axis])), 0.9) <= g.gap]  # fmt: skip
+        for axis in (0, 1):  # which way each faces: out of the post, away from what runs across it
+            if len(groups[axis]) >= 2:  # both: the outermost two
+                faces[axis, -1.0], faces[axis, 1.0] = groups[axis][0], groups[axis][-1]
+            elif groups[axis] and groups[1 - axis]:
+                u, q = groups[axis][0]
+                behind = np.median(at[np.concatenate([x for _, x in groups[1 - axis]]), axis])
+                faces[axis, 1.0 if behind < u else -1.0] = (u, q)
+        if {axis for axis, _ in faces} != {0, 1}:
+            continue  # one face: how deep the post runs is unknown
+        if any(np.mean(np.sign(seen_at[q, axis] - u) != sign) > POST_INSIDE for (axis, sign), (u, q) in faces.items()):
+            continue  # a face seen from inside too: a flange, an angle's or a channel's, no box
+        ends = np.quantile(z[mine], [0.02, 0.98])
+        bands = max(1, int((ends[1] - ends[0]) / g.band) + 1)
+        shown = {side for side, (_, q) in faces.items()  # a face returned down its height, not a few grazing returns
+                 if len(np.unique(np.floor((z[q] - ends[0]) / g.band))) >= POST_FILL * bands}  # fmt: skip
+        spans = {}
+        for axis in (0, 1):  # the post's extent along each axis: both its faces, or one and where those across it end
+            plus, minus = faces.get((axis, 1.0)), faces.get((axis, -1.0))
+            if plus and minus:
+                spans[axis] = (minus[0], plus[0])
+                continue
+            u, inward = (plus[0], -1.0) if plus else (minus[0], 1.0)  # the post runs from it, away from where it faces
+            depth = (at[mine, axis] - u) * inward
+            plane = (depth > -g.gap) & (depth < POST_WIDTH) & (z[mine] >= ends[0]) & (z[mine] <= ends[1])
+            plane &= np.any([np.abs(at[mine, 1 - axis] - v) <= g.gap for (other, _), (v, _) in faces.items()
+                             if other == 1 - axis], axis=0)  # fmt: skip
+            far = float(np.quantile(depth[plane], POST_ENDS))  # the faces across it hold returns: it has some
+            spans[axis] = tuple(sorted((u, u + inward * far)))
+        if any(not (2 * spacing <= hi - lo <= POST_WIDTH) for lo, hi in spans.values()):
+            continue
+        if any(_runs_on(g, at, facing, u, axis, spans[1 - axis], ends) for (axis, _), (u, _) in faces.items()):
+            continue  # a seen face runs on past it: a wall's corner, seen where it is tall
+        bottom = g.z0 if ends[0] - g.z0 <= 2 * g.band else float(ends[0])
+        heights = np.arange(bottom, ends[1] + spacing / 2, spacing)
+        for axis in (0, 1):
+            for sign in (-1.0, 1.0):
+                if (axis, sign) in shown:
+                    continue
+                lo, hi = spans[1 - axis]
+                across = np.linspace(lo, hi, max(2, int(np.ceil((hi - lo) / spacing)) + 1))
+                uv = np.zeros((len(across), 2))
+                uv[:, axis], uv[:, 1 - axis] = spans[axis][1 if sign > 0 else 0], across
+                plan = (uv - g.h) @ g.r.T + g.c
+                face = np.c_[np.repeat(plan, len(heights), 0), np.tile(heights, len(plan))]
+                normal = np.zeros(2)
+                normal[axis] = sign
+                out.append((face, np.broadcast_to(np.r_[g.r @ normal, 0.0], face.shape), found))
+        found += 1
+    if not out:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
+    return (np.concatenate([f for f, _, _ in out]), np.concatenate([nn for _, nn, _ in out]),
+            np.concatenate([np.full(len(f), part) for f, _, part in out]))  # fmt: skip
+
+
 PRIORS = {"box": box, "cylinder": cylinder, "mirror": mirror, "levels": levels, "undersides": undersides,
           "boards": boards, "facets": facets, "lids": lids, "pipes": pipes, "beams": beams,
-          "loads": loads}  # fmt: skip
+          "loads": loads, "posts": posts}  # fmt: skip

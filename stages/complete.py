@@ -39,9 +39,12 @@ candidates (`candidates`) each infer the object's whole surface from its observe
   outer face (`_priors.beams`: a conveyor's side rails; kept likewise); with `loads`, the hidden
   top of each load on a rack's shelf (its top board too) seen only in front, back to the rack's
   far side or what the scan shows behind it (`_priors.loads`: boxes on shelves above the scanners; it needs the
-  scanners' positions; kept where no scanner saw through `SOLID` of it); boards, facets, lids,
-  pipes, beams and loads only where they add `SMALL_FILL` of the observed points; all these
-  `FINISH_ALL`, not with `select: none`.
+  scanners' positions; kept where no scanner saw through `SOLID` of it); and, with `posts`,
+  unless `CLOSED`, the two hidden faces of each upright box-section post the scan shows on two
+  adjacent faces (`_priors.posts`: a table's legs, a rack's uprights, a pipe rack's posts; it
+  needs the scanners' positions; kept where no scanner saw through `OPAQUE` of them); boards,
+  facets, lids, pipes, beams, loads and posts only where they add `SMALL_FILL` of the observed
+  points; all these `FINISH_ALL`, not with `select: none`.
 
 The **self-check** (`select: auto`) picks among them from the scan alone. It hides `trials`
 patches of the observed points (the top first, as scanners miss a machine's top; `_patches`), lets
@@ -82,7 +85,7 @@ from dtpipe.completion.freespace import FreeSpace
 from dtpipe.errors import BadInput
 from dtpipe.stage import In, StageConfig, asset_path
 
-VERSION = 108
+VERSION = 111
 TAKES = (
     In(PointCloud, "cloud"),
     In(PointCloud, "scene", optional=True, doc="the whole cleaned cloud, so that other objects occlude too"),
@@ -91,12 +94,12 @@ GIVES = PointCloud
 
 log = logging.getLogger(__name__)
 PRIOR = 20  # self-check: points of precision 1 every candidate starts with
-SMALL_FILL = 0.02  # boards, facets, lids, pipes, beams, loads: what adds fewer points than this share of the observed adds none
+SMALL_FILL = 0.02  # boards, facets, lids, pipes, beams, loads, posts: what adds fewer points than this share of the observed adds none
 FINISHED = {"mirror": "levels"}  # a chosen candidate -> the prior that completes it further
-FINISH_ALL = ("undersides", "boards", "facets", "lids", "pipes", "beams", "loads")  # every object, whatever was chosen (the last 6 if asked)
-CLOSED = ("box", "cylinder")  # chosen, these close the object's top and sides themselves: no lids
+FINISH_ALL = ("undersides", "boards", "facets", "lids", "pipes", "beams", "loads", "posts")  # every object, whatever was chosen (the last 7 if asked)
+CLOSED = ("box", "cylinder")  # chosen, these close the object's top and sides themselves: no lids, no posts
 SOLID = 0.9  # lids, loads: the least share of a lid's and its sides' (a load's top's) points off the scan no scanner saw through
-OPAQUE = 0.97  # boards, pipes, beams: the same for a board's faces, a pipe's round, a beam's back (each stops every ray; a plane through pipes, a desk's drawers, does not)
+OPAQUE = 0.97  # boards, pipes, beams, posts: the same for a board's faces, a pipe's round, a beam's back, a post's (each stops every ray; a plane through pipes, a desk's drawers, does not)
 TRIM = 4  # boards: spacings (in plan) a board seen on one face is cut back by from what was seen through
 TRIM_SHARE = 0.25  # boards: ... where that cuts at most this share of its points off the scan (else it goes)
 Candidate = Literal["fmpnet", "fmpnet_adapted", "box", "cylinder", "mirror"]
@@ -192,6 +195,10 @@ class Config(StageConfig):
     loads: bool = Field(
         True,
         description="Close the hidden top of each load on a rack's shelf (under another, or a rack's top board: a box above the scanners, seen only in front) back to the rack's far side; needs the scanners' positions; not with select: none.",
+    )
+    posts: bool = Field(
+        True,
+        description="Close each upright box-section post an object's scan shows on two adjacent faces (a table's leg, a rack's upright, a pipe rack's post) behind; needs the scanners' positions; not with select: none.",
     )
     min_points: int = Field(
         64, ge=1, description="Objects with fewer observed points are passed through uncompleted."
@@ -383,7 +390,7 @@ class _Completer:
         else:
             needs_eye = name in ("levels", "undersides", "boards", "loads", "lids")  # they need the scanners' height
             extra: dict = {"eye": self.eye} if needs_eye else {}
-            if name in ("facets", "loads") and self.origins is not None and len(self.origins) == len(world):
+            if name in ("facets", "loads", "posts") and self.origins is not None and len(self.origins) == len(world):
                 extra["origins"] = self.origins  # and these where each point's scanner stood
             if name == "lids" and self.views is not None:  # where the rays through a block's inside ended
                 extra["through"] = self._through
@@ -395,7 +402,7 @@ class _Completer:
             points, normals = np.zeros((0, 3)), np.zeros((0, 3))
         normals = np.asarray(normals, np.float64).reshape(-1, 3)
         if parts and self.views is not None and len(points):
-            need = {"lids": SOLID, "loads": SOLID, "boards": OPAQUE, "pipes": OPAQUE, "beams": OPAQUE}.get(name, self.config.min_plausible)
+            need = {"lids": SOLID, "loads": SOLID, "boards": OPAQUE, "pipes": OPAQUE, "beams": OPAQUE, "posts": OPAQUE}.get(name, self.config.min_plausible)
             keep = self._plausible_parts(world, points, normals, parts[0], need, trim=name == "boards")
             points, normals = points[keep], normals[keep]
         return points, normals, oriented
@@ -579,7 +586,7 @@ def run(inputs: tuple[PointCloud], config: Config) -> PointCloud:
     finishes = {}
     finishers = [FINISHED[chosen]] if chosen in FINISHED else []
     asked = {n: getattr(config, n) for n in FINISH_ALL if n in Config.model_fields}  # each switch of its own
-    finishers += [n for n in FINISH_ALL if asked.get(n, True) and not (n == "lids" and chosen in CLOSED)
+    finishers += [n for n in FINISH_ALL if asked.get(n, True) and not (n in ("lids", "posts") and chosen in CLOSED)
                   ] if config.select != "none" else []  # fmt: skip
     for name in finishers:
         joined = _join(fill, _fill(name, world, cloud, views, complete, limit, config), limit)

@@ -298,7 +298,7 @@ def test_a_level_that_stands_where_the_scanner_saw_through_is_dropped(model_file
     out = run(obj, scene, model=model_file, select="mirror")
     info = out.meta["completion"]
     assert info["finishes"] == {"levels": 0, "undersides": 0, "boards": 0, "facets": 0, "lids": 0, "pipes": 0,
-                                "beams": 0, "loads": 0}  # no slab
+                                "beams": 0, "loads": 0, "posts": 0}  # no slab
     added = out.points[len(obj) :].astype(np.float64)
     high = added[added[:, 2] > 0.8]
     posts = np.array([[1.65, 0.15], [2.35, 0.15], [1.65, -0.15], [2.35, -0.15]])  # and its reflections
@@ -366,7 +366,7 @@ def test_an_l_shaped_machine_gets_no_lid_over_the_notch_its_scanner_looked_into(
     assert not notch.any()
 
 
-def test_a_pipe_rack_gets_its_pipes_closed_all_round(model_file):
+def test_a_pipe_rack_gets_its_pipes_closed_all_round_and_its_posts_behind(model_file):
     # three 2.5 m pipes on two H supports, their undersides 2 m up, 1.2 m before a scanner 1.4 m up
     from dtpipe.synth.shapes import box, concat, cylinder, pose
 
@@ -387,7 +387,13 @@ def test_a_pipe_rack_gets_its_pipes_closed_all_round(model_file):
         on |= (np.abs(radial - r) < 0.015) & (np.abs(added[:, 1]) < 1.3)
         tops = on & (added[:, 2] > 2.0 + 1.8 * r) & (np.abs(added[:, 0] - 2.5 - x) < 0.3 * r)
         assert np.ptp(added[tops, 1]) > 2.0  # its top, end to end
-    assert on.mean() > 0.9
+    posts = np.zeros(len(added), bool)  # the supports' posts, seen on two faces, get the two behind
+    for x in (0.2, 1.6):
+        for y in (-1.0, 1.0):
+            inside = np.all(np.abs(added[:, :2] - [2.5 + x, y]) <= 0.05 + 0.01, axis=1)
+            posts |= inside & (np.abs(added[:, :2] - [2.5 + x, y]).max(1) >= 0.05 - 0.01)
+    assert info["finishes"]["posts"] > 0
+    assert (on | posts).mean() > 0.9
 
 
 def test_a_conveyor_gets_the_back_and_bottom_of_the_rail_its_scanner_sees(model_file):
@@ -406,6 +412,31 @@ def test_a_conveyor_gets_the_back_and_bottom_of_the_rail_its_scanner_sees(model_
     assert np.ptp(back[:, 0]) > 2.5 and np.ptp(back[:, 2]) > 0.3  # the rail's inner face, end to end
     bottom = added[(np.abs(added[:, 2] - 0.5) < 0.02) & (added[:, 1] > -0.01) & (added[:, 1] < 0.11)]
     assert np.ptp(bottom[:, 0]) > 2.5
+
+
+def test_a_tables_legs_get_the_faces_their_scanner_does_not_see(model_file):
+    # a 1.6 x 0.8 m table 0.75 m high, its 8 cm legs inset 5 cm, seen from a corner 2.4 m off at
+    # 1.6 m: each leg it sees on two faces gets the two behind them, from the floor as high as
+    # the seen faces show (the top hides a far leg's upper part)
+    top = ((1.6, 0.8, 0.05), (2.8, 1.4, 0.725))
+    corners = [(x, y) for x in (2.09, 3.51) for y in (1.09, 1.71)]
+    legs = [((0.08, 0.08, 0.7), (x, y, 0.35)) for x, y in corners]
+    obj, scene, _ = scanned([top, *legs], station=(0.8, -0.6, 1.6), res=0.2)
+    out = run(obj, scene, model=model_file, candidates=["cylinder"])  # nothing else completes it
+    info = out.meta["completion"]
+    assert info["finishes"]["posts"] > 0
+    added = out.points[len(obj) :].astype(np.float64)
+    faces, on_legs = 0, np.zeros(len(added), bool)  # each leg's faces away from the scanner: +x and +y
+    for x, y in corners:
+        near = (np.abs(added[:, 0] - x) < 0.06) & (np.abs(added[:, 1] - y) < 0.06) & (added[:, 2] < 0.7)
+        for axis, at in ((0, x + 0.04), (1, y + 0.04)):
+            on = near & (np.abs(added[:, axis] - at) < 0.025)  # where the returns across it end
+            on_legs |= on
+            if on.sum() > 20:  # the face less its strip beside the seen one (added only beyond fill_distance)
+                faces += 1
+                assert added[on, 2].min() < 0.02 and added[on, 2].max() > 0.3  # from the floor up
+    assert faces >= 6  # of the 8: a far leg may hide behind a near one
+    assert on_legs.sum() >= info["finishes"]["posts"]  # nothing else but the legs' hidden faces
 
 
 def test_a_box_on_a_rack_shelf_above_the_scanner_gets_its_top_back_to_the_racks_far_side(model_file):

@@ -976,6 +976,71 @@ def test_the_mirror_reflects_what_the_scan_bears_out_and_guesses_nothing():
     assert len(_priors.mirror(behind, 0.02)[0]) == 0
 
 
+def leg(x: float, y: float, faces: tuple[str, ...], width: float = 0.08, height: float = 0.72,
+        rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """An upright `width` square post from the floor at corner (x, y), returned 1 cm apart on the
+    `faces` among "-x", "+x", "-y", "+y" (its own face's sign: "-x" is the one at x), 2 mm noise,
+    each seen by a scanner 3 m out from it, 1.5 m up: the points and their scanners (n, 3)."""
+    rng = rng or np.random.default_rng(0)
+    sides = {"-x": grid((x,), (y, y + width), (0.0, height), 0.01), "+x": grid((x + width,), (y, y + width), (0.0, height), 0.01),
+             "-y": grid((x, x + width), (y,), (0.0, height), 0.01), "+y": grid((x, x + width), (y + width,), (0.0, height), 0.01)}  # fmt: skip
+    out = {"-x": (-3.0, 0.0), "+x": (3.0, 0.0), "-y": (0.0, -3.0), "+y": (0.0, 3.0)}
+    pts = np.concatenate([sides[f] for f in faces])
+    origins = np.concatenate([np.broadcast_to([x + out[f][0], y + out[f][1], 1.5], sides[f].shape) for f in faces])
+    return pts + rng.normal(0, 0.002, pts.shape), origins
+
+
+def test_posts_close_a_tables_legs_behind_the_faces_seen():
+    """A 1.2 x 0.8 m table's top seen from above and its four 8 cm legs each on the two faces
+    towards scanners off a corner (-x and -y), one also on its +x face: each leg gets its faces
+    not seen, in their planes, across the leg and from the floor up; nothing else."""
+    rng = np.random.default_rng(0)
+    top = np.c_[rng.uniform(-0.6, 0.6, 8000), rng.uniform(-0.4, 0.4, 8000), np.full(8000, 0.75)]
+    corners = [(-0.6, -0.4), (-0.6, 0.32), (0.52, -0.4), (0.52, 0.32)]
+    seen = [("-x", "-y"), ("-x", "-y"), ("-x", "-y", "+x"), ("-x", "-y")]
+    legs = [leg(x, y, f, rng=rng) for (x, y), f in zip(corners, seen, strict=True)]
+    pts = np.concatenate([top] + [p for p, _ in legs])
+    origins = np.concatenate([np.broadcast_to([-3.0, -3.0, 2.0], top.shape)] + [o for _, o in legs])
+    out, normals, parts = _priors.posts(pts, 0.01, origins)
+    assert len(np.unique(parts)) == 4
+    for (x, y), f in zip(corners, seen, strict=True):
+        mine = (np.abs(out[:, 0] - x - 0.04) < 0.06) & (np.abs(out[:, 1] - y - 0.04) < 0.06)
+        p, n = out[mine], normals[mine]
+        assert len(p) == (parts == parts[mine][0]).sum()  # one post, all of it here
+        for face, axis, at in (("+x", 0, x + 0.08), ("+y", 1, y + 0.08)):
+            on = (np.abs(p[:, axis] - at) < 0.01) & (np.abs(n[:, axis]) > 0.5)  # where the faces across it end
+            assert on.any() != (face in f)  # a face not seen, and none where one is
+            if face not in f:
+                assert np.ptp(p[on, 1 - axis]) > 0.07 and p[on, 2].min() < 0.01 and p[on, 2].max() > 0.68
+                np.testing.assert_allclose(n[on, axis], 1.0, atol=1e-3)  # out of the leg
+        assert np.all((np.abs(p[:, 0] - x - 0.08) < 0.01) | (np.abs(p[:, 1] - y - 0.08) < 0.01))
+    assert len(_priors.posts(pts, 0.01)[0]) == 0  # which way a face looks is where its scanner stood
+
+
+def test_posts_leave_walls_columns_angles_and_faces_seen_alone():
+    """None from: a post seen on one face (how deep it runs is unknown), or on all four; an
+    8 cm angle, both its flanges seen from outside and one from inside too (`POST_INSIDE`); a
+    cabinet's corner whose faces run on past 12 cm, there returned sparsely (`POST_LINE`); a
+    round column 10 cm across seen half round (`POST_SQUARE`)."""
+    rng = np.random.default_rng(0)
+    corner = np.concatenate([grid((0.0,), (0.0, 0.12), (0.0, 1.5), 0.01), grid((0.0, 0.12), (0.0,), (0.0, 1.5), 0.01)])
+    beyond = np.concatenate([grid((0.0,), (0.14, 1.0), (0.0, 1.5), 0.01), grid((0.14, 0.8), (0.0,), (0.0, 1.5), 0.01)])
+    beyond = beyond[rng.random(len(beyond)) < 0.04]  # the rest of the cabinet's faces, far from the scanner: no cell tall
+    turn = rng.uniform(np.pi, 2 * np.pi, 6000)
+    column = np.c_[0.05 * np.cos(turn), 0.05 * np.sin(turn), rng.uniform(0, 1.5, 6000)]
+    outside, seen_out = leg(0.0, 0.0, ("-x", "-y"), rng=rng)
+    inside = grid((0.005,), (0.01, 0.08), (0.0, 0.72), 0.01)  # the -x flange's inner face, 5 mm in, from +x
+    scanner = np.array([-3.0, -3.0, 1.5])
+    for pts, origins in (leg(0.0, 0.0, ("-x",), rng=rng), leg(0.0, 0.0, ("-x", "+x", "-y", "+y"), rng=rng),
+                         (np.concatenate([outside, inside]), np.concatenate([seen_out, np.broadcast_to([3.0, 0.04, 1.5], inside.shape)])),
+                         (np.concatenate([corner, beyond]), None),
+                         (column, column + 3 * np.c_[np.cos(turn), np.sin(turn), np.zeros_like(turn)])):  # each return seen head on
+        origins = np.broadcast_to(scanner, pts.shape) if origins is None else origins
+        assert len(_priors.posts(pts + rng.normal(0, 0.002, pts.shape), 0.01, origins)[0]) == 0
+    for pts, origins in ((corner, np.broadcast_to(scanner, corner.shape)), (outside, seen_out)):
+        assert len(_priors.posts(pts + rng.normal(0, 0.002, pts.shape), 0.01, origins)[0]) > 0  # without what runs on, what shows inside
+
+
 @pytest.mark.parametrize("name", sorted(_priors.PRIORS))
 def test_every_prior_takes_a_degenerate_scan(name):
     """Points repeated five times over (0 apart: a file that stores each return twice and more),
