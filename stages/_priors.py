@@ -2010,22 +2010,24 @@ def loads(points: np.ndarray, spacing: float, origins: np.ndarray | None = None,
     return _stack(out)
 
 
+def _held(z: np.ndarray, bottom: float, band: float) -> int:
+    """How many height bands `band` tall, counted from `bottom`, the heights `z` (k,) fall in."""
+    return len(np.unique(np.floor((z - bottom) / band)))
+
 
 def _runs_on(g: _Levels, at: np.ndarray, facing: np.ndarray, u: float, axis: int, span: tuple[float, float],
-             ends: np.ndarray) -> bool:  # fmt: skip
+             ends: np.ndarray, bands: int) -> bool:  # fmt: skip
     """Whether the face at `u` along grid `axis` (the points' places `at` and normals `facing` in the
     grid's frame, (n, 2)) runs on within `POST_CLEAR` past either end of its `span` across it (a
-    gap off it) in more than `POST_LINE` of the height bands between `ends` (a rack's boards' edges,
-    flush with its uprights, hold a few)."""
+    gap off it) in more than `POST_LINE` of the `bands` height bands between `ends` (a rack's
+    boards' edges, flush with its uprights, hold a few)."""
     z = g.pts[:, 2]
     on = (g.nz < 0.3) & (np.abs(facing[:, axis]) > POST_FACING) & (np.abs(at[:, axis] - u) <= g.gap) \
         & (z >= ends[0]) & (z <= ends[1])  # fmt: skip
     v = at[on, 1 - axis]
-    bands = max(1, int((ends[1] - ends[0]) / g.band) + 1)
-    for past in ((v < span[0] - g.gap) & (v > span[0] - POST_CLEAR), (v > span[1] + g.gap) & (v < span[1] + POST_CLEAR)):
-        if len(np.unique(np.floor((z[on][past] - ends[0]) / g.band))) > POST_LINE * bands:
-            return True
-    return False
+    return any(_held(z[on][past], ends[0], g.band) > POST_LINE * bands
+               for past in ((v < span[0] - g.gap) & (v > span[0] - POST_CLEAR),
+                            (v > span[1] + g.gap) & (v < span[1] + POST_CLEAR)))  # fmt: skip
 
 
 def posts(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
@@ -2097,7 +2099,7 @@ def posts(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
         ends = np.quantile(z[mine], [0.02, 0.98])
         bands = max(1, int((ends[1] - ends[0]) / g.band) + 1)
         shown = {side for side, (_, q) in faces.items()  # a face returned down its height, not a few grazing returns
-                 if len(np.unique(np.floor((z[q] - ends[0]) / g.band))) >= POST_FILL * bands}  # fmt: skip
+                 if _held(z[q], ends[0], g.band) >= POST_FILL * bands}  # fmt: skip
         spans = {}
         for axis in (0, 1):  # the post's extent along each axis: both its faces, or one and where those across it end
             plus, minus = faces.get((axis, 1.0)), faces.get((axis, -1.0))
@@ -2113,7 +2115,7 @@ def posts(points: np.ndarray, spacing: float, origins: np.ndarray | None = None
             spans[axis] = tuple(sorted((u, u + inward * far)))
         if any(not (2 * spacing <= hi - lo <= POST_WIDTH) for lo, hi in spans.values()):
             continue
-        if any(_runs_on(g, at, facing, u, axis, spans[1 - axis], ends) for (axis, _), (u, _) in faces.items()):
+        if any(_runs_on(g, at, facing, u, axis, spans[1 - axis], ends, bands) for (axis, _), (u, _) in faces.items()):
             continue  # a seen face runs on past it: a wall's corner, seen where it is tall
         bottom = g.z0 if ends[0] - g.z0 <= 2 * g.band else float(ends[0])
         heights = np.arange(bottom, ends[1] + spacing / 2, spacing)
