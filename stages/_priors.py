@@ -5,8 +5,8 @@ and returns points (m, 3) on the surface it infers, about `spacing` apart, cover
 object (seen sides too: the stage keeps only what fills a gap no scanner saw), with their unit
 normals (m, 3), or None where the prior does not know them:
 
-- `box`: the upright box of the points (minimum-area footprint rectangle, floor to top), its four
-  sides and its top; suits cabinets, machine tools, control consoles;
+- `box`: the upright box of the points (their footprint, floor to top), its four sides and its
+  top; suits cabinets, machine tools, control consoles;
 - `cylinder`: the surface of revolution of the points about a vertical axis (the least-squares
   circle of the footprint, refitted to the points near it so that legs and fittings do not pull
   it), with the profile the scan shows: the shell's radius at each height, revolved, closed
@@ -51,7 +51,10 @@ normals (m, 3), or None where the prior does not know them:
 `posts` return, third, each point's level, board, face, block, pipe, beam, load or post: the
 stage judges each on its own and drops those that stand where a scanner saw through. Strays
 trailing off an edge (`_joined`: mixed pixels, each on its own ray) are left out of the box, the
-reflections and the levels, undersides, boards, lids, pipes, beams, loads and posts.
+reflections and the levels, undersides, boards, lids, pipes, beams, loads and posts. Those
+that turn with the object's footprint or grid it square it with the object's walls
+(`footprint`: the turn that lines the walls' returns up sharpest, within a few degrees of their
+normals' mean turn).
 """
 
 from __future__ import annotations
@@ -61,6 +64,9 @@ from collections.abc import Callable
 import numpy as np
 
 MAX_POINTS = 400_000  # per face: a coarser grid beyond it
+YAW_REACH = 3.0  # footprint: degrees either way of the walls' mean turn within which the grid is squared to them ...
+YAW_STEP = 0.1  # ... in steps of this ...
+YAW_BIN = 0.005  # ... where their returns, counted in bins this wide (m) across their faces, lie sharpest
 JOIN_REACH = 4.0  # footprint: median spacings within which a surface's point has ...
 JOINED = 2  # ... at least this many others (a stray off an edge has fewer)
 SECTORS = 36  # cylinder: azimuth sectors a height band's points are counted in
@@ -187,13 +193,18 @@ def footprint(
     those on each side too, however sparse the far side's points are. It is turned as the
     minimum-area rectangle of the points is, or, with `square`, as their walls are where they
     stand at right angles (`_walls_yaw`: a door proud of a cabinet's front, a stray at a corner
-    turn the rectangle by degrees; `normals` (n, 3): the points', where known)."""
+    turn the rectangle by degrees; `normals` (n, 3): the points', where known), then turned
+    within `YAW_REACH` to where the walls' returns line up sharpest (`_sharpest`)."""
     from dtpipe.stages._boxes import upright_box
 
     if join:
         points, normals = _joined(points), None
-    yaw = _walls_yaw(_normals(points) if normals is None else normals) if square else None
+    if square and normals is None:
+        normals = _normals(points)
+    yaw = _walls_yaw(normals) if square else None
     yaw = np.radians(upright_box(points)["yaw_deg"]) if yaw is None else yaw
+    if square:
+        yaw = _sharpest(points, normals, yaw)
     r = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
     local = points[:, :2].astype(np.float64) @ r
     k = min(spare, (len(points) - 1) // 2)
@@ -391,6 +402,32 @@ def _walls_yaw(normals: np.ndarray) -> float | None:
     return float(np.angle(mean) / 4) if abs(mean) > 0.5 else None
 
 
+def _sharpest(points: np.ndarray, normals: np.ndarray, yaw: float) -> float:
+    """The turn (radians) within `YAW_REACH` of `yaw` that lines the walls of points (n, 3) with
+    unit normals (n, 3) up sharpest: each wall's returns, across it, in the fewest `YAW_BIN`s
+    (the sum of the squared counts, per grid axis, over the walls facing along it). The mean of
+    a sparse scan's normals turns a degree or two with its scan lines, and a 3 m rack turned 1.5
+    degrees off its grid runs 8 cm across it from end to end; its faces' returns do not."""
+    wall = np.abs(normals[:, 2]) < 0.3
+    xy, facing = points[wall, :2].astype(np.float64), normals[wall, :2]
+
+    def sharpness(turn: float) -> float:
+        r = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
+        at, along = xy @ r, np.abs(facing @ r) > 0.9
+        score = 0.0
+        for a in (0, 1):
+            if along[:, a].sum() >= 16:
+                q = at[along[:, a], a]
+                counts = np.bincount(((q - q.min()) / YAW_BIN).astype(np.int64)).astype(np.float64)
+                score += float((counts**2).sum()) / len(q)
+        return score
+
+    turns = yaw + np.radians(np.arange(-YAW_REACH, YAW_REACH + YAW_STEP / 2, YAW_STEP))
+    scores = [sharpness(t) for t in turns]
+    k = int(np.argmax(scores))
+    return float(turns[k]) if scores[k] > sharpness(yaw) else float(yaw)
+
+
 class _Levels:
     """What `levels`, `undersides` and `lids` share for points (n, 3) (`pts`: those joined to
     others, `_joined`): the footprint grid (squared with the walls, `footprint`; cells
@@ -506,7 +543,7 @@ class _Levels:
         """Whether each flat cell number (k,) lies within `FRONT_RIM` (or a cell) of a side of the footprint."""
         at = (np.c_[cells // self.shape[1], cells % self.shape[1]] + 0.5) * self.cell
         reach = max(FRONT_RIM, self.cell)
-        return np.any((at <= reach) | (at >= self.shape * self.cell - reach), axis=1)
+        return np.any((at <= reach) | (at >= 2 * self.h - reach), axis=1)
 
     def _open_below(
         self, zs: np.ndarray, cs: np.ndarray, lo: np.ndarray, at: np.ndarray, ask: np.ndarray
@@ -630,7 +667,7 @@ class _Levels:
         a = int(np.argmax(self.shape))
         along = (cells[:, a] + 0.5) * self.cell
         return all(len(np.unique(cells[end, 1 - a])) >= BOARD_SPAN * self.shape[1 - a]
-                   for end in (along <= BOARD_END, along >= self.shape[a] * self.cell - BOARD_END))  # fmt: skip
+                   for end in (along <= BOARD_END, along >= 2 * self.h[a] - BOARD_END))  # fmt: skip
 
     def deep(self, cells: np.ndarray) -> float:
         """How far across the footprint's shorter side the cells (k, 2) run in a line along its
@@ -777,7 +814,8 @@ def boards(
     they lie along the object's front and run from end to end (`_Levels.front`), and spans the
     object from there back to its back; or, seen only along its end (a rack seen end on: an edge
     within `BOARD_END` of it, along `BOARD_SPAN` of the shorter side, as thick as the widest board
-    and `END_WITHIN` over it), takes the widest board's extent; one along its front too short for a
+    and `END_WITHIN` over it; not a thin board's, which a top frame's end rail looks like), takes
+    the widest board's extent; one along its front too short for a
     board of its own, as thick as boards found, its front cells `END_WITHIN` over what they all
     cover (a rack's middle deck seen between the boxes on it), takes that; a face with no such edge
     is none either (a cabinet's top, pipes' bottoms seen from below: their sides curve); nor is a
@@ -878,7 +916,8 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
     faces: list = [(h, "top" if h < eye else "under") for h in sorted(dense + sparse)]
     edges = g.edges()  # a face's edge shows its thickness; an edge seen alone must span the object too
     # then those of thin boards seen from afar, one or two returns high, where no edge is found
-    edges += [e for e in g.edges(thin=True) if not any(abs(e[1] - hi) <= band for _, hi, _ in edges)]
+    thin = [e for e in g.edges(thin=True) if not any(abs(e[1] - hi) <= band for _, hi, _ in edges)]
+    edges += thin
 
     def edge_of(h: float, seen: str) -> tuple[float, float, np.ndarray] | None:  # of a face seen from above or below
         return next((e for e in edges if abs((e[1] if seen == "top" else e[0]) - h) <= band), None)
@@ -893,8 +932,10 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
     short = [(lo, hi, at) for lo, hi, at in alone if g.span(at) < BOARD_SPAN]  # too little for a board of its own ...
     # ... but a board seen from afar at its front edge alone: few returns, along the front from end to end
     fronts = [((lo, hi), "edge", over) for lo, hi, at in short if (over := g.front(at)) is not None]
-    # a board seen only at the rack's end: an edge there along its shorter side, as thick as one that spans it
-    ends = [(lo, hi, at) for lo, hi, at in short if g.span(at, shorter=True) >= BOARD_SPAN]
+    # a board seen only at the rack's end: an edge there along its shorter side, as thick as one
+    # that spans it; a thin one's is none (a top frame's end rail, seen one return high, is as thick)
+    ends = [(lo, hi, at) for lo, hi, at in short
+            if g.span(at, shorter=True) >= BOARD_SPAN and not any(at is e[2] for e in thin)]  # fmt: skip
 
     def board(h, seen: str, over: np.ndarray | None = None) -> list[tuple[float, float, np.ndarray]]:
         """Both faces of the board at face height `h` (or edge (lo, hi)): (height, normal z, region) each."""
@@ -928,7 +969,7 @@ def _boards(g: _Levels, spacing: float, eye: float) -> list[list[tuple[float, fl
         widest, a = dilate(widest), int(np.argmax(g.shape))
         for lo, hi, at in ends:
             along = (np.median(at[:, a]) + 0.5) * g.cell
-            if (min(along, g.shape[a] * g.cell - along) <= BOARD_END and abs((hi - lo) - (top - bottom)) <= g.gap
+            if (min(along, 2 * g.h[a] - along) <= BOARD_END and abs((hi - lo) - (top - bottom)) <= g.gap
                     and widest[at[:, 0], at[:, 1]].mean() >= END_WITHIN):  # fmt: skip
                 boards_found += [b for b in [board((lo, hi), "edge", over=widest)] if b]
     # an edge along the front as thick as boards found: another, over what they all cover (one

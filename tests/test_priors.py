@@ -232,6 +232,11 @@ def test_boards_carry_a_board_seen_only_at_the_racks_end_across_the_board_that_s
     thick = grid((2.98,), (0.04, 0.76), (1.52, 1.62), 0.01)
     pts, _, parts = _priors.boards(np.concatenate(posts + bottom + [lid, thick]), 0.02, eye=1.0)
     assert len(np.unique(parts)) == 1 and not (pts[:, 2] > 0.6).any()
+    # a top frame's 3 cm end rail seen from afar, one return high (a thin board's edge): none
+    y = np.arange(0.05, 0.75, 0.03)
+    rail = np.c_[np.full_like(y, 2.99), y, 2.2 - 0.03 * np.random.default_rng(0).uniform(0.0, 1.0, len(y))]
+    pts, _, parts = _priors.boards(np.concatenate(posts + bottom + [rail]), 0.02, eye=1.0)
+    assert len(np.unique(parts)) == 1 and not (pts[:, 2] > 0.6).any()
 
 
 def test_boards_take_an_edge_along_the_front_as_thick_as_the_racks_board_for_another():
@@ -374,6 +379,22 @@ def test_boards_find_a_thin_board_seen_from_afar_at_its_edge_one_return_high():
     x = np.arange(0.08, 1.5, 0.03)  # a panel sloping 3 cm across, inside the footprint, returned as sparsely
     panel = np.c_[x, np.full_like(x, 0.3), 1.19 + 0.03 * np.random.default_rng(3).uniform(0.0, 1.0, len(x))]
     assert len(_priors.boards(far_shelving(panel), 0.02, eye=1.45)[0]) == 0
+
+
+def test_boards_find_a_thin_boards_edge_on_the_far_side_of_the_footprint_set_back_from_the_posts():
+    """The same boards seen from behind the footprint's far side (y > 0), their edges 2.5 cm
+    back from the faces of 5 cm posts 0.62 m apart front to back, which the grid of 4 cm cells
+    rounds up to 0.64 m: the rim is measured from the footprint's side, not the grid's last
+    cell, and both boards are found."""
+    rng = np.random.default_rng(3)
+    posts = [grid((x, x + 0.05), (y, y + 0.05), (0.0, 1.8)) for x in (0.0, 1.55) for y in (0.0, 0.57)]
+    edges = np.concatenate([one_high(1.22, rng), one_high(1.77, rng)]) + [0.0, 0.595, 0.0]
+    pts, normals, parts = _priors.boards(np.concatenate([*posts, grid((0.05, 1.55), (0.12, 0.595), (0.4,), 0.04), edges]),
+                                         0.02, eye=1.45)  # fmt: skip
+    assert len(np.unique(parts)) == 2
+    for top in (1.22, 1.77):
+        face = pts[(normals[:, 2] > 0) & (np.abs(pts[:, 2] - top) < 0.01)]
+        assert len(face) > 0.8 * 1.5 * 0.5 / 0.02**2 and face[:, 1].min() < 0.1  # back to the far posts
 
 
 def test_boards_span_a_top_seen_only_at_both_its_ends():
@@ -941,6 +962,27 @@ def test_lids_close_a_top_over_the_scanners_whose_rim_they_see_on_two_sides():
         assert len(_priors.lids(console(), 0.02, eye=eye)[0]) == 0
     beam = grid((0.8, 1.0), (0.2, 0.9), (2.9,))  # a beam over it (a rack's top board's): no roof
     assert not (_priors.lids(np.concatenate([console(), beam]), 0.02, eye=1.5)[0][:, 2] < 2.7).any()
+
+
+def test_the_footprint_turns_with_where_the_walls_returns_lie_not_how_their_normals_turn():
+    """A 1.6 x 0.8 m box's walls turned 20 degrees, 2 mm noise, their normals given turned 1.5
+    degrees more (a sparse scan's, turned with its scan lines): the footprint turns 20 degrees,
+    to a tenth of one, as it does with their true normals (`_sharpest`)."""
+    rng = np.random.default_rng(0)
+    walls = [grid((0.0, 1.6), (y,), (0.0, 1.5)) for y in (0.0, 0.8)] + [grid((x,), (0.0, 0.8), (0.0, 1.5)) for x in (0.0, 1.6)]
+    facing = [(0.0, -1.0, 0.0), (0.0, 1.0, 0.0), (-1.0, 0.0, 0.0), (1.0, 0.0, 0.0)]
+    normals = np.concatenate([np.broadcast_to(f, w.shape) for w, f in zip(walls, facing, strict=True)])
+
+    def turned(degrees: float) -> np.ndarray:
+        a = np.radians(degrees)
+        return np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+
+    pts = np.concatenate(walls) @ turned(20.0).T + rng.normal(0, 0.002, (len(normals), 3))
+    for off in (0.0, 1.5):
+        _, r, h, _, _ = _priors.footprint(pts, square=True, normals=normals @ turned(20.0 + off).T)
+        yaw = np.degrees(np.arctan2(r[1, 0], r[0, 0]))
+        assert abs((yaw - 20.0 + 45.0) % 90.0 - 45.0) < 0.1, (off, yaw)
+        np.testing.assert_allclose(sorted(2 * h), [0.8, 1.6], atol=0.02)  # and its extents with it, noise and all
 
 
 def test_strays_off_an_edge_neither_widen_the_mirror_nor_raise_a_top():
